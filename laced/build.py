@@ -1,0 +1,54 @@
+"""From track files to a map: read, resample, difference, fit."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from laced.datasets import load_tracks
+from laced.errors import DataError
+from laced.geometry import Bounds
+from laced.lace_map import LaceMap
+from laced.observations import Observations
+from laced.tracks import resample
+
+Stage = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    clusters: int = 500
+    bounds: Bounds | None = None
+    dt_s: float = 1.0
+    max_gap_s: float = 1.5
+    seed: int = 0
+    sigma_direction_deg: float = 15.0
+    sigma_speed_m_s: float = 0.3
+    half_life_s: float | None = None
+
+
+def observations_from_files(paths: Sequence[str | Path], dt_s: float, max_gap_s: float) -> Observations:
+    tracks = load_tracks(paths)
+    obs = Observations.from_segments(resample(tracks, dt_s, max_gap_s))
+    if len(obs) == 0:
+        raise DataError(f"no usable motion in {len(paths)} file(s): every track is shorter than 2 points")
+    return obs
+
+
+def build_lace_map(paths: Sequence[str | Path], opts: BuildOptions = BuildOptions(), stage: Stage | None = None) -> LaceMap:
+    """Build a LaCE map from track files (the `laced build` command)."""
+    stage = stage or (lambda _: None)
+    stage("reading and resampling tracks")
+    obs = observations_from_files(paths, opts.dt_s, opts.max_gap_s)
+    stage(f"clustering and filtering {len(obs):,} observations")
+    model = LaceMap(
+        opts.clusters,
+        dt_s=opts.dt_s,
+        bounds=None if opts.bounds is None else tuple(opts.bounds),
+        sigma_direction_deg=opts.sigma_direction_deg,
+        sigma_speed_m_s=opts.sigma_speed_m_s,
+        half_life_s=opts.half_life_s,
+        random_state=opts.seed,
+    )
+    return model.fit(obs, sources=tuple(str(p) for p in paths))

@@ -1,0 +1,187 @@
+"""Scoring predictors on identical windows: ADE/FDE and top-k against horizon, over seeds.
+
+Two protocols:
+  full  (default): every window, every method predicted to the full horizon.
+  paper: the authors' protocol for comparison with their Table I: tracks that pause are dropped
+         (any two positions 5 steps apart closer than 1 m), map-based trajectories stop when they
+         leave the map, and each horizon is scored on the windows still predicted there.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from laced.geometry import Bounds
+from laced.metrics import ade_fde, displacement, topk_ade_fde
+from laced.predictors.base import History, Predictor
+from laced.selection import SELECT_MODES, select
+from laced.tracks import Segments
+from laced.windows import Windows, cut_windows, paper_track_filter
+
+PROTOCOLS = ("full", "paper")
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    obs_steps: int = 3
+    horizon_steps: int = 20
+    n_samples: int = 5
+    seeds: tuple[int, ...] = (0, 1, 2)
+    select: str = "most-likely"
+    protocol: str = "full"
+    batch_size: int = 2000
+
+    def __post_init__(self) -> None:
+        if self.select not in SELECT_MODES:
+            raise ValueError(f"unknown selection {self.select!r}; choose one of {', '.join(SELECT_MODES)}")
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"unknown protocol {self.protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+        if self.n_samples < 1 or not self.seeds or self.obs_steps < 1 or self.horizon_steps < 1:
+            raise ValueError(f"invalid evaluation settings {self}")
+
+
+@dataclass
+class MethodResult:
+    """Per-seed curves, each (n_seeds, T); errors (n_seeds, W, T) of the chosen output (NaN where
+    a trajectory was not predicted); topk_* None for deterministic methods."""
+
+    ade: np.ndarray
+    fde: np.ndarray
+    scored: np.ndarray
+    topk_ade: np.ndarray | None
+    topk_fde: np.ndarray | None
+    errors: np.ndarray = field(repr=False)
+
+    def summary(self) -> dict[str, Any]:
+        def mean(a):
+            return None if a is None else _floats(a.mean(axis=0))
+
+        def std(a):
+            return _floats(a.std(axis=0))
+
+        return {
+            "ade": mean(self.ade),
+            "fde": mean(self.fde),
+            "ade_std": std(self.ade),
+            "fde_std": std(self.fde),
+            "topk_ade": mean(self.topk_ade),
+            "topk_fde": mean(self.topk_fde),
+        }
+
+
+@dataclass
+class EvalResult:
+    windows: Windows
+    config: EvalConfig
+    methods: dict[str, MethodResult]
+    extra_config: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def horizons_s(self) -> list[float]:
+        return [float(h * self.windows.dt_s) for h in range(1, self.config.horizon_steps + 1)]
+
+    def to_json(self) -> dict[str, Any]:
+        methods = {}
+        for name, r in self.methods.items():
+            entry = r.summary()
+            if self.config.protocol == "paper":
+                entry["scored_windows"] = [int(v) for v in r.scored.min(axis=0)]
+            methods[name] = entry
+        cfg = asdict(self.config)
+        cfg["seeds"] = list(self.config.seeds)
+        cfg["dt_s"] = self.windows.dt_s
+        cfg.update(self.extra_config)
+        return {
+            "windows": len(self.windows),
+            "persons": self.windows.n_persons,
+            "horizons_s": self.horizons_s,
+            "methods": methods,
+            "config": cfg,
+        }
+
+
+def prepare_windows(seg: Segments, cfg: EvalConfig, bounds: Bounds | None) -> Windows:
+    """Windows of the protocol: the paper protocol first drops tracks that pause."""
+    if cfg.protocol == "paper":
+        seg = seg.select(paper_track_filter(seg))
+    return cut_windows(seg, cfg.obs_steps, cfg.horizon_steps, bounds)
+
+
+def evaluate(
+    predictors: Mapping[str, Predictor], windows: Windows, cfg: EvalConfig, progress: Progress | None = None
+) -> EvalResult:
+    """Score every predictor on the same windows, once per seed (once for deterministic ones)."""
+    if len(windows) == 0:
+        raise ValueError("no evaluation windows: tracks too short for obs + 1 + horizon points inside the bounds")
+    if windows.future.shape[1] != cfg.horizon_steps or windows.history.shape[1] != cfg.obs_steps + 1:
+        raise ValueError("windows were cut for a different obs/horizon than the config")
+    runs = {name: (1 if p.deterministic else len(cfg.seeds)) for name, p in predictors.items()}
+    batches = range(0, len(windows), cfg.batch_size)
+    total = sum(runs.values()) * len(batches)
+    done = 0
+    results = {}
+    for name, predictor in predictors.items():
+        per_seed = []
+        for seed in cfg.seeds[: runs[name]]:
+            rng = np.random.default_rng(seed)
+            parts = []
+            for lo in batches:
+                parts.append(_score_batch(predictor, windows[lo : lo + cfg.batch_size], cfg, rng))
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+            per_seed.append(_merge(parts))
+        results[name] = _combine(per_seed, len(cfg.seeds), stochastic=not predictor.deterministic)
+    return EvalResult(windows=windows, config=cfg, methods=results)
+
+
+def _score_batch(predictor: Predictor, w: Windows, cfg: EvalConfig, rng: np.random.Generator) -> dict:
+    pred = predictor.predict(History(w.history, w.dt_s), cfg.horizon_steps, cfg.n_samples, rng)
+    valid = None
+    if cfg.protocol == "paper" and not predictor.deterministic:
+        valid = np.cumprod(pred.on_map, axis=2).astype(bool)
+    chosen, chosen_valid = select(pred, cfg.select, valid)
+    err = displacement(chosen, w.future)
+    err_s = displacement(pred.positions, w.future)
+    return {
+        "err": np.where(chosen_valid, err, np.nan),
+        "valid": chosen_valid,
+        "err_s": err_s,
+        "valid_s": valid,
+    }
+
+
+def _merge(parts: list[dict]) -> dict:
+    err = np.concatenate([p["err"] for p in parts])
+    valid = np.concatenate([p["valid"] for p in parts])
+    err_s = np.concatenate([p["err_s"] for p in parts])
+    valid_s = None if parts[0]["valid_s"] is None else np.concatenate([p["valid_s"] for p in parts])
+    ade, fde, scored = ade_fde(np.nan_to_num(err), None if valid.all() else valid)
+    tk_ade, tk_fde = topk_ade_fde(err_s, valid_s)
+    return {"ade": ade, "fde": fde, "scored": scored, "topk_ade": tk_ade, "topk_fde": tk_fde, "errors": err}
+
+
+def _combine(per_seed: list[dict], n_seeds: int, stochastic: bool) -> MethodResult:
+    # A deterministic method gives the same numbers for every seed: repeat its single run.
+    reps = per_seed if len(per_seed) == n_seeds else per_seed * n_seeds
+
+    def stack(key):
+        return np.stack([r[key] for r in reps])
+
+    return MethodResult(
+        ade=stack("ade"),
+        fde=stack("fde"),
+        scored=stack("scored"),
+        topk_ade=stack("topk_ade") if stochastic else None,
+        topk_fde=stack("topk_fde") if stochastic else None,
+        errors=stack("errors"),
+    )
+
+
+def _floats(a: np.ndarray) -> list[float | None]:
+    return [None if not np.isfinite(v) else round(float(v), 6) for v in a]

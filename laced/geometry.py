@@ -1,0 +1,60 @@
+"""Angles and rectangular areas shared by maps, predictors and evaluation."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+TWO_PI = 2.0 * np.pi
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray:
+    """Map angles (radians) into [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % TWO_PI - np.pi
+
+
+class Bounds(NamedTuple):
+    """Axis-aligned area in metres; both edges inclusive."""
+
+    xmin: float
+    xmax: float
+    ymin: float
+    ymax: float
+
+    @classmethod
+    def parse(cls, text: str) -> "Bounds":
+        """Parse ``XMIN,XMAX,YMIN,YMAX`` (metres)."""
+        parts = [p.strip() for p in text.split(",")]
+        if len(parts) != 4:
+            raise ValueError(f"bounds need XMIN,XMAX,YMIN,YMAX, got {text!r}")
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            raise ValueError(f"bounds need four numbers, got {text!r}") from None
+        return cls.from_values(values)
+
+    @classmethod
+    def from_values(cls, values) -> "Bounds":
+        b = cls(*(float(v) for v in values))
+        if not all(np.isfinite(b)):
+            raise ValueError(f"bounds must be finite, got {tuple(b)}")
+        if b.xmin >= b.xmax or b.ymin >= b.ymax:
+            raise ValueError(f"bounds need XMIN < XMAX and YMIN < YMAX, got {tuple(b)}")
+        return b
+
+    @classmethod
+    def of_points(cls, xy: np.ndarray) -> "Bounds":
+        """The extent of points (N, 2)."""
+        lo = xy.min(axis=0)
+        hi = xy.max(axis=0)
+        return cls(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
+
+    def contains(self, xy: np.ndarray) -> np.ndarray:
+        """Boolean mask of points (..., 2) inside the area."""
+        x = xy[..., 0]
+        y = xy[..., 1]
+        return (x >= self.xmin) & (x <= self.xmax) & (y >= self.ymin) & (y <= self.ymax)
+
+    def __str__(self) -> str:
+        return f"{self.xmin:g},{self.xmax:g},{self.ymin:g},{self.ymax:g}"

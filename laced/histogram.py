@@ -1,0 +1,81 @@
+"""The discrete (speed, direction) state grid of a LaCE map and its measurement model."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from laced.geometry import TWO_PI
+
+
+@dataclass(frozen=True)
+class VelocityGrid:
+    """n_speed bins of speed_bin_m_s from 0 by n_direction bins over [0, 2 pi).
+
+    A state (cell) J is numbered ``speed_bin * n_direction + direction_bin``, so a (K, n_states)
+    array reshapes to (K, n_speed, n_direction), the layout of the authors' published maps.
+    """
+
+    speed_bin_m_s: float = 0.2
+    n_speed: int = 25
+    n_direction: int = 36
+
+    def __post_init__(self) -> None:
+        if not self.speed_bin_m_s > 0 or self.n_speed < 1 or self.n_direction < 1:
+            raise ValueError(f"invalid velocity grid {self}")
+
+    @property
+    def n_states(self) -> int:
+        return self.n_speed * self.n_direction
+
+    @property
+    def max_speed_m_s(self) -> float:
+        return self.speed_bin_m_s * self.n_speed
+
+    @property
+    def direction_bin_rad(self) -> float:
+        return TWO_PI / self.n_direction
+
+    @property
+    def speed_centres(self) -> np.ndarray:
+        return (np.arange(self.n_speed) + 0.5) * self.speed_bin_m_s
+
+    @property
+    def direction_centres(self) -> np.ndarray:
+        return (np.arange(self.n_direction) + 0.5) * self.direction_bin_rad
+
+    def cell(self, speed: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """State index of each (speed m/s, direction rad); faster than the grid goes to the last bin."""
+        s = np.clip((np.asarray(speed) / self.speed_bin_m_s).astype(np.int64), 0, self.n_speed - 1)
+        d = (np.asarray(direction) % TWO_PI / self.direction_bin_rad).astype(np.int64) % self.n_direction
+        return s * self.n_direction + d
+
+    def cell_direction(self, cell: np.ndarray) -> np.ndarray:
+        """Direction bin centre (rad) of state indices."""
+        return (np.asarray(cell) % self.n_direction + 0.5) * self.direction_bin_rad
+
+    def cell_speed(self, cell: np.ndarray) -> np.ndarray:
+        """Speed bin centre (m/s) of state indices."""
+        return (np.asarray(cell) // self.n_direction + 0.5) * self.speed_bin_m_s
+
+    def measurement(
+        self, speed: np.ndarray, direction: np.ndarray, sigma_direction_rad: float, sigma_speed_m_s: float
+    ) -> np.ndarray:
+        """Unnormalised measurement model M_i(J), float64 (N, n_states).
+
+        M_i(J) = exp(-(wrap(w_i - w_J)^2 / (2 s_w^2) + (v_i - v_J)^2 / (2 s_v^2))). It factorises
+        into a speed and a direction term, so it is built as an outer product. Speeds beyond the
+        grid are clipped to its edge, as in the raw histogram, which also keeps M away from
+        underflow for tracking glitches.
+        """
+        v = np.clip(np.asarray(speed, dtype=float), 0.0, self.max_speed_m_s)
+        dv = v[:, None] - self.speed_centres[None, :]
+        mv = np.exp(-0.5 * (dv / sigma_speed_m_s) ** 2)
+        # Directions and centres both lie in [0, 2 pi): one correction wraps the difference,
+        # several times cheaper than a modulo on this hot path.
+        dw = (np.asarray(direction, dtype=float) % TWO_PI)[:, None] - self.direction_centres[None, :]
+        dw[dw >= np.pi] -= TWO_PI
+        dw[dw < -np.pi] += TWO_PI
+        mw = np.exp(-0.5 * (dw / sigma_direction_rad) ** 2)
+        return np.einsum("ns,nd->nsd", mv, mw).reshape(len(v), self.n_states)

@@ -1,0 +1,466 @@
+"""The LaCE map of dynamics (Section III-C): K-means clusters of positions, each with a raw
+(speed, direction) histogram, its laminar component and their KL divergence."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+from sklearn.cluster import KMeans, kmeans_plusplus
+
+from laced import laminar, mapfile
+from laced.errors import NotFittedError
+from laced.geometry import Bounds
+from laced.histogram import VelocityGrid
+from laced.observations import Observations
+
+# Added to Gamma_L in KL(Gamma_R || Gamma_L); Gamma_L is positive everywhere in exact arithmetic,
+# this only guards against underflow in imported or heavily forgotten maps.
+KL_EPSILON = 1e-12
+
+
+class LaceMap:
+    """LaCE map estimator.
+
+    Parameters (hyperparameters only; nothing is computed here):
+      n_clusters: K of the spatial K-means.
+      dt_s: time step (s) of the observations the map is built from and predicts at.
+      bounds: (xmin, xmax, ymin, ymax) in metres; observations outside are ignored. Default:
+        the extent of the data given to the first fit.
+      centers: fixed cluster centres (K, 2); when given, fit skips K-means.
+      speed_bin_m_s, n_speed_bins, n_direction_bins: the (speed, direction) grid.
+      sigma_direction_deg, sigma_speed_m_s: widths of the measurement model.
+      half_life_s: optional forgetting, in seconds of data time: before each partial_fit the old
+        sums are scaled by 0.5 ** (elapsed / half_life_s). None keeps everything.
+      random_state: seed of K-means.
+      chunk_size: observations per vectorised filter step (memory: chunk_size * states * 8 B * ~4).
+
+    Learned attributes: cluster_centers_ (K, 2), bounds_, raw_ and laminar_ (K, n_speed,
+    n_direction), kl_ (K,), n_obs_ (K,), n_seen_, t_min_, t_max_, sources_, version_.
+    """
+
+    kind = "lace"
+
+    def __init__(
+        self,
+        n_clusters: int = 500,
+        *,
+        dt_s: float = 1.0,
+        bounds: tuple[float, float, float, float] | None = None,
+        centers: np.ndarray | None = None,
+        speed_bin_m_s: float = 0.2,
+        n_speed_bins: int = 25,
+        n_direction_bins: int = 36,
+        sigma_direction_deg: float = 15.0,
+        sigma_speed_m_s: float = 0.3,
+        half_life_s: float | None = None,
+        random_state: int = 0,
+        chunk_size: int = 256,
+    ) -> None:
+        self.n_clusters = n_clusters
+        self.dt_s = dt_s
+        self.bounds = bounds
+        self.centers = centers
+        self.speed_bin_m_s = speed_bin_m_s
+        self.n_speed_bins = n_speed_bins
+        self.n_direction_bins = n_direction_bins
+        self.sigma_direction_deg = sigma_direction_deg
+        self.sigma_speed_m_s = sigma_speed_m_s
+        self.half_life_s = half_life_s
+        self.random_state = random_state
+        self.chunk_size = chunk_size
+
+    # ------------------------------------------------------------------ parameters
+    def get_params(self) -> dict[str, Any]:
+        return {
+            "n_clusters": self.n_clusters,
+            "dt_s": self.dt_s,
+            "bounds": None if self.bounds is None else list(map(float, self.bounds)),
+            "speed_bin_m_s": self.speed_bin_m_s,
+            "n_speed_bins": self.n_speed_bins,
+            "n_direction_bins": self.n_direction_bins,
+            "sigma_direction_deg": self.sigma_direction_deg,
+            "sigma_speed_m_s": self.sigma_speed_m_s,
+            "half_life_s": self.half_life_s,
+            "random_state": self.random_state,
+        }
+
+    @property
+    def grid(self) -> VelocityGrid:
+        return VelocityGrid(self.speed_bin_m_s, self.n_speed_bins, self.n_direction_bins)
+
+    def _validate_params(self) -> None:
+        if self.centers is None and (not isinstance(self.n_clusters, (int, np.integer)) or self.n_clusters < 1):
+            raise ValueError(f"n_clusters must be a positive integer, got {self.n_clusters!r}")
+        if not self.sigma_direction_deg > 0 or not self.sigma_speed_m_s > 0:
+            raise ValueError(
+                f"sigmas must be positive, got sigma_direction_deg={self.sigma_direction_deg}, "
+                f"sigma_speed_m_s={self.sigma_speed_m_s}"
+            )
+        if not self.dt_s > 0:
+            raise ValueError(f"dt_s must be positive, got {self.dt_s}")
+        if self.half_life_s is not None and not self.half_life_s > 0:
+            raise ValueError(f"half_life_s must be positive or None, got {self.half_life_s}")
+        self.grid  # noqa: B018 - validates the grid
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, X: Observations, sources: tuple[str, ...] = ()) -> "LaceMap":
+        """Build the map from scratch: clustering, histograms, laminar components, KL."""
+        self._validate_params()
+        _check_observations(X)
+        self.bounds_ = Bounds.from_values(self.bounds) if self.bounds is not None else _extent(X)
+        X = X[self.bounds_.contains(X.xy)]
+        if self.centers is not None:
+            centers = np.asarray(self.centers, dtype=float)
+            if centers.ndim != 2 or centers.shape[1] != 2 or len(centers) < 1:
+                raise ValueError(f"centers must be (K, 2), got shape {centers.shape}")
+        else:
+            if len(X) < self.n_clusters:
+                raise ValueError(
+                    f"k={self.n_clusters} needs at least {self.n_clusters} observations inside "
+                    f"the bounds {self.bounds_}, got {len(X)}"
+                )
+            centers = _kmeans(X.xy, self.n_clusters, self.random_state)
+        self._init_state(centers)
+        self.sources_ = tuple(sources)
+        self.version_ = 0
+        self._accumulate(X)
+        return self
+
+    def partial_fit(self, X: Observations, sources: tuple[str, ...] = ()) -> "LaceMap":
+        """Continue the filter exactly where it stopped, with the same centres."""
+        if not hasattr(self, "cluster_centers_"):
+            return self.fit(X, sources)
+        if not self.has_running_sums_:
+            raise NotFittedError(
+                "this map was imported without running sums (the authors' .mat holds only the "
+                "laminar histograms), so it cannot be refined; rebuild it from tracks with "
+                "'laced build'"
+            )
+        _check_observations(X)
+        X = X[self.bounds_.contains(X.xy)]
+        self.sources_ = tuple(dict.fromkeys(self.sources_ + tuple(sources)))
+        decayed = False
+        if len(X) and self.half_life_s is not None and self.n_seen_ > 0:
+            elapsed = float(X.t.max()) - self.t_max_
+            if elapsed > 0:
+                factor = 0.5 ** (elapsed / self.half_life_s)
+                self._cum *= factor
+                self._post *= factor
+                self._counts *= factor
+                decayed = True
+        self._accumulate(X, decayed)
+        return self
+
+    def add_clusters(self, centers: np.ndarray, margin_m: float = 0.0) -> "LaceMap":
+        """Append new, empty clusters (map growth into unseen areas); they learn on later data.
+
+        The bounds grow to cover the new centres plus ``margin_m`` so that later observations
+        around them are accepted.
+        """
+        self._require_fitted()
+        if not self.has_running_sums_:
+            raise NotFittedError("an imported map without running sums cannot grow")
+        centers = np.asarray(centers, dtype=float).reshape(-1, 2)
+        n_new = len(centers)
+        if n_new == 0:
+            return self
+        ns = self.grid.n_states
+        self.cluster_centers_ = np.vstack([self.cluster_centers_, centers])
+        self._cum = np.vstack([self._cum, np.zeros((n_new, ns))])
+        self._post = np.vstack([self._post, np.zeros((n_new, ns))])
+        self._counts = np.vstack([self._counts, np.zeros((n_new, ns))])
+        lo = np.minimum([self.bounds_.xmin, self.bounds_.ymin], centers.min(axis=0) - margin_m)
+        hi = np.maximum([self.bounds_.xmax, self.bounds_.ymax], centers.max(axis=0) + margin_m)
+        self.bounds_ = Bounds(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
+        self._tree = None
+        self._derive()
+        self.version_ += 1
+        return self
+
+    def _init_state(self, centers: np.ndarray) -> None:
+        ns = self.grid.n_states
+        k = len(centers)
+        self.cluster_centers_ = np.ascontiguousarray(centers, dtype=float)
+        self._cum = np.zeros((k, ns))
+        self._post = np.zeros((k, ns))
+        self._counts = np.zeros((k, ns))
+        self.has_running_sums_ = True
+        self._stale = None
+        self._derived = None
+        self.n_seen_ = 0
+        self.t_min_ = float("nan")
+        self.t_max_ = float("nan")
+        self._tree = None
+
+    def _accumulate(self, X: Observations, decayed: bool = True) -> None:
+        """Feed observations through the filter; re-derive only the clusters that changed
+        unless every sum was rescaled (``decayed``)."""
+        if len(X):
+            labels, _ = self.assign(X.xy)
+            order = np.lexsort((X.t, labels))
+            labels = labels[order]
+            speed = X.speed[order]
+            direction = X.direction[order]
+            grid = self.grid
+            cells = grid.cell(speed, direction)
+            np.add.at(self._counts, (labels, cells), 1.0)
+            sigma_w = np.deg2rad(self.sigma_direction_deg)
+            prior = 1.0 / grid.n_states
+            for lo in range(0, len(labels), self.chunk_size):
+                hi = lo + self.chunk_size
+                m = grid.measurement(speed[lo:hi], direction[lo:hi], sigma_w, self.sigma_speed_m_s)
+                laminar.accumulate(labels[lo:hi], m, self._cum, self._post, prior)
+            touched = np.unique(labels)
+            self.n_seen_ += len(X)
+            tmin, tmax = float(X.t.min()), float(X.t.max())
+            self.t_min_ = tmin if np.isnan(self.t_min_) else min(self.t_min_, tmin)
+            self.t_max_ = tmax if np.isnan(self.t_max_) else max(self.t_max_, tmax)
+        else:
+            touched = np.zeros(0, dtype=np.int64)
+        self._derive(None if decayed else touched)
+        self.version_ += 1
+
+    def _derive(self, rows: np.ndarray | None = None) -> None:
+        """Mark derived tables (histograms, laminar components, KL) stale, for all clusters or
+        only ``rows``; they are recomputed from the running sums when next read, so a stream of
+        partial_fit batches pays for them once."""
+        k = len(self.cluster_centers_)
+        if rows is None or getattr(self, "_stale", None) is None or len(self._stale) != k:
+            self._stale = np.ones(k, dtype=bool)
+            self._derived = None
+        else:
+            self._stale[rows] = True
+
+    def _fresh(self, name: str) -> np.ndarray:
+        if self._stale is not None and self._stale.any():
+            shape = (len(self.cluster_centers_), self.n_speed_bins, self.n_direction_bins)
+            if self._derived is None:
+                self._derived = {
+                    "n_obs": np.zeros(shape[0]),
+                    "raw": np.zeros(shape),
+                    "laminar": np.zeros(shape),
+                    "kl": np.zeros(shape[0]),
+                }
+            d = self._derived
+            rows = np.flatnonzero(self._stale)
+            d["n_obs"][rows] = self._counts[rows].sum(axis=1)
+            d["raw"][rows] = _normalise(self._counts[rows]).reshape((len(rows),) + shape[1:])
+            d["laminar"][rows] = _normalise(self._post[rows]).reshape((len(rows),) + shape[1:])
+            d["kl"][rows] = kl_divergence(d["raw"][rows], d["laminar"][rows])
+            self._stale[:] = False
+        return self._derived[name]
+
+    @property
+    def n_obs_(self) -> np.ndarray:
+        """Observations per cluster (decayed when forgetting), (K,)."""
+        return self._fresh("n_obs")
+
+    @property
+    def raw_(self) -> np.ndarray | None:
+        """Raw histogram Gamma_R (K, n_speed, n_direction); None for imported maps."""
+        return self._fresh("raw")
+
+    @property
+    def laminar_(self) -> np.ndarray:
+        """Laminar component Gamma_L (K, n_speed, n_direction), each cluster sums to 1."""
+        return self._fresh("laminar")
+
+    @property
+    def kl_(self) -> np.ndarray:
+        """KL(Gamma_R || Gamma_L) per cluster in nats, (K,)."""
+        return self._fresh("kl")
+
+    # ------------------------------------------------------------------ queries
+    def _require_fitted(self) -> None:
+        if not hasattr(self, "cluster_centers_"):
+            raise NotFittedError("this LaceMap is not fitted yet; call fit first")
+
+    @property
+    def tree(self) -> cKDTree:
+        """k-d tree over the centres of clusters that have seen data (cached)."""
+        if getattr(self, "_tree", None) is None:
+            self._tree = cKDTree(self.cluster_centers_)
+        return self._tree
+
+    def assign(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest cluster of each position (N, 2): labels int64 (N,), distances (N,) in metres."""
+        self._require_fitted()
+        dist, idx = self.tree.query(np.asarray(xy, dtype=float).reshape(-1, 2), k=1)
+        return idx.astype(np.int64), dist
+
+    @property
+    def usable_(self) -> np.ndarray:
+        """Clusters with data behind their laminar component (bool (K,))."""
+        return self.n_obs_ > 0
+
+    @property
+    def n_clusters_(self) -> int:
+        return len(self.cluster_centers_)
+
+    def summary(self) -> dict[str, Any]:
+        self._require_fitted()
+        return {
+            "kind": self.kind,
+            "clusters": self.n_clusters_,
+            "bounds_m": list(self.bounds_),
+            "observations": int(self.n_seen_),
+            "time_span_s": [self.t_min_, self.t_max_],
+            "kl_nats": {
+                "min": float(np.min(self.kl_)),
+                "median": float(np.median(self.kl_)),
+                "max": float(np.max(self.kl_)),
+            },
+            "has_running_sums": bool(self.has_running_sums_),
+            "version": int(self.version_),
+            "sources": list(self.sources_),
+            "params": self.get_params(),
+        }
+
+    # ------------------------------------------------------------------ persistence
+    def to_archive(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        self._require_fitted()
+        meta = {
+            "params": self.get_params(),
+            "bounds_m": list(self.bounds_),
+            "provenance": {
+                "sources": list(self.sources_),
+                "observations": int(self.n_seen_),
+                "time_span_s": [self.t_min_, self.t_max_],
+                "saved_unix_s": time.time(),
+                "laced_version": _laced_version(),
+            },
+            "kl_epsilon": KL_EPSILON,
+            "map_version": int(self.version_),
+            "has_running_sums": bool(self.has_running_sums_),
+            "arrays": {
+                "centers": "cluster centres (K, 2), metres",
+                "laminar": "laminar component Gamma_L (K, n_speed, n_direction), each sums to 1",
+                "kl": "KL(Gamma_R || Gamma_L) per cluster, nats",
+                "n_obs": "observations per cluster (decayed if forgetting)",
+                "raw_counts": "raw histogram counts (K, states); normalised per cluster: Gamma_R",
+                "cum_likelihood": "running sum of the measurement model per cluster (K, states)",
+                "posterior_total": "sum of filter posteriors per cluster (K,); times laminar: the running posterior sum",
+            },
+        }
+        arrays = {
+            "centers": self.cluster_centers_,
+            "laminar": self.laminar_,
+            "kl": self.kl_,
+            "n_obs": self.n_obs_,
+        }
+        if self.has_running_sums_:
+            # sum_posterior is laminar * posterior_total and Gamma_R is raw_counts normalised,
+            # so neither is stored twice.
+            arrays.update(
+                raw_counts=self._counts,
+                cum_likelihood=self._cum,
+                posterior_total=self._post.sum(axis=1),
+            )
+        return meta, arrays
+
+    @classmethod
+    def from_archive(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> "LaceMap":
+        params = dict(meta["params"])
+        model = cls(**params)
+        prov = meta.get("provenance", {})
+        model._set_learned(
+            centers=arrays["centers"],
+            bounds=Bounds.from_values(meta["bounds_m"]),
+            laminar=arrays["laminar"],
+            kl=arrays["kl"],
+            n_obs=arrays["n_obs"],
+            sums=(
+                arrays["cum_likelihood"],
+                arrays["laminar"].reshape(len(arrays["centers"]), -1) * arrays["posterior_total"][:, None],
+                arrays["raw_counts"],
+            )
+            if meta.get("has_running_sums")
+            else None,
+            n_seen=int(prov.get("observations", 0)),
+            time_span=tuple(prov.get("time_span_s", [float("nan"), float("nan")])),
+            sources=tuple(prov.get("sources", ())),
+            version=int(meta.get("map_version", 0)),
+        )
+        return model
+
+    def _set_learned(self, *, centers, bounds, laminar, kl, n_obs, sums, n_seen, time_span, sources, version) -> None:
+        k = len(centers)
+        shape = (k, self.n_speed_bins, self.n_direction_bins)
+        laminar = np.asarray(laminar, dtype=float)
+        if np.asarray(centers).shape != (k, 2) or laminar.shape != shape or np.asarray(kl).shape != (k,):
+            raise ValueError(f"array shapes do not match {k} clusters of {shape[1]}x{shape[2]} states")
+        self._init_state(np.asarray(centers, dtype=float))
+        self.bounds_ = bounds
+        if sums is not None:
+            self._cum, self._post, self._counts = (np.asarray(a, dtype=float).reshape(k, -1) for a in sums)
+            self._derive()
+        else:
+            self.has_running_sums_ = False
+            self._stale = None
+            self._derived = {
+                "laminar": laminar,
+                "kl": np.asarray(kl, dtype=float),
+                "n_obs": np.asarray(n_obs, dtype=float),
+                "raw": None,
+            }
+        self.n_seen_ = n_seen
+        self.t_min_, self.t_max_ = (float(v) if v is not None else float("nan") for v in time_span)
+        self.sources_ = sources
+        self.version_ = version
+
+
+def kl_divergence(raw: np.ndarray, lam: np.ndarray, epsilon: float = KL_EPSILON) -> np.ndarray:
+    """KL(raw || lam) in nats per cluster over the states where raw > 0; arrays (K, ...)."""
+    r = raw.reshape(len(raw), -1)
+    q = lam.reshape(len(lam), -1)
+    # Raw histograms are sparse: take logs of their non-zero states only.
+    idx = np.flatnonzero(r)
+    p = r.ravel()[idx]
+    terms = p * np.log(p / (q.ravel()[idx] + epsilon))
+    return np.bincount(idx // r.shape[1], weights=terms, minlength=len(r))
+
+
+def _normalise(a: np.ndarray) -> np.ndarray:
+    total = a.sum(axis=1, keepdims=True)
+    out = np.full_like(a, 1.0 / a.shape[1])
+    np.divide(a, total, out=out, where=total > 0)
+    return out
+
+
+def _extent(X: Observations) -> Bounds:
+    if len(X) == 0:
+        raise ValueError("no observations to fit the map on")
+    return Bounds.of_points(X.xy)
+
+
+def _check_observations(X: Observations) -> None:
+    if not isinstance(X, Observations):
+        raise TypeError(f"expected Observations, got {type(X).__name__}")
+    finite = np.isfinite(X.xy).all(axis=1) & np.isfinite(X.speed) & np.isfinite(X.direction) & np.isfinite(X.t)
+    if not finite.all():
+        raise ValueError(f"{int((~finite).sum())} observations have NaN or infinite values")
+
+
+# k-means++ seeding costs O(N K log K); on a subsample it is several times faster and the Lloyd
+# iterations on all points that follow reach the same quality (inertia within 1% on ATC).
+KMEANS_SEED_SAMPLE = 20_000
+
+
+def _kmeans(xy: np.ndarray, k: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    n_sub = max(KMEANS_SEED_SAMPLE, 4 * k)
+    sub = xy if len(xy) <= n_sub else xy[rng.choice(len(xy), n_sub, replace=False)]
+    init, _ = kmeans_plusplus(sub, k, random_state=seed)
+    return KMeans(n_clusters=k, init=init, n_init=1).fit(xy).cluster_centers_
+
+
+def _laced_version() -> str:
+    from laced import __version__
+
+    return __version__
+
+
+mapfile.register_kind(LaceMap.kind, LaceMap.from_archive)

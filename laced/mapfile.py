@@ -1,0 +1,149 @@
+"""The map file: one self-describing, versioned archive (no pickle), written atomically.
+
+Layout: a zip archive whose first member ``laced-map.json`` names the format, its version and
+the map kind, followed by one ``.npy`` member per array. Any zip/npy reader can inspect it.
+Each map kind registers how it turns into (meta, arrays) and back.
+"""
+
+from __future__ import annotations
+
+import importlib
+import io
+import json
+import os
+import tempfile
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from laced.errors import MapFileError
+
+FORMAT = "laced-map"
+FORMAT_VERSION = 1
+HEADER = "laced-map.json"
+
+
+class MapKind(Protocol):
+    kind: str
+
+    def to_archive(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]: ...
+
+
+Loader = Callable[[dict[str, Any], dict[str, np.ndarray]], Any]
+LOADERS: dict[str, Loader] = {}
+# Modules that register a map kind when imported; loaded on first use to avoid import cycles.
+KIND_MODULES = {"lace": "laced.lace_map"}
+
+
+def register_kind(kind: str, loader: Loader) -> None:
+    LOADERS[kind] = loader
+
+
+def to_bytes(model: MapKind, compact: bool = False) -> bytes:
+    """Serialise a map.
+
+    Dense probability tables barely compress, so they are stored as they are (fast to load);
+    mostly-zero arrays (counts) are deflated. ``compact`` stores large float tables as float32,
+    deflated, for maps shipped in the package: refinement from a compact map continues within
+    float32 rounding of where the full-precision map would.
+    """
+    meta, arrays = model.to_archive()
+    header = {"format": FORMAT, "version": FORMAT_VERSION, "kind": model.kind, "compact": compact, **meta}
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        zf.writestr(HEADER, json.dumps(header, indent=1, sort_keys=True), compress_type=zipfile.ZIP_DEFLATED)
+        for name, arr in arrays.items():
+            arr = np.ascontiguousarray(arr)
+            sparse = np.count_nonzero(arr) < arr.size / 2
+            if compact and arr.dtype == np.float64 and arr.size > 4096:
+                arr = arr.astype(np.float32)
+            member = io.BytesIO()
+            np.save(member, arr, allow_pickle=False)
+            method = zipfile.ZIP_DEFLATED if (sparse or compact) else zipfile.ZIP_STORED
+            zf.writestr(f"{name}.npy", member.getvalue(), compress_type=method)
+    return buf.getvalue()
+
+
+def save(model: MapKind, path: str | Path, compact: bool = False) -> Path:
+    """Write atomically: a temporary file in the same folder, fsync, rename, fsync the folder."""
+    path = Path(path)
+    data = to_bytes(model, compact)
+    directory = path.parent if str(path.parent) else Path(".")
+    directory.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            os.fchmod(fh.fileno(), 0o644)  # mkstemp makes 0600; maps are meant to be shared
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+    return path
+
+
+def read_archive(data: bytes, name: str = "map") -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Header and arrays of a map archive, or MapFileError saying what is wrong."""
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+    except zipfile.BadZipFile:
+        raise MapFileError(f"{name}: not a laced map file (truncated, or another format)") from None
+    with zf:
+        try:
+            header = json.loads(zf.read(HEADER))
+        except KeyError:
+            raise MapFileError(f"{name}: a zip file but not a laced map (no {HEADER})") from None
+        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+            raise MapFileError(f"{name}: corrupt map header ({exc})") from None
+        if not isinstance(header, dict) or header.get("format") != FORMAT:
+            raise MapFileError(f"{name}: not a laced map file (format {header.get('format')!r})")
+        version = header.get("version")
+        if not isinstance(version, int) or version > FORMAT_VERSION:
+            raise MapFileError(
+                f"{name}: map file version {version} is newer than this laced reads "
+                f"({FORMAT_VERSION}); upgrade laced"
+            )
+        arrays = {}
+        for member in zf.namelist():
+            if not member.endswith(".npy"):
+                continue
+            try:
+                arrays[member[:-4]] = np.load(io.BytesIO(zf.read(member)), allow_pickle=False)
+            except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+                raise MapFileError(f"{name}: corrupt array {member} ({exc})") from None
+    return header, arrays
+
+
+def from_bytes(data: bytes, name: str = "map") -> Any:
+    header, arrays = read_archive(data, name)
+    kind = header.get("kind")
+    if kind not in LOADERS and kind in KIND_MODULES:
+        importlib.import_module(KIND_MODULES[kind])
+    if kind not in LOADERS:
+        raise MapFileError(f"{name}: unknown map kind {kind!r} (known: {', '.join(sorted(LOADERS))})")
+    try:
+        return LOADERS[kind](header, arrays)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise MapFileError(f"{name}: inconsistent {kind} map ({exc})") from None
+
+
+def load(path: str | Path) -> Any:
+    """Load any registered map kind from a file."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise MapFileError(f"{path}: no such map file") from None
+    except OSError as exc:
+        raise MapFileError(f"{path}: cannot read ({exc.strerror})") from None
+    return from_bytes(data, str(path))

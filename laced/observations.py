@@ -1,0 +1,107 @@
+"""Velocity observations for maps, and the observed motion of a person for predictors.
+
+Both come from finite differences of positions on the dt grid: the datasets' own speed
+columns disagree with their positions, so they are never used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from laced.geometry import TWO_PI
+from laced.tracks import Segments
+
+
+@dataclass(frozen=True)
+class Observations:
+    """Velocity observations (N,) each: time (unix s), position (m), speed (m/s), direction.
+
+    direction is in radians in [0, 2 pi), 0 along +x. An observation sits at the position the
+    person reached, with the velocity that brought them there (causal: available online as
+    soon as the point is).
+    """
+
+    t: np.ndarray
+    xy: np.ndarray
+    speed: np.ndarray
+    direction: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def __getitem__(self, index) -> "Observations":
+        return Observations(self.t[index], self.xy[index], self.speed[index], self.direction[index])
+
+    @classmethod
+    def from_segments(cls, seg: Segments) -> "Observations":
+        """One observation per consecutive pair of grid points within each segment."""
+        if seg.t.size == 0:
+            return cls.empty()
+        d = np.diff(seg.xy, axis=0)
+        first_of_segment = np.zeros(len(seg.t), dtype=bool)
+        first_of_segment[seg.start[:-1]] = True
+        valid = ~first_of_segment[1:]
+        d = d[valid]
+        return cls(
+            t=seg.t[1:][valid],
+            xy=seg.xy[1:][valid],
+            speed=np.hypot(d[:, 0], d[:, 1]) / seg.dt_s,
+            direction=np.arctan2(d[:, 1], d[:, 0]) % TWO_PI,
+        )
+
+    @classmethod
+    def from_velocities(cls, t, xy, vxy) -> "Observations":
+        vxy = np.asarray(vxy, dtype=float)
+        return cls(
+            t=np.asarray(t, dtype=float),
+            xy=np.asarray(xy, dtype=float),
+            speed=np.hypot(vxy[:, 0], vxy[:, 1]),
+            direction=np.arctan2(vxy[:, 1], vxy[:, 0]) % TWO_PI,
+        )
+
+    @classmethod
+    def empty(cls) -> "Observations":
+        z = np.zeros(0)
+        return cls(z, np.zeros((0, 2)), z, z)
+
+    @classmethod
+    def concatenate(cls, parts: list["Observations"]) -> "Observations":
+        if not parts:
+            return cls.empty()
+        return cls(
+            np.concatenate([p.t for p in parts]),
+            np.concatenate([p.xy for p in parts]),
+            np.concatenate([p.speed for p in parts]),
+            np.concatenate([p.direction for p in parts]),
+        )
+
+
+def observed_motion(history: np.ndarray, dt_s: float, sigma_steps: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """Speed (m/s) and heading (rad) from the last positions of each person.
+
+    history: float64 (P, O + 1, 2), oldest first, the current position last; leading rows may be
+    NaN where a person has been seen for less than O steps (at least two points are needed).
+    The O finite-difference velocities are weighted by a zero-mean Gaussian kernel of
+    ``sigma_steps`` over their age (1 for the most recent), as in the ATLAS benchmark; speed is the
+    weighted mean speed, heading the weighted circular mean of the velocity directions. A
+    person standing still (all velocities zero) gets speed 0 and heading 0.
+    """
+    v = np.diff(history, axis=1) / dt_s  # (P, O, 2)
+    n_vel = v.shape[1]
+    age = np.arange(n_vel, 0, -1, dtype=float)
+    w = np.exp(-0.5 * (age / sigma_steps) ** 2)
+    valid = np.isfinite(v).all(axis=2)
+    w = np.where(valid, w, 0.0)
+    total = w.sum(axis=1)
+    total = np.where(total > 0, total, 1.0)
+    v = np.where(valid[..., None], v, 0.0)
+    s = np.hypot(v[..., 0], v[..., 1])
+    speed = (w * s).sum(axis=1) / total
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unit = np.where(s[..., None] > 0, v / s[..., None], 0.0)
+    cx = (w * unit[..., 0]).sum(axis=1)
+    cy = (w * unit[..., 1]).sum(axis=1)
+    heading = np.arctan2(cy, cx)
+    return speed, heading

@@ -1,0 +1,87 @@
+"""What every predictor takes and returns, so CVM, CLiFF-LHMP and LaCE-LHMP are interchangeable."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+# Log-probability of a step taken off the map (no cluster within reach): a CVM step with a fixed
+# penalty, so trajectories never stop and every method covers every window to the full horizon.
+OFF_MAP_LOG_PROB = float(np.log(1e-5))
+
+
+@dataclass(frozen=True)
+class History:
+    """Observed positions of P persons on the predictor's time grid.
+
+    xy: float64 (P, O + 1, 2), oldest first, current position last. Leading rows may be NaN for
+    persons seen for fewer than O steps; at least the last two rows must be finite.
+    """
+
+    xy: np.ndarray
+    dt_s: float
+
+    def __post_init__(self) -> None:
+        if self.xy.ndim != 3 or self.xy.shape[1] < 2 or self.xy.shape[2] != 2:
+            raise ValueError(f"history xy must be (P, O + 1 >= 2, 2), got {self.xy.shape}")
+        if not self.dt_s > 0:
+            raise ValueError(f"dt_s must be positive, got {self.dt_s}")
+        if self.xy.shape[0] and not np.isfinite(self.xy[:, -2:]).all():
+            raise ValueError("history needs finite last two positions for every person")
+
+    @property
+    def n_persons(self) -> int:
+        return self.xy.shape[0]
+
+    @property
+    def current(self) -> np.ndarray:
+        return self.xy[:, -1]
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Sampled futures of P persons, S samples each, at t_now + k dt for k = 1..T.
+
+    positions: float64 (P, S, T, 2); step_log_prob: float64 (P, S, T), the log-probability of
+    each step's sampled motion under the map (a fixed penalty off the map); on_map: bool
+    (P, S, T), whether that step used the map.
+    """
+
+    positions: np.ndarray
+    step_log_prob: np.ndarray
+    on_map: np.ndarray
+
+    @property
+    def log_prob(self) -> np.ndarray:
+        """Score of each sample over the full horizon, (P, S)."""
+        return self.step_log_prob.sum(axis=2)
+
+    @property
+    def n_samples(self) -> int:
+        return self.positions.shape[1]
+
+    @property
+    def horizon_steps(self) -> int:
+        return self.positions.shape[2]
+
+
+class Predictor(Protocol):
+    """predict(history, horizon_steps, n_samples, rng) -> Prediction, vectorised over persons x samples."""
+
+    name: str
+    deterministic: bool
+
+    def predict(
+        self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator
+    ) -> Prediction: ...
+
+
+def check_request(history: History, horizon_steps: int, n_samples: int) -> None:
+    if not isinstance(history, History):
+        raise TypeError(f"expected History, got {type(history).__name__}")
+    if int(horizon_steps) < 1:
+        raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
+    if int(n_samples) < 1:
+        raise ValueError(f"n_samples must be >= 1, got {n_samples}")

@@ -1,0 +1,74 @@
+"""Terminal tables of evaluation results (from the JSON shape of `EvalResult.to_json`)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rich.console import Group
+from rich import box
+from rich.table import Table
+
+LABELS = {"cvm": "CVM", "lace": "LaCE-LHMP", "cliff": "CLiFF-LHMP"}
+
+
+def label(name: str) -> str:
+    return LABELS.get(name, name)
+
+
+def _pm(mean: float | None, std: float | None) -> str:
+    if mean is None:
+        return "-"
+    return f"{mean:.3f}±{std:.3f}" if std else f"{mean:.3f}"
+
+
+def _num(v: float | None, digits: int = 3) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def _ratio(a: float | None, b: float | None) -> str:
+    return "-" if a is None or not b else f"{a / b:.3f}"
+
+
+def report_horizons(n: int) -> list[int]:
+    """Indices of the horizons shown in the curve table: 1 step, quarters of the horizon."""
+    return sorted({0, max(0, n // 4 - 1), max(0, n // 2 - 1), max(0, 3 * n // 4 - 1), n - 1})
+
+
+def eval_table(result: dict[str, Any]) -> Group:
+    """A Table I-like summary at the full horizon and ADE / FDE at a few horizons."""
+    hz = result["horizons_s"]
+    cfg = result["config"]
+    last = len(hz) - 1
+    k = cfg["n_samples"]
+    paper = cfg["protocol"] == "paper"
+    title = (
+        f"{result['windows']:,} windows, {result['persons']:,} persons · protocol {cfg['protocol']} · "
+        f"{cfg['select']} of {k} · seeds {','.join(map(str, cfg['seeds']))}"
+    )
+    main = Table(
+        title=f"{title}\nat {hz[last]:g} s, metres, mean±std over seeds; top-k: best of k = {k}",
+        title_justify="left", box=box.SIMPLE_HEAD,
+    )
+    for col in ("method", "ADE", "FDE", "top-k\nADE", "top-k\nFDE", "ADE/FDE\n÷ CVM"):
+        main.add_column(col, justify="left" if col == "method" else "right", no_wrap=True)
+    if paper:
+        main.add_column("scored", justify="right", no_wrap=True)
+    ref = result["methods"].get("cvm")
+    for name, m in result["methods"].items():
+        row = [label(name), _pm(m["ade"][last], m["ade_std"][last]), _pm(m["fde"][last], m["fde_std"][last])]
+        row += [_num((m["topk_ade"] or [None] * len(hz))[last]), _num((m["topk_fde"] or [None] * len(hz))[last])]
+        row.append(
+            "-" if ref is None else f"{_ratio(m['ade'][last], ref['ade'][last])}/{_ratio(m['fde'][last], ref['fde'][last])}"
+        )
+        if paper:
+            row.append(f"{m['scored_windows'][last]:,}")
+        main.add_row(*row)
+
+    curve = Table(title="ADE/FDE (m) against horizon", title_justify="left", box=box.SIMPLE_HEAD)
+    curve.add_column("method", no_wrap=True)
+    cols = report_horizons(len(hz))
+    for i in cols:
+        curve.add_column(f"{hz[i]:g} s", justify="right", no_wrap=True)
+    for name, m in result["methods"].items():
+        curve.add_row(label(name), *(f"{_num(m['ade'][i], 2)}/{_num(m['fde'][i], 2)}" for i in cols))
+    return Group(main, curve)

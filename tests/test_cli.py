@@ -1,0 +1,90 @@
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from laced import mapfile
+from laced.cli import app
+from laced.resources import default_map, sample_tracks
+from tests.synthetic import l_corridor_tracks
+
+runner = CliRunner()
+
+
+def write_csv(path, tracks):
+    rows = np.column_stack([tracks.t, tracks.person, tracks.xy])
+    np.savetxt(path, rows, delimiter=",", fmt=["%.3f", "%d", "%.3f", "%.3f"])
+    return path
+
+
+@pytest.fixture(scope="module")
+def corridor_csvs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("csv")
+    train = write_csv(d / "train.csv", l_corridor_tracks(n_persons=60, seed=0))
+    test = write_csv(d / "test.csv", l_corridor_tracks(n_persons=20, seed=1, t0=2e9))
+    return train, test
+
+
+def test_build_info_eval_round_trip(corridor_csvs, tmp_path):
+    train, test = corridor_csvs
+    out = tmp_path / "c.lace"
+    r = runner.invoke(app, ["build", str(train), "-o", str(out), "--clusters", "60"])
+    assert r.exit_code == 0, r.output
+    assert "60 clusters" in r.output
+    r = runner.invoke(app, ["info", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["clusters"] == 60
+    js, png = tmp_path / "r.json", tmp_path / "r.png"
+    r = runner.invoke(
+        app, ["eval", str(test), "--map", str(out), "--seeds", "2", "--json", str(js), "--plot", str(png)]
+    )
+    assert r.exit_code == 0, r.output
+    assert "LaCE-LHMP" in r.output and "CVM" in r.output
+    result = json.loads(js.read_text())
+    assert result["methods"]["lace"]["fde"][-1] < result["methods"]["cvm"]["fde"][-1]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_csv_is_one_line_and_exit_code_2(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("1.0,1,2.0,3.0\n2.0,1,oops,3.0\n")
+    r = runner.invoke(app, ["build", str(bad), "-o", str(tmp_path / "x.lace")])
+    assert r.exit_code == 2
+    lines = [line for line in r.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and "bad.csv:2: x_m is not a number" in lines[0]
+    assert "Traceback" not in r.output
+
+
+def test_corrupt_map_is_one_line_and_exit_code_2(tmp_path):
+    bad = tmp_path / "bad.lace"
+    bad.write_bytes(b"PK\x03\x04garbage")
+    r = runner.invoke(app, ["info", str(bad)])
+    assert r.exit_code == 2 and "not a laced map file" in r.output
+
+
+def test_unknown_method_and_bad_bounds(tmp_path):
+    r = runner.invoke(app, ["eval", "--methods", "cvm,magic"])
+    assert r.exit_code == 2 and "unknown method 'magic'" in r.output
+    r = runner.invoke(app, ["eval", "--bounds", "1,2,3"])
+    assert r.exit_code == 2 and "XMIN,XMAX,YMIN,YMAX" in r.output
+
+
+def test_bundled_sample_and_default_map_work_offline():
+    model = mapfile.load(default_map())
+    assert model.kind == "lace" and model.has_running_sums_ and model.n_clusters_ == 500
+    assert sample_tracks("test").stat().st_size < 1_000_000
+    r = runner.invoke(app, ["eval", "--seeds", "1", "--samples", "2", "--horizon", "10"])
+    assert r.exit_code == 0, r.output
+    assert "windows" in r.output
+
+
+def test_import_mat_command(tmp_path):
+    from tests.test_import_mat import write_reference
+
+    mat, csv, *_ = write_reference(tmp_path)
+    out = tmp_path / "imp.lace"
+    r = runner.invoke(app, ["import-mat", str(mat), str(csv), "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["info", str(out)])
+    assert r.exit_code == 0 and "cannot be refined" in r.output

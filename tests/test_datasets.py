@@ -1,0 +1,48 @@
+import gzip
+
+import numpy as np
+import pytest
+
+from laced.datasets import load_tracks
+from laced.errors import DataError
+
+
+def write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_reads_atc_csv_ignoring_extra_columns_and_gz(tmp_path):
+    text = "1.0,7,0.5,1.5,0.9,3.0\n2.0,7,1.5,1.5,0.9,3.0\n"
+    p = write(tmp_path, "a.csv", text)
+    gz = tmp_path / "b.csv.gz"
+    gz.write_bytes(gzip.compress(text.encode()))
+    for path in (p, gz):
+        tr = load_tracks([path])
+        np.testing.assert_allclose(tr.xy, [[0.5, 1.5], [1.5, 1.5]])
+        assert tr.person.tolist() == [7, 7] and tr.sources == (str(path),)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("1.0,7,0.5\n", r"a\.csv:1: expected at least 4 comma-separated columns"),
+        ("1.0,7,0.5,1.0\n2.0,7,abc,1.0\n", r"a\.csv:2: x_m is not a number: 'abc'"),
+        ("1.0,7,nan,1.0\n", r"a\.csv:1: NaN or infinite value"),
+        ("# comment\n1.0,7,1.0,1.0\n2.0,7.5,1.0,1.0\n", r"a\.csv:3: person_id is not an integer"),
+        ("", r"a\.csv: no rows"),
+    ],
+)
+def test_bad_csv_gives_one_clear_line(tmp_path, text, message):
+    p = write(tmp_path, "a.csv", text)
+    with pytest.raises(DataError, match=message) as info:
+        load_tracks([p])
+    assert "\n" not in str(info.value)
+
+
+def test_unknown_suffix_and_missing_file(tmp_path):
+    with pytest.raises(DataError, match="unknown track file type"):
+        load_tracks([write(tmp_path, "a.txt", "1,2,3,4\n")])
+    with pytest.raises(DataError, match="no such file"):
+        load_tracks([tmp_path / "missing.csv"])

@@ -1,0 +1,43 @@
+import numpy as np
+
+from laced.evaluation import EvalConfig, evaluate, prepare_windows
+from laced.predictors import CvmPredictor, LacePredictor
+from laced.tracks import resample
+from tests.synthetic import l_corridor_tracks
+
+
+def test_json_shape_and_deterministic_methods(corridor_map):
+    seg = resample(l_corridor_tracks(n_persons=12, seed=4, t0=3e9))
+    cfg = EvalConfig(horizon_steps=10, seeds=(0, 1, 2))
+    w = prepare_windows(seg, cfg, None)
+    out = evaluate({"cvm": CvmPredictor(), "lace": LacePredictor(corridor_map)}, w, cfg).to_json()
+    assert set(out) == {"windows", "persons", "horizons_s", "methods", "config"}
+    assert out["windows"] == len(w) and out["persons"] == 12
+    assert out["horizons_s"] == [float(h) for h in range(1, 11)]
+    for name in ("cvm", "lace"):
+        assert set(out["methods"][name]) == {"ade", "fde", "ade_std", "fde_std", "topk_ade", "topk_fde"}
+        assert len(out["methods"][name]["ade"]) == 10
+    assert out["methods"]["cvm"]["topk_ade"] is None
+    assert out["methods"]["cvm"]["ade_std"] == [0.0] * 10
+    assert out["methods"]["lace"]["ade_std"][-1] > 0
+    assert out["config"]["seeds"] == [0, 1, 2]
+
+
+def test_same_seeds_same_numbers_and_every_method_on_identical_windows(corridor_map):
+    seg = resample(l_corridor_tracks(n_persons=8, seed=6, t0=3e9))
+    cfg = EvalConfig(horizon_steps=8, seeds=(5,), batch_size=3)
+    w = prepare_windows(seg, cfg, None)
+    a = evaluate({"lace": LacePredictor(corridor_map)}, w, cfg)
+    b = evaluate({"lace": LacePredictor(corridor_map)}, w, cfg)
+    np.testing.assert_array_equal(a.methods["lace"].errors, b.methods["lace"].errors)
+    assert a.methods["lace"].errors.shape == (1, len(w), 8)
+
+
+def test_paper_protocol_stops_trajectories_off_the_map(corridor_map):
+    seg = resample(l_corridor_tracks(n_persons=12, seed=7, t0=3e9))
+    cfg = EvalConfig(horizon_steps=30, seeds=(0,), protocol="paper")
+    w = prepare_windows(seg, cfg, None)
+    out = evaluate({"cvm": CvmPredictor(), "lace": LacePredictor(corridor_map)}, w, cfg).to_json()
+    scored = out["methods"]["lace"]["scored_windows"]
+    assert scored == sorted(scored, reverse=True)
+    assert out["methods"]["cvm"]["scored_windows"] == [len(w)] * 30

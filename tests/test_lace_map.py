@@ -1,0 +1,138 @@
+import numpy as np
+import pytest
+
+from laced.errors import NotFittedError
+from laced.geometry import TWO_PI, wrap_angle
+from laced.histogram import VelocityGrid
+from laced.lace_map import LaceMap
+from laced.observations import Observations
+from tests.synthetic import flow_with_noise, random_observations
+
+
+def reference_laminar(speed, direction, grid: VelocityGrid, sigma_w_deg=15.0, sigma_v=0.3):
+    """Algorithm 1 written out literally, one observation at a time (the test oracle)."""
+    ns = grid.n_states
+    sv = grid.speed_centres.repeat(grid.n_direction)
+    sw = np.tile(grid.direction_centres, grid.n_speed)
+    c = np.full(ns, 1.0 / ns)
+    gamma = np.zeros(ns)
+    for v, w in zip(speed, direction):
+        vv = min(v, grid.max_speed_m_s)
+        m = np.exp(-(wrap_angle(w - sw) ** 2 / (2 * np.deg2rad(sigma_w_deg) ** 2) + (vv - sv) ** 2 / (2 * sigma_v**2)))
+        c = c + m  # transition model, Eq. 3
+        p = c * m / np.sum(c * m)  # prediction p_bar = C, then the measurement update
+        gamma = gamma + p
+    return gamma / gamma.sum()
+
+
+def test_vectorised_filter_matches_algorithm_1_literally():
+    obs = random_observations(n=400, seed=3, extent=4.0)
+    model = LaceMap(3, random_state=0, chunk_size=64).fit(obs)
+    labels, _ = model.assign(obs.xy)
+    for k in range(3):
+        mine = labels == k
+        order = np.argsort(obs.t[mine], kind="stable")
+        ref = reference_laminar(obs.speed[mine][order], obs.direction[mine][order], model.grid)
+        np.testing.assert_allclose(model.laminar_[k].ravel(), ref, rtol=1e-9, atol=1e-15)
+
+
+def test_fit_equals_fit_then_partial_fit_with_same_centres():
+    obs = random_observations(n=5000, seed=1)
+    a, b = obs[:2000], obs[2000:]
+    full = LaceMap(40, random_state=0).fit(obs)
+    centres = full.cluster_centers_
+    one = LaceMap(centers=centres, bounds=tuple(full.bounds_)).fit(obs)
+    two = LaceMap(centers=centres, bounds=tuple(full.bounds_)).fit(a).partial_fit(b[:1000]).partial_fit(b[1000:])
+    np.testing.assert_allclose(two.laminar_, one.laminar_, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(two.raw_, one.raw_)
+    np.testing.assert_allclose(two.kl_, one.kl_, rtol=1e-9)
+    np.testing.assert_array_equal(two.n_obs_, one.n_obs_)
+    assert two.n_seen_ == one.n_seen_ == len(obs)
+    assert two.version_ == 3
+
+
+def test_dominant_flow_gives_sharper_laminar_than_raw_and_positive_kl():
+    """The filter concentrates a cluster's mass on its dominant flow.
+
+    A hard-binned raw histogram of a narrow flow is spikier than any estimate smoothed by the
+    measurement model, so the fair reference is the raw data smoothed by the same kernel
+    (the filter without its transition prior C): the laminar component has a higher mode at the
+    same place and keeps less mass on the scattered noise.
+    """
+    obs = flow_with_noise(n=800, noise_share=0.3, direction_sd=0.25, speed_sd=0.2)
+    model = LaceMap(1).fit(obs)
+    grid = model.grid
+    raw, lam = model.raw_[0], model.laminar_[0]
+    m = grid.measurement(obs.speed, obs.direction, np.deg2rad(15.0), 0.3)
+    smoothed = (m / m.sum(axis=1, keepdims=True)).sum(axis=0).reshape(lam.shape) / len(obs)
+    assert lam.max() > 1.1 * smoothed.max()
+    mode = np.unravel_index(lam.argmax(), lam.shape)
+    raw_mode = np.unravel_index(raw.argmax(), raw.shape)
+    assert abs(mode[0] - raw_mode[0]) <= 1
+    assert min((mode[1] - raw_mode[1]) % 36, (raw_mode[1] - mode[1]) % 36) <= 1
+    east = np.abs(wrap_angle(grid.direction_centres)) < np.deg2rad(30)
+    assert lam[:, ~east].sum() < smoothed[:, ~east].sum()
+    assert model.kl_[0] > 0.1
+
+
+def test_more_noise_means_larger_kl():
+    kls = [LaceMap(1).fit(flow_with_noise(noise_share=s, direction_sd=0.25, speed_sd=0.2)).kl_[0] for s in (0.0, 0.1, 0.3)]
+    assert kls[0] < kls[1] < kls[2]
+
+
+def test_kmeans_is_seeded_and_validates_k():
+    obs = random_observations(n=1500)
+    c1 = LaceMap(20, random_state=7).fit(obs).cluster_centers_
+    c2 = LaceMap(20, random_state=7).fit(obs).cluster_centers_
+    np.testing.assert_array_equal(c1, c2)
+    with pytest.raises(ValueError, match="k=2000 needs at least 2000 observations"):
+        LaceMap(2000).fit(obs)
+
+
+def test_bounds_exclude_outside_observations():
+    obs = random_observations(n=2000, extent=10.0)
+    model = LaceMap(10, bounds=(0, 5, 0, 5)).fit(obs)
+    inside = (obs.xy <= 5).all(axis=1)
+    assert model.n_seen_ == int(inside.sum())
+    assert model.n_obs_.sum() == inside.sum()
+
+
+def test_forgetting_half_life_discounts_old_data():
+    east = flow_with_noise(n=300, noise_share=0.0)
+    north = Observations(east.t + 10_000.0, east.xy, east.speed, (east.direction + np.pi / 2) % TWO_PI)
+    keep = LaceMap(1).fit(east).partial_fit(north)
+    forget = LaceMap(1, half_life_s=600.0).fit(east).partial_fit(north)
+    dirs = keep.grid.direction_centres
+
+    def mass_near(model, angle):
+        near = np.abs(wrap_angle(dirs - angle)) < np.deg2rad(30)
+        return model.laminar_[0][:, near].sum()
+
+    assert mass_near(keep, 0.0) > 0.3 and mass_near(keep, np.pi / 2) > 0.3
+    assert mass_near(forget, np.pi / 2) > 0.9
+    assert forget.n_obs_[0] < 301
+
+
+def test_add_clusters_grows_the_map_and_new_clusters_learn():
+    obs = random_observations(n=1000, extent=5.0)
+    model = LaceMap(5).fit(obs)
+    model.add_clusters([[20.0, 20.0]], margin_m=1.0)
+    assert model.n_clusters_ == 6 and not model.usable_[5]
+    far = Observations(np.array([2000.0, 2001.0]), np.array([[20.1, 20.0], [19.9, 20.0]]), np.ones(2), np.zeros(2))
+    model.partial_fit(far)
+    assert model.n_obs_[5] == 2 and model.usable_[5]
+
+
+def test_partial_fit_first_call_fits_and_unfitted_errors():
+    obs = random_observations(n=500)
+    model = LaceMap(5).partial_fit(obs)
+    assert model.n_seen_ == 500
+    with pytest.raises(NotFittedError):
+        LaceMap(5).assign(np.zeros((1, 2)))
+
+
+def test_rejects_non_finite_observations():
+    obs = random_observations(n=100)
+    obs.speed[3] = np.nan
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        LaceMap(5).fit(obs)

@@ -1,0 +1,106 @@
+import copy
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from laced import mapfile
+from laced.errors import MapFileError
+from laced.lace_map import LaceMap
+from tests.synthetic import random_observations
+
+
+@pytest.fixture(scope="module")
+def model():
+    return LaceMap(12, random_state=0).fit(random_observations(n=2000), sources=("a.csv",))
+
+
+def test_round_trip_keeps_everything_and_continues_identically(model, tmp_path):
+    path = mapfile.save(model, tmp_path / "m.lace")
+    loaded = mapfile.load(path)
+    assert isinstance(loaded, LaceMap)
+    np.testing.assert_array_equal(loaded.cluster_centers_, model.cluster_centers_)
+    np.testing.assert_allclose(loaded.laminar_, model.laminar_, rtol=1e-12)
+    np.testing.assert_allclose(loaded.raw_, model.raw_)
+    np.testing.assert_allclose(loaded.kl_, model.kl_, rtol=1e-9)
+    assert loaded.bounds_ == model.bounds_
+    assert loaded.get_params() == model.get_params()
+    assert loaded.sources_ == ("a.csv",) and loaded.n_seen_ == model.n_seen_
+    more = random_observations(n=500, seed=9)
+    more = more.__class__(more.t + 2000.0, more.xy, more.speed, more.direction)
+    in_memory = copy.deepcopy(model).partial_fit(more)
+    loaded.partial_fit(more)
+    np.testing.assert_allclose(loaded.laminar_, in_memory.laminar_, rtol=1e-10)
+    assert loaded.n_seen_ == in_memory.n_seen_
+
+
+def test_file_is_self_describing_without_pickle(model, tmp_path):
+    path = mapfile.save(model, tmp_path / "m.lace")
+    with zipfile.ZipFile(path) as zf:
+        names = zf.namelist()
+        header = json.loads(zf.read("laced-map.json"))
+    assert names[0] == "laced-map.json"
+    assert header["format"] == "laced-map" and header["version"] == mapfile.FORMAT_VERSION
+    assert header["kind"] == "lace" and header["has_running_sums"] is True
+    assert {"centers.npy", "laminar.npy", "kl.npy", "cum_likelihood.npy", "raw_counts.npy"} <= set(names)
+    assert header["provenance"]["observations"] == model.n_seen_
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_compact_map_is_smaller_and_close(model, tmp_path):
+    full = mapfile.save(model, tmp_path / "full.lace")
+    small = mapfile.save(model, tmp_path / "small.lace", compact=True)
+    assert small.stat().st_size < full.stat().st_size
+    np.testing.assert_allclose(mapfile.load(small).laminar_, model.laminar_, rtol=1e-5, atol=1e-9)
+
+
+def test_truncated_file_is_a_clear_error(model, tmp_path):
+    data = mapfile.to_bytes(model)
+    bad = tmp_path / "t.lace"
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(MapFileError, match="not a laced map file|corrupt"):
+        mapfile.load(bad)
+
+
+def test_foreign_and_missing_files(tmp_path):
+    foreign = tmp_path / "f.lace"
+    foreign.write_text("x,y\n1,2\n")
+    with pytest.raises(MapFileError, match="not a laced map file"):
+        mapfile.load(foreign)
+    other_zip = tmp_path / "o.lace"
+    with zipfile.ZipFile(other_zip, "w") as zf:
+        zf.writestr("hello.txt", "hi")
+    with pytest.raises(MapFileError, match="not a laced map"):
+        mapfile.load(other_zip)
+    with pytest.raises(MapFileError, match="no such map file"):
+        mapfile.load(tmp_path / "missing.lace")
+
+
+def test_newer_version_is_refused(model, tmp_path):
+    data = mapfile.to_bytes(model)
+    src = tmp_path / "m.lace"
+    src.write_bytes(data)
+    newer = tmp_path / "newer.lace"
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(newer, "w") as zout:
+        for item in zin.namelist():
+            content = zin.read(item)
+            if item == "laced-map.json":
+                header = json.loads(content)
+                header["version"] = mapfile.FORMAT_VERSION + 1
+                content = json.dumps(header).encode()
+            zout.writestr(item, content)
+    with pytest.raises(MapFileError, match="newer than this laced reads"):
+        mapfile.load(newer)
+
+
+def test_missing_array_is_a_clear_error(model, tmp_path):
+    src = tmp_path / "m.lace"
+    src.write_bytes(mapfile.to_bytes(model))
+    broken = tmp_path / "b.lace"
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(broken, "w") as zout:
+        for item in zin.namelist():
+            if item != "centers.npy":
+                zout.writestr(item, zin.read(item))
+    with pytest.raises(MapFileError, match="inconsistent lace map"):
+        mapfile.load(broken)

@@ -1,0 +1,108 @@
+import numpy as np
+import pytest
+
+from laced.evaluation import EvalConfig, evaluate, prepare_windows
+from laced.lace_map import LaceMap
+from laced.observations import Observations
+from laced.predictors import OFF_MAP_LOG_PROB, CvmPredictor, History, LacePredictor
+from laced.selection import select
+from laced.tracks import resample
+from laced.windows import cut_windows
+from tests.synthetic import l_corridor_tracks, straight_tracks
+
+
+def test_cvm_is_exact_for_a_straight_walker():
+    seg = resample(straight_tracks())
+    w = cut_windows(seg, 3, 20)
+    pred = CvmPredictor().predict(History(w.history, 1.0), 20, 5, np.random.default_rng(0))
+    assert pred.positions.shape == (len(w), 1, 20, 2)
+    np.testing.assert_allclose(pred.positions[:, 0], w.future, atol=1e-9)
+
+
+def test_lace_beats_cvm_at_20_s_in_a_corridor_with_a_turn(corridor_map):
+    test_tracks = l_corridor_tracks(n_persons=30, seed=11, t0=2.0e9)
+    seg = resample(test_tracks)
+    cfg = EvalConfig(seeds=(0, 1))
+    windows = prepare_windows(seg, cfg, None)
+    assert len(windows) >= 30
+    result = evaluate({"cvm": CvmPredictor(), "lace": LacePredictor(corridor_map)}, windows, cfg).to_json()
+    cvm, lace = result["methods"]["cvm"], result["methods"]["lace"]
+    assert lace["fde"][-1] < 0.5 * cvm["fde"][-1]
+    assert lace["ade"][-1] < 0.7 * cvm["ade"][-1]
+    assert lace["topk_ade"][-1] <= lace["ade"][-1]
+
+
+def test_lace_is_seed_deterministic_and_shapes(corridor_map):
+    seg = resample(l_corridor_tracks(n_persons=5, seed=3))
+    w = cut_windows(seg, 3, 10)
+    h = History(w.history, 1.0)
+    p = LacePredictor(corridor_map)
+    a = p.predict(h, 10, 7, np.random.default_rng(42))
+    b = p.predict(h, 10, 7, np.random.default_rng(42))
+    c = p.predict(h, 10, 7, np.random.default_rng(43))
+    assert a.positions.shape == (len(w), 7, 10, 2) and a.step_log_prob.shape == (len(w), 7, 10)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    assert not np.array_equal(a.positions, c.positions)
+
+
+def test_off_map_steps_are_cvm_with_the_fixed_penalty(corridor_map):
+    hist = np.array([[[100.0, 100.0], [101.0, 100.0], [102.0, 100.0], [103.0, 100.0]]])
+    pred = LacePredictor(corridor_map).predict(History(hist, 1.0), 6, 3, np.random.default_rng(0))
+    assert not pred.on_map.any()
+    np.testing.assert_allclose(pred.step_log_prob, OFF_MAP_LOG_PROB)
+    np.testing.assert_allclose(pred.positions[0, :, -1], [[109.0, 100.0]] * 3)
+
+
+def test_speed_is_held_and_scores_are_log_laminar(corridor_map):
+    hist = np.array([[[2.0, 0.0], [3.2, 0.0], [4.4, 0.0], [5.6, 0.0]]])
+    pred = LacePredictor(corridor_map).predict(History(hist, 1.0), 15, 4, np.random.default_rng(1))
+    steps = np.diff(np.concatenate([np.broadcast_to(hist[:, None, -1:], (1, 4, 1, 2)), pred.positions], axis=2), axis=2)
+    np.testing.assert_allclose(np.linalg.norm(steps, axis=-1), 1.2, rtol=1e-9)
+    assert pred.on_map[0, :, 0].all()
+    assert (pred.step_log_prob[pred.on_map] <= 0).all()
+    assert (pred.step_log_prob[pred.on_map] > OFF_MAP_LOG_PROB).any()
+
+
+def test_high_kl_makes_lace_behave_like_cvm(corridor_map):
+    seg = resample(l_corridor_tracks(n_persons=4, seed=5))
+    w = cut_windows(seg, 3, 20)
+    h = History(w.history, 1.0)
+    cvm = CvmPredictor().predict(h, 20, 1, np.random.default_rng(0)).positions
+    # beta about 1000: the kernel all but ignores sampled directions, as at a very turbulent spot
+    stiff = LacePredictor(corridor_map, beta_scale=1000.0 / 10 ** corridor_map.kl_.min()).predict(h, 20, 3, np.random.default_rng(0)).positions
+    normal = LacePredictor(corridor_map).predict(h, 20, 3, np.random.default_rng(0)).positions
+    assert np.linalg.norm(stiff - cvm, axis=-1).mean() < 0.2 * np.linalg.norm(normal - cvm, axis=-1).mean()
+
+
+def test_selection_modes():
+    from laced.predictors import Prediction
+
+    pos = np.zeros((1, 3, 2, 2))
+    pos[0, :, :, 0] = [[1, 2], [3, 4], [5, 6]]
+    lp = np.array([[[-1.0, -9.0], [-2.0, -1.0], [-5.0, -5.0]]])
+    pred = Prediction(pos, lp, np.ones_like(lp, dtype=bool))
+    ml, _ = select(pred, "most-likely")
+    np.testing.assert_allclose(ml[0, :, 0], [3, 4])  # sample 1 scores -3 in total
+    ph, _ = select(pred, "per-horizon")
+    np.testing.assert_allclose(ph[0, :, 0], [1, 4])  # best up to h=1: sample 0; up to h=2: sample 1
+    mean, _ = select(pred, "mean")
+    np.testing.assert_allclose(mean[0, :, 0], [3, 4])
+    with pytest.raises(ValueError, match="unknown selection"):
+        select(pred, "best")
+
+
+def test_history_validation():
+    with pytest.raises(ValueError):
+        History(np.zeros((2, 1, 2)), 1.0)
+    with pytest.raises(ValueError, match="finite"):
+        History(np.full((1, 3, 2), np.nan), 1.0)
+
+
+def test_map_without_usable_clusters_predicts_off_map():
+    model = LaceMap(centers=np.array([[0.0, 0.0]]), bounds=(-1, 1, -1, 1)).fit(
+        Observations(np.array([0.0]), np.array([[50.0, 50.0]]), np.ones(1), np.zeros(1))
+    )
+    assert not model.usable_.any()
+    hist = np.array([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]])
+    pred = LacePredictor(model).predict(History(hist, 1.0), 3, 2, np.random.default_rng(0))
+    assert not pred.on_map.any()

@@ -1,0 +1,58 @@
+import numpy as np
+
+from laced.observations import Observations, observed_motion
+from laced.tracks import Tracks, resample
+
+
+def test_resample_linear_motion_is_exact_and_anchored_at_first_sample():
+    t = np.array([10.0, 10.4, 11.9, 12.5, 13.05])
+    xy = np.column_stack([2.0 * (t - 10.0), -1.0 * (t - 10.0)])
+    seg = resample(Tracks(t, np.zeros(5, dtype=np.int64), xy), dt_s=0.5, max_gap_s=2.0)
+    assert seg.n_segments == 1
+    np.testing.assert_allclose(seg.t, 10.0 + 0.5 * np.arange(7))
+    np.testing.assert_allclose(seg.xy[:, 0], 2.0 * (seg.t - 10.0))
+    np.testing.assert_allclose(seg.xy[:, 1], -(seg.t - 10.0))
+
+
+def test_resample_splits_at_gaps_and_persons_and_drops_short_pieces():
+    t = np.array([0.0, 1.0, 2.0, 5.0, 6.0, 9.0, 0.0, 1.0])
+    person = np.array([1, 1, 1, 1, 1, 1, 2, 2])
+    xy = np.zeros((8, 2))
+    seg = resample(Tracks(t, person, xy), dt_s=1.0, max_gap_s=1.5)
+    # pieces: p1 [0,1,2], p1 [5,6], p1 [9] (dropped: one point), p2 [0,1]
+    assert list(seg.lengths) == [3, 2, 2]
+    assert list(seg.person[seg.start[:-1]]) == [1, 1, 2]
+
+
+def test_resample_unsorted_input_and_duplicate_timestamps():
+    t = np.array([2.0, 0.0, 1.0, 1.0])
+    xy = np.array([[2.0, 0.0], [0.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
+    seg = resample(Tracks(t, np.zeros(4, dtype=np.int64), xy))
+    np.testing.assert_allclose(seg.xy[:, 0], [0.0, 1.0, 2.0])
+
+
+def test_observations_from_finite_differences():
+    t = np.arange(4.0)
+    xy = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 2.0], [1.0, 2.0]])
+    obs = Observations.from_segments(resample(Tracks(t, np.zeros(4, dtype=np.int64), xy)))
+    np.testing.assert_allclose(obs.speed, [1.0, 2.0, 0.0])
+    np.testing.assert_allclose(obs.direction[:2], [0.0, np.pi / 2])
+    np.testing.assert_allclose(obs.xy, xy[1:])
+
+
+def test_observed_motion_weights_recent_velocities_most():
+    # velocities (oldest first): 1 m/s east, 1 m/s east, 2 m/s north
+    hist = np.array([[[0, 0], [1, 0], [2, 0], [2, 2]]], dtype=float)
+    speed, heading = observed_motion(hist, 1.0, 1.5)
+    w = np.exp(-0.5 * (np.array([3.0, 2.0, 1.0]) / 1.5) ** 2)
+    np.testing.assert_allclose(speed, (w @ [1.0, 1.0, 2.0]) / w.sum())
+    np.testing.assert_allclose(heading, np.arctan2(w[2], w[0] + w[1]))
+
+
+def test_observed_motion_with_missing_leading_points_and_standing_person():
+    hist = np.array(
+        [[[np.nan, np.nan], [np.nan, np.nan], [0, 0], [0, 1.5]], [[3, 3], [3, 3], [3, 3], [3, 3]]], dtype=float
+    )
+    speed, heading = observed_motion(hist, 0.5)
+    np.testing.assert_allclose(speed, [3.0, 0.0])
+    np.testing.assert_allclose(heading, [np.pi / 2, 0.0])

@@ -1,0 +1,98 @@
+"""Performance figures of laced, printed as JSON (not a timed test: these machines are noisy).
+
+    python tools/bench.py [--json OUT.json] [--atc ../shared/data/atc-1024] [--repeat 5]
+
+Data: every atc-1024 file, middle area (-25,0,-10,15), when ../shared is present; otherwise the
+bundled sample (said in the output as "data"). Targets on the 2-core development machine:
+build_s <= 5 (K = 500, about 137k observations, clustering included), load_s <= 0.05,
+predict_1000x5x20_s <= 0.05, partial_fit_obs_per_s >= 200k (batches of 1000).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from laced import mapfile
+from laced.build import observations_from_files
+from laced.geometry import Bounds
+from laced.lace_map import LaceMap
+from laced.predictors import History, LacePredictor
+from laced.resources import sample_tracks
+from laced.tracks import resample
+from laced.datasets import load_tracks
+from laced.windows import cut_windows
+
+MIDDLE = Bounds(-25.0, 0.0, -10.0, 15.0)
+DEFAULT_ATC = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "atc-1024"
+
+
+def timed(fn, repeat: int) -> tuple[float, object]:
+    """Median wall time of ``repeat`` runs and the last result."""
+    times, out = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", type=Path, help="also write the figures to this file")
+    ap.add_argument("--atc", type=Path, default=DEFAULT_ATC)
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args()
+
+    files = sorted(args.atc.glob("atc-1024-*.csv")) if args.atc.is_dir() else []
+    data = f"atc-1024 ({len(files)} files), middle area" if files else "bundled sample (atc-1024 not found)"
+    files = files or [sample_tracks("train"), sample_tracks("test")]
+    obs = observations_from_files(files, 1.0, 1.5)
+    obs = obs[MIDDLE.contains(obs.xy)]
+    figures: dict[str, object] = {"data": data, "machine": f"{platform.machine()} {os.cpu_count()} cpus"}
+
+    build_s, model = timed(lambda: LaceMap(500, bounds=tuple(MIDDLE), random_state=0).fit(obs), max(1, args.repeat // 2))
+    figures.update(build_s=round(build_s, 3), build_observations=len(obs), build_clusters=500)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = mapfile.save(model, Path(tmp) / "bench.lace")
+        load_s, _ = timed(lambda: mapfile.load(path), args.repeat)
+        figures.update(load_s=round(load_s, 4), map_bytes=path.stat().st_size)
+
+    windows = cut_windows(resample(load_tracks(files)), 3, 20, MIDDLE)
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(windows), 1000, replace=len(windows) < 1000)
+    history = History(windows.history[pick], 1.0)
+    predictor = LacePredictor(model)
+    predictor.predict(history, 20, 5, rng)  # build the sampling tables outside the timing
+    predict_s, _ = timed(lambda: predictor.predict(history, 20, 5, rng), args.repeat)
+    figures.update(predict_1000x5x20_s=round(predict_s, 4), predict_persons=1000, predict_samples=5, predict_steps=20)
+
+    centres = model.cluster_centers_
+    refine = LaceMap(centers=centres, bounds=tuple(MIDDLE)).fit(obs[:1000])
+    batches = [obs[i : i + 1000] for i in range(1000, len(obs) - 999, 1000)]
+    t0 = time.perf_counter()
+    for b in batches:
+        refine.partial_fit(b)
+    elapsed = time.perf_counter() - t0
+    figures.update(
+        partial_fit_obs_per_s=round(sum(len(b) for b in batches) / elapsed),
+        partial_fit_batch=1000,
+        partial_fit_observations=sum(len(b) for b in batches),
+    )
+    text = json.dumps(figures, indent=1)
+    print(text)
+    if args.json:
+        args.json.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
