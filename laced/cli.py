@@ -177,6 +177,18 @@ def eval_(
         console.print(f"wrote {plot}")
 
 
+@app.command()
+@user_errors
+def schemas(
+    out: Annotated[Path, typer.Option(help="Folder to write the JSON Schemas into.")] = Path("schemas"),
+) -> None:
+    """Write the JSON Schemas of every wire message (generated from the message types)."""
+    from laced import schemas as wire_schemas
+
+    for path in wire_schemas.write(out):
+        console.print(f"wrote {path}")
+
+
 def main() -> None:
     app(prog_name="laced")
 

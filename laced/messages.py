@@ -1,0 +1,81 @@
+"""Wire messages: frozen msgspec Structs, decoded and validated once at the edge.
+
+Evolve safely: new fields get defaults, an existing field never changes meaning, and
+``SCHEMA_VERSION`` is bumped when a message gains fields. JSON Schemas generated from these
+types live in ``schemas/`` (see `laced.schemas`); a test fails when they drift.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Union
+
+import msgspec
+
+SCHEMA_VERSION = 1
+
+# Coordinates beyond this are tracking garbage (the largest sites are hundreds of metres).
+MAX_ABS_COORD_M = 1.0e6
+MAX_ABS_SPEED_M_S = 100.0
+
+Coord = Annotated[float, msgspec.Meta(ge=-MAX_ABS_COORD_M, le=MAX_ABS_COORD_M, description="metres in frame_id")]
+Velocity = Annotated[float, msgspec.Meta(ge=-MAX_ABS_SPEED_M_S, le=MAX_ABS_SPEED_M_S, description="m/s")]
+Stamp = Annotated[float, msgspec.Meta(gt=0, description="unix time of the observation, seconds")]
+PersonId = Annotated[str, msgspec.Meta(min_length=1, max_length=128)]
+FrameId = Annotated[str, msgspec.Meta(min_length=1, max_length=128)]
+
+
+class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Base of every wire message."""
+
+
+class PersonObservation(Message):
+    """One tracked person in a TrackFrame. ``id`` may be sent as an integer; it is normalised
+    to its decimal string, so 7 and "7" are the same person."""
+
+    id: Union[PersonId, int]
+    x_m: Coord
+    y_m: Coord
+    vx_m_s: Union[Velocity, None] = None
+    vy_m_s: Union[Velocity, None] = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.id, int):
+            msgspec.structs.force_setattr(self, "id", str(self.id))
+
+
+class TrackFrame(Message):
+    """Persons seen by a tracker at one instant, on ``{prefix}/{site}/tracks/{source}``."""
+
+    stamp_s: Stamp
+    persons: list[PersonObservation]
+    frame_id: FrameId = "map"
+
+
+class Trajectory(Message):
+    """One sampled future: points at stamp_s + k dt for k = 1..horizon."""
+
+    points: list[tuple[float, float]]
+    log_prob: float
+    probability: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+
+
+class PersonPrediction(Message):
+    id: str
+    on_map: bool
+    laminar_dominance: Union[float, None]
+    best: Annotated[int, msgspec.Meta(ge=0)]
+    trajectories: list[Trajectory]
+
+
+class PredictionFrame(Message):
+    """Ranked predictions for the predictable persons of one input frame, on
+    ``{prefix}/{site}/predictions/{source}``."""
+
+    stamp_s: float
+    frame_id: str
+    map_version: int
+    dt_s: float
+    horizon_s: float
+    persons: list[PersonPrediction]
+    method: str = "lace"
+    source: str = ""

@@ -1,0 +1,50 @@
+"""JSON Schemas of the wire messages, generated from the Structs (one definition).
+
+The repository keeps a copy in ``schemas/`` (``laced schemas --out schemas``); a test fails when
+it drifts from the Structs. MCAP recordings embed the schemas generated here at run time.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from laced import messages
+
+# Message types that go on the wire, by schema name.
+WIRE_TYPES: dict[str, type] = {
+    "laced.TrackFrame": messages.TrackFrame,
+    "laced.PredictionFrame": messages.PredictionFrame,
+}
+
+
+def register(name: str, struct_type: type) -> None:
+    WIRE_TYPES[name] = struct_type
+
+
+def schema(struct_type: type) -> dict[str, Any]:
+    s = msgspec.json.schema(struct_type)
+    s["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    return s
+
+
+def generate() -> dict[str, dict[str, Any]]:
+    return {name: schema(t) for name, t in WIRE_TYPES.items()}
+
+
+def render(s: dict[str, Any]) -> str:
+    return json.dumps(s, indent=2, sort_keys=True) + "\n"
+
+
+def write(directory: str | Path) -> list[Path]:
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    out = []
+    for name, s in generate().items():
+        path = directory / f"{name}.schema.json"
+        path.write_text(render(s))
+        out.append(path)
+    return out
