@@ -189,6 +189,157 @@ def schemas(
         console.print(f"wrote {path}")
 
 
+# ---------------------------------------------------------------------------- daemon (laced serve)
+config_app = typer.Typer(help="Settings of laced serve: one TOML file plus command-line overrides.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="TOML file with every setting (see 'laced config show').")]
+SetOpt = Annotated[
+    Optional[list[str]], typer.Option("--set", help="Override one setting: section.key=value (TOML value), repeatable.")
+]
+
+
+def _setup_logging(level: str) -> None:
+    import logging
+
+    logging.basicConfig(
+        level=level.upper(), stream=sys.stderr, format="%(asctime)s laced %(levelname)s %(name)s: %(message)s"
+    )
+
+
+def _effective_config(config_file: Optional[Path], assignments: Optional[list[str]], named: dict):
+    from laced.config import load_config, parse_assignment
+
+    overrides = dict(parse_assignment(a) for a in assignments or [])
+    overrides.update({k: v for k, v in named.items() if v is not None})
+    return load_config(config_file, overrides)
+
+
+@config_app.command("show")
+@user_errors
+def config_show(config_file: ConfigOpt = None, assignments: SetOpt = None) -> None:
+    """Print the effective settings as TOML (defaults, then --config, then --set)."""
+    from laced.config import to_toml
+
+    print(to_toml(_effective_config(config_file, assignments, {})), end="")
+
+
+@app.command()
+@user_errors
+def serve(
+    config_file: ConfigOpt = None,
+    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s), one per kind; default: the bundled default map.")] = None,
+    listen: Annotated[Optional[list[str]], typer.Option(help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447), repeatable.")] = None,
+    connect: Annotated[Optional[list[str]], typer.Option(help="Zenoh endpoint to connect to, repeatable.")] = None,
+    mode: Annotated[Optional[str], typer.Option(help="Zenoh mode: peer, client or router (default peer).")] = None,
+    zenoh_config: Annotated[Optional[Path], typer.Option("--zenoh-config", help="Zenoh JSON5 config file (flags above apply on top).")] = None,
+    prefix: Annotated[Optional[str], typer.Option(help="Key prefix (default laced).")] = None,
+    site: Annotated[Optional[str], typer.Option(help="Site key chunk (default default).")] = None,
+    state_dir: Annotated[Optional[Path], typer.Option(help="Folder of map snapshots; the newest valid one is loaded at start.")] = None,
+    snapshot_interval: Annotated[Optional[float], typer.Option(help="Seconds between snapshots (default 300).")] = None,
+    record: Annotated[Optional[Path], typer.Option(help="Record MCAP files into this folder.")] = None,
+    learn: Annotated[Optional[bool], typer.Option("--learn/--no-learn", help="Refine the map online (default on).")] = None,
+    method: Annotated[Optional[str], typer.Option(help="Prediction method (default lace).")] = None,
+    horizon: Annotated[Optional[float], typer.Option(help="Prediction horizon in seconds (default 20).")] = None,
+    track_timeout: Annotated[Optional[float], typer.Option(help="Forget persons unseen for this long, s (default 3).")] = None,
+    max_persons: Annotated[Optional[int], typer.Option(help="Persons tracked at once at most (default 2000).")] = None,
+    assignments: SetOpt = None,
+) -> None:
+    """Serve predictions over Zenoh: tracks in, ranked trajectories out, the map refined online.
+
+    Keys: {prefix}/{site}/tracks/{source} (TrackFrame in), {prefix}/{site}/predictions/{source}
+    (PredictionFrame out), queryables {prefix}/{site}/status and {prefix}/{site}/map (?format=lace:
+    the map file), liveliness {prefix}/{site}/alive/{instance}. Stop with SIGTERM or Ctrl-C.
+    """
+    from laced.methods import parse_methods
+    from laced.service import serve as run_service
+
+    named = {
+        "maps": [str(p) for p in map_files] if map_files else None,
+        "zenoh.listen": listen, "zenoh.connect": connect, "zenoh.mode": mode,
+        "zenoh.config_file": str(zenoh_config) if zenoh_config else None,
+        "prefix": prefix, "site": site,
+        "snapshot.state_dir": str(state_dir) if state_dir else None, "snapshot.interval_s": snapshot_interval,
+        "record.dir": str(record) if record else None, "learn.enabled": learn, "predict.method": method,
+        "predict.horizon_s": horizon, "limits.track_timeout_s": track_timeout, "limits.max_persons": max_persons,
+    }
+    cfg = _effective_config(config_file, assignments, named)
+    parse_methods(cfg.predict.method)
+    _setup_logging(cfg.log_level)
+    run_service(cfg)
+
+
+@app.command()
+@user_errors
+def replay(
+    logs: Annotated[list[Path], typer.Argument(help="MCAP log(s) (rotated files in order).")],
+    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log, else the bundled default map.")] = None,
+    learn: Annotated[Optional[bool], typer.Option("--learn/--no-learn", help="Refine the map while replaying (default: as recorded).")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here (the shape of laced eval --json).")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Seed of the sampler (default: as recorded).")] = None,
+    method: Annotated[Optional[str], typer.Option(help="Prediction method (default: as recorded).")] = None,
+    config_file: ConfigOpt = None,
+    assignments: SetOpt = None,
+    publish: Annotated[bool, typer.Option("--publish", help="Instead of scoring, put the frames onto Zenoh at the recorded pace.")] = False,
+    speed: Annotated[float, typer.Option(help="With --publish: pace factor (2 = twice as fast).")] = 1.0,
+    connect: Annotated[str, typer.Option(help="With --publish: Zenoh endpoint of the daemon.")] = "tcp/127.0.0.1:7447",
+) -> None:
+    """Score a recorded log: its track frames through the daemon's pipeline, every prediction
+    against where the person was observed later (ADE/FDE in metres, as laced eval)."""
+    from laced.commands import load_maps
+    from laced.config import load_config
+    from laced.methods import parse_methods
+    from laced.replay import ReplayLog, config_for, replay as run_replay
+    from laced.replay import publish as publish_frames
+    from laced.report import eval_table
+
+    _setup_logging("warning")
+    log_ = ReplayLog.read(logs)
+    if publish:
+        from laced.keys import Keys
+        from laced.transport import client_settings, open_session
+
+        cfg = config_for(log_, load_config(config_file) if config_file else None, {})
+        session = open_session(client_settings(connect))
+        try:
+            sent = publish_frames(log_, session, Keys(cfg.prefix, cfg.site), speed)
+        finally:
+            session.close()
+        console.print(f"published {sent:,} frames to {connect}")
+        return
+    from laced.config import parse_assignment
+
+    overrides = dict(parse_assignment(a) for a in assignments or [])
+    overrides.update({"predict.seed": seed, "predict.method": method})
+    cfg = config_for(log_, load_config(config_file) if config_file else None, overrides)
+    parse_methods(cfg.predict.method)
+    if map_files:
+        maps = load_maps(map_files)
+    else:
+        start = log_.start_map()
+        if start is not None:
+            maps = {start.kind: start}
+        else:
+            from laced.resources import default_map
+
+            maps = load_maps([default_map()])
+    with _progress() as progress:
+        task = progress.add_task("replaying", total=len(log_.frames))
+        out = run_replay(log_, maps, cfg, learn=cfg.learn.enabled if learn is None else learn,
+                         progress=lambda done, total: progress.update(task, completed=done, total=total))
+    result = out.to_json()
+    console.print(eval_table(result))
+    console.print(
+        f"{out.frames:,} frames replayed{' (log truncated)' if log_.contents.truncated else ''}, "
+        f"{result['windows']:,} predictions scored; map version {out.map_version_start} -> {out.map_version_end} "
+        f"(learning {'on' if result['config']['learn'] else 'off'})"
+    )
+    if json_out:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(result, indent=1))
+        console.print(f"wrote {json_out}")
+
+
 def main() -> None:
     app(prog_name="laced")
 

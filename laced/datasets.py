@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gzip
+import importlib
 import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -17,6 +18,9 @@ ATC_COLUMNS = "unix_time_s, person_id, x_m, y_m"
 Reader = Callable[[Path], Tracks]
 READERS: dict[str, Reader] = {}
 SUFFIXES: dict[str, str] = {}
+# Readers defined in other modules, imported the first time a file with their suffix is read
+# (they import this module, so they cannot be imported here at load time).
+SUFFIX_MODULES: dict[str, str] = {".mcap": "laced.mcaplog"}
 
 
 def register(name: str, *suffixes: str) -> Callable[[Reader], Reader]:
@@ -33,10 +37,13 @@ def register(name: str, *suffixes: str) -> Callable[[Reader], Reader]:
 
 def format_of(path: Path) -> str:
     name = path.name.lower()
+    for suffix, module in SUFFIX_MODULES.items():
+        if name.endswith(suffix) and suffix not in SUFFIXES:
+            importlib.import_module(module)
     for suffix in sorted(SUFFIXES, key=len, reverse=True):
         if name.endswith(suffix):
             return SUFFIXES[suffix]
-    known = ", ".join(sorted(SUFFIXES))
+    known = ", ".join(sorted(set(SUFFIXES) | set(SUFFIX_MODULES)))
     raise DataError(f"{path}: unknown track file type (known: {known})")
 
 

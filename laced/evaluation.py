@@ -17,7 +17,7 @@ import numpy as np
 
 from laced.geometry import Bounds
 from laced.metrics import ade_fde, displacement, topk_ade_fde
-from laced.predictors.base import History, Predictor
+from laced.predictors.base import History, Prediction, Predictor
 from laced.selection import SELECT_MODES, select
 from laced.tracks import Segments
 from laced.windows import Windows, cut_windows, paper_track_filter
@@ -142,18 +142,29 @@ def evaluate(
 
 def _score_batch(predictor: Predictor, w: Windows, cfg: EvalConfig, rng: np.random.Generator) -> dict:
     pred = predictor.predict(History(w.history, w.dt_s), cfg.horizon_steps, cfg.n_samples, rng)
+    return score_prediction(pred, w.future, cfg, stochastic=not predictor.deterministic)
+
+
+def score_prediction(pred: Prediction, future: np.ndarray, cfg: EvalConfig, stochastic: bool) -> dict:
+    """Errors of one batch of predictions against the true future (W, T, 2); combine batches
+    with `method_result`. Shared by `evaluate` and `laced replay`."""
     valid = None
-    if cfg.protocol == "paper" and not predictor.deterministic:
+    if cfg.protocol == "paper" and stochastic:
         valid = np.cumprod(pred.on_map, axis=2).astype(bool)
     chosen, chosen_valid = select(pred, cfg.select, valid)
-    err = displacement(chosen, w.future)
-    err_s = displacement(pred.positions, w.future)
+    err = displacement(chosen, future)
+    err_s = displacement(pred.positions, future)
     return {
         "err": np.where(chosen_valid, err, np.nan),
         "valid": chosen_valid,
         "err_s": err_s,
         "valid_s": valid,
     }
+
+
+def method_result(parts: list[dict], stochastic: bool) -> MethodResult:
+    """One seed's scored batches (from `score_prediction`) as a MethodResult."""
+    return _combine([_merge(parts)], 1, stochastic)
 
 
 def _merge(parts: list[dict]) -> dict:

@@ -79,3 +79,90 @@ class PredictionFrame(Message):
     persons: list[PersonPrediction]
     method: str = "lace"
     source: str = ""
+
+
+# ---------------------------------------------------------------------------- daemon status
+class LatencyStats(Message):
+    """Processing latency of recent frames, from arrival at the daemon to predictions published
+    (milliseconds, over the last ``count`` frames)."""
+
+    count: int = 0
+    p50_ms: Union[float, None] = None
+    p90_ms: Union[float, None] = None
+    p99_ms: Union[float, None] = None
+    max_ms: Union[float, None] = None
+
+
+class Status(Message):
+    """Answer of the ``{prefix}/{site}/status`` queryable."""
+
+    instance: str
+    uptime_s: float
+    map_version: int
+    map_clusters: int
+    map_source: str
+    learning: bool
+    frames_in: int
+    frames_dropped: int
+    rejected: dict[str, int]
+    persons_tracked: int
+    predictions_out: int
+    persons_predicted: int
+    observations_learned: int
+    observations_pooled: int
+    refinement_batches: int
+    clusters_added: int
+    snapshots_written: int
+    last_snapshot: Union[str, None]
+    recorder_file: Union[str, None]
+    recorder_dropped: int
+    latency: LatencyStats
+    last_rejection: Union[str, None] = None
+    schema_version: int = SCHEMA_VERSION
+
+
+class MapSummary(Message):
+    """Answer of the ``{prefix}/{site}/map`` queryable (``?format=lace`` answers the map file)."""
+
+    kind: str
+    version: int
+    clusters: int
+    bounds_m: tuple[float, float, float, float]
+    dt_s: float
+    observations: int
+    time_span_s: tuple[Union[float, None], Union[float, None]]
+    kl_nats_median: Union[float, None]
+    has_running_sums: bool
+    sources: list[str]
+    schema_version: int = SCHEMA_VERSION
+
+
+# ---------------------------------------------------------------------------- map events
+class RefineEvent(Message, tag="refine", tag_field="kind"):
+    """A batch of observations applied to the map by partial_fit."""
+
+    stamp_s: float
+    map_version: int
+    observations: int
+    clusters: int
+
+
+class GrowEvent(Message, tag="grow", tag_field="kind"):
+    """New clusters added where pooled observations lay beyond the growth radius."""
+
+    stamp_s: float
+    map_version: int
+    centers: list[tuple[float, float]]
+    clusters: int
+    bounds_m: tuple[float, float, float, float]
+
+
+class SnapshotEvent(Message, tag="snapshot", tag_field="kind"):
+    """The refined map written to ``path``."""
+
+    stamp_s: float
+    map_version: int
+    path: str
+
+
+MapEvent = Union[RefineEvent, GrowEvent, SnapshotEvent]

@@ -22,3 +22,9 @@ def sample_tracks(split: str = "test") -> Path:
 def default_map() -> Path:
     """The default LaCE map, built from the bundled sample's train split (tools/make_sample.py)."""
     return data_path("default.lace")
+
+
+def sample_log() -> Path:
+    """Bundled TrackFrame MCAP log: the first hour of the sample's test split at 5 Hz
+    (tools/csv_to_mcap.py laced/data/atc-sample_test.csv.gz --rate 5 --duration 3600)."""
+    return data_path("atc-sample.mcap")

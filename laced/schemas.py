@@ -12,12 +12,18 @@ from typing import Any
 
 import msgspec
 
-from laced import messages
+from laced import foxglove, messages
 
 # Message types that go on the wire, by schema name.
 WIRE_TYPES: dict[str, type] = {
     "laced.TrackFrame": messages.TrackFrame,
     "laced.PredictionFrame": messages.PredictionFrame,
+    # daemon queryables and map events (laced serve)
+    "laced.Status": messages.Status,
+    "laced.MapSummary": messages.MapSummary,
+    "laced.MapEvent": messages.MapEvent,
+    # recorded for Foxglove (exact Foxglove schema name)
+    "foxglove.SceneUpdate": foxglove.SceneUpdate,
 }
 
 
@@ -29,6 +35,10 @@ def schema(struct_type: type) -> dict[str, Any]:
     s = msgspec.json.schema(struct_type)
     s["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     return s
+
+
+def generate_one(name: str) -> dict[str, Any]:
+    return schema(WIRE_TYPES[name])
 
 
 def generate() -> dict[str, dict[str, Any]]:

@@ -1,0 +1,218 @@
+"""Per-person track buffers of a live stream: what the daemon and replay know about each person.
+
+Trackers publish at their own rate; each person's raw samples are turned into two things:
+
+* the learning grid: points at t0 + k dt from the first sample of each continuous piece, linearly
+  interpolated and split at gaps longer than ``max_gap_s``, exactly as `laced.tracks.resample`
+  does offline, so the observations fed to the map online are the ones `laced build` would use;
+* the observed history for prediction: positions at now - j dt (j = O..0), interpolated from the
+  person's recent raw samples, so every prediction starts at the current position and its past
+  velocities span exactly dt, as the predictors expect (`laced.observations.observed_motion`).
+
+State lives in fixed arrays of ``max_persons`` slots, updated for all persons of a frame at once.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from laced.geometry import TWO_PI
+from laced.observations import Observations
+
+# Same tolerance as laced.tracks.resample: keeps a grid point a rounding error past a sample.
+GRID_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class Ingested:
+    """The accepted persons of one frame (frame order, duplicates removed).
+
+    ids: person ids (P,); history: float64 (P, O + 1, 2) at now - j dt, NaN before a person's
+    track starts; predictable: bool (P,), at least the last two history rows are known;
+    observations: new learning-grid observations of this frame; rejected: persons not taken,
+    by reason.
+    """
+
+    ids: list[str]
+    history: np.ndarray
+    predictable: np.ndarray
+    observations: Observations
+    rejected: Counter
+
+
+class TrackBuffers:
+    """Tracks of up to ``max_persons`` persons over several sources.
+
+    dt_s: grid step of the map; obs_steps: O, past velocities kept for prediction; max_gap_s:
+    a longer gap between two samples of a person starts a new piece; timeout_s: a person not
+    seen for this long (data time of their source) is forgotten; ring: raw samples kept per
+    person (must cover O * dt at the tracker's rate; older ones fall off).
+    """
+
+    def __init__(
+        self, dt_s: float, obs_steps: int, max_gap_s: float, timeout_s: float, max_persons: int, ring: int = 64
+    ) -> None:
+        if not dt_s > 0 or obs_steps < 1 or not max_gap_s > 0 or not timeout_s > 0 or max_persons < 1 or ring < 2:
+            raise ValueError(
+                f"invalid buffer settings dt_s={dt_s}, obs_steps={obs_steps}, max_gap_s={max_gap_s}, "
+                f"timeout_s={timeout_s}, max_persons={max_persons}, ring={ring}"
+            )
+        self.dt_s = float(dt_s)
+        self.obs_steps = int(obs_steps)
+        self.max_gap_s = float(max_gap_s)
+        self.timeout_s = float(timeout_s)
+        self.max_persons = int(max_persons)
+        self.ring = int(ring)
+        c, r = self.max_persons, self.ring
+        self._slot: dict[tuple[int, str], int] = {}
+        self._key = [None] * c
+        self._free = list(range(c - 1, -1, -1))
+        self._active = np.zeros(c, dtype=bool)
+        self._source = np.full(c, -1, dtype=np.int64)
+        self._last_t = np.zeros(c)
+        self._last_xy = np.zeros((c, 2))
+        self._ring_t = np.zeros((c, r))
+        self._ring_xy = np.zeros((c, r, 2))
+        self._ring_n = np.zeros(c, dtype=np.int64)
+        self._ring_head = np.zeros(c, dtype=np.int64)
+        self._grid_t0 = np.zeros(c)
+        self._grid_next = np.zeros(c, dtype=np.int64)
+        self._grid_prev = np.zeros((c, 2))
+
+    @property
+    def n_tracked(self) -> int:
+        return len(self._slot)
+
+    def update(self, source: int, stamp_s: float, ids: list[str], xy: np.ndarray) -> Ingested:
+        """Add one frame of ``source`` (an integer id) at ``stamp_s``: ids (N,), xy float64 (N, 2)."""
+        rejected: Counter = Counter()
+        self._expire(source, stamp_s)
+        # A person listed twice in one frame: the last entry wins.
+        last_of = {pid: i for i, pid in enumerate(ids)}
+        if len(last_of) != len(ids):
+            rejected["duplicate_person"] += len(ids) - len(last_of)
+        rows, slots, fresh = [], [], []
+        for pid, i in last_of.items():
+            key = (source, pid)
+            slot = self._slot.get(key)
+            if slot is None:
+                if not self._free:
+                    rejected["persons_limit"] += 1
+                    continue
+                slot = self._free.pop()
+                self._slot[key] = slot
+                self._key[slot] = key
+                self._active[slot] = True
+                self._source[slot] = source
+                fresh.append(True)
+            else:
+                if stamp_s <= self._last_t[slot]:
+                    rejected["stale_sample"] += 1  # repeated or out-of-order sample: no motion
+                    continue
+                fresh.append(False)
+            rows.append(i)
+            slots.append(slot)
+        rows_a = np.asarray(rows, dtype=np.int64)
+        s = np.asarray(slots, dtype=np.int64)
+        new_xy = xy[rows_a] if len(rows_a) else np.zeros((0, 2))
+        restart = np.asarray(fresh, dtype=bool) | (stamp_s - self._last_t[s] > self.max_gap_s)
+        obs = self._grid(s[~restart], stamp_s, new_xy[~restart])
+        self._start_piece(s[restart], stamp_s, new_xy[restart])
+        self._append(s[~restart], stamp_s, new_xy[~restart])
+        self._last_t[s] = stamp_s
+        self._last_xy[s] = new_xy
+        history = self._history(s, stamp_s)
+        predictable = np.isfinite(history[:, -2:]).all(axis=(1, 2)) if len(s) else np.zeros(0, dtype=bool)
+        return Ingested([ids[i] for i in rows], history, predictable, obs, rejected)
+
+    # ------------------------------------------------------------------ internals
+    def _expire(self, source: int, stamp_s: float) -> None:
+        old = np.flatnonzero(self._active & (self._source == source) & (self._last_t < stamp_s - self.timeout_s))
+        for slot in old.tolist():
+            del self._slot[self._key[slot]]
+            self._key[slot] = None
+            self._free.append(slot)
+        self._active[old] = False
+
+    def _start_piece(self, s: np.ndarray, t: float, xy: np.ndarray) -> None:
+        """A new continuous piece: its first sample is grid point 0 and the only raw sample."""
+        self._grid_t0[s] = t
+        self._grid_next[s] = 1
+        self._grid_prev[s] = xy
+        self._ring_t[s, 0] = t
+        self._ring_xy[s, 0] = xy
+        self._ring_n[s] = 1
+        self._ring_head[s] = 1 % self.ring
+
+    def _append(self, s: np.ndarray, t: float, xy: np.ndarray) -> None:
+        h = self._ring_head[s]
+        self._ring_t[s, h] = t
+        self._ring_xy[s, h] = xy
+        self._ring_head[s] = (h + 1) % self.ring
+        self._ring_n[s] = np.minimum(self._ring_n[s] + 1, self.ring)
+
+    def _grid(self, s: np.ndarray, t: float, xy: np.ndarray) -> Observations:
+        """Grid points passed between each person's last sample and this one, as observations
+        (position reached, velocity over the last grid step), like Observations.from_segments."""
+        if len(s) == 0:
+            return Observations.empty()
+        dt = self.dt_s
+        t0 = self._grid_t0[s]
+        k_max = np.floor((t - t0) / dt + GRID_TOLERANCE).astype(np.int64)
+        first = self._grid_next[s]
+        n = np.maximum(k_max - first + 1, 0)
+        total = int(n.sum())
+        if total == 0:
+            return Observations.empty()
+        who = np.repeat(np.arange(len(s)), n)
+        start = np.concatenate([[0], np.cumsum(n)[:-1]])
+        k = first[who] + np.arange(total) - start[who]
+        tk = t0[who] + k * dt
+        t_prev = self._last_t[s][who]
+        frac = (tk - t_prev) / (t - t_prev)
+        a = self._last_xy[s][who]
+        pts = a + frac[:, None] * (xy[who] - a)
+        # The step into each grid point starts at the previous grid point: the person's stored
+        # one for the first point of this frame, the one just before it otherwise.
+        prev = np.empty_like(pts)
+        prev[1:] = pts[:-1]
+        is_first = np.zeros(total, dtype=bool)
+        is_first[start[n > 0]] = True
+        prev[is_first] = self._grid_prev[s][who[is_first]]
+        d = pts - prev
+        last = np.concatenate([start[1:], [total]]) - 1
+        has = n > 0
+        self._grid_prev[s[has]] = pts[last[has]]
+        self._grid_next[s] = np.maximum(first, k_max + 1)
+        return Observations(
+            t=tk, xy=pts, speed=np.hypot(d[:, 0], d[:, 1]) / dt, direction=np.arctan2(d[:, 1], d[:, 0]) % TWO_PI
+        )
+
+    def _history(self, s: np.ndarray, now: float) -> np.ndarray:
+        """Positions at now - j dt, j = O..0, by linear interpolation between raw samples."""
+        q = now - self.dt_s * np.arange(self.obs_steps, -1, -1, dtype=float)  # (Q,)
+        p, r = len(s), self.ring
+        if p == 0:
+            return np.zeros((0, self.obs_steps + 1, 2))
+        n = self._ring_n[s]
+        order = (self._ring_head[s][:, None] - n[:, None] + np.arange(r)[None, :]) % r
+        valid = np.arange(r)[None, :] < n[:, None]
+        ts = np.where(valid, np.take_along_axis(self._ring_t[s], order, axis=1), np.inf)  # (P, R) ascending
+        xs = np.take_along_axis(self._ring_xy[s], order[..., None], axis=1)
+        # Samples at or before each query time; 0 means the query is before the kept track.
+        i = (ts[:, None, :] <= q[None, :, None]).sum(axis=2)  # (P, Q)
+        known = i > 0
+        a = np.maximum(i - 1, 0)
+        b = np.minimum(i, n[:, None] - 1)
+        ta = np.take_along_axis(ts, a, axis=1)
+        tb = np.take_along_axis(ts, b, axis=1)
+        span = tb - ta
+        frac = np.divide(q[None, :] - ta, span, out=np.zeros_like(span), where=span > 0)
+        rows = np.arange(p)[:, None]
+        xa, xb = xs[rows, a], xs[rows, b]
+        out = xa + frac[..., None] * (xb - xa)
+        out[~known] = np.nan
+        return out

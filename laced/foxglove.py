@@ -1,0 +1,162 @@
+"""``foxglove.SceneUpdate`` messages (Foxglove's JSON schema layout) drawing what the daemon saw
+and predicted: a sphere at each person's current position, the observed history as a thin line
+and the most likely predicted trajectory as a thicker one. Recorded so that an MCAP log opens
+in Foxglove's 3D panel as it is.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import msgspec
+
+from laced.messages import PredictionFrame, TrackFrame
+
+
+class _F(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Base of the Foxglove types (every field present, as Foxglove writes them)."""
+
+
+class Time(_F):
+    sec: int
+    nsec: int
+
+
+class Vector3(_F):
+    x: float
+    y: float
+    z: float
+
+
+class Point3(_F):
+    x: float
+    y: float
+    z: float
+
+
+class Quaternion(_F):
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    w: float = 1.0
+
+
+class Pose(_F):
+    position: Vector3
+    orientation: Quaternion = Quaternion()
+
+
+class Color(_F):
+    r: float
+    g: float
+    b: float
+    a: float
+
+
+class KeyValuePair(_F):
+    key: str
+    value: str
+
+
+class SpherePrimitive(_F):
+    pose: Pose
+    size: Vector3
+    color: Color
+
+
+class LinePrimitive(_F):
+    type: int  # 0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST
+    pose: Pose
+    thickness: float
+    scale_invariant: bool
+    points: list[Point3]
+    color: Color
+    colors: list[Color] = []
+    indices: list[int] = []
+
+
+class TextPrimitive(_F):
+    pose: Pose
+    billboard: bool
+    font_size: float
+    scale_invariant: bool
+    color: Color
+    text: str
+
+
+class SceneEntity(_F):
+    timestamp: Time
+    frame_id: str
+    id: str
+    lifetime: Time
+    frame_locked: bool
+    metadata: list[KeyValuePair] = []
+    arrows: list[dict] = []
+    cubes: list[dict] = []
+    spheres: list[SpherePrimitive] = []
+    cylinders: list[dict] = []
+    lines: list[LinePrimitive] = []
+    triangles: list[dict] = []
+    texts: list[TextPrimitive] = []
+    models: list[dict] = []
+
+
+class SceneEntityDeletion(_F):
+    timestamp: Time
+    type: int  # 0 MATCHING_ID, 1 ALL
+    id: str
+
+
+class SceneUpdate(_F):
+    deletions: list[SceneEntityDeletion]
+    entities: list[SceneEntity]
+
+
+_ORIGIN = Pose(Vector3(0.0, 0.0, 0.0))
+_PERSON = Color(0.2, 0.6, 1.0, 1.0)
+_HISTORY = Color(0.6, 0.6, 0.6, 0.8)
+_BEST = Color(1.0, 0.45, 0.1, 0.9)
+_OFF_MAP = Color(0.8, 0.2, 0.8, 0.9)
+# A person not in a later frame disappears after this long.
+LIFETIME = Time(1, 0)
+
+
+def stamp(t_s: float) -> Time:
+    sec = int(np.floor(t_s))
+    return Time(sec, int(round((t_s - sec) * 1e9)) % 1_000_000_000)
+
+
+def _points(xy) -> list[Point3]:
+    return [Point3(float(x), float(y), 0.0) for x, y in xy]
+
+
+def scene_update(
+    source: str, tracks: TrackFrame, predictions: PredictionFrame | None, history: np.ndarray | None
+) -> SceneUpdate:
+    """Entities of one frame: every tracked person, and for the predicted ones (in the order of
+    ``predictions.persons``, ``history`` (P, O + 1, 2)) their history and best trajectory."""
+    ts = stamp(tracks.stamp_s)
+    predicted = {}
+    if predictions is not None:
+        for i, p in enumerate(predictions.persons):
+            predicted[p.id] = (p, None if history is None else history[i])
+    entities = []
+    for person in tracks.persons:
+        here = Pose(Vector3(person.x_m, person.y_m, 0.0))
+        spheres = [SpherePrimitive(here, Vector3(0.4, 0.4, 1.7), _PERSON)]
+        lines = []
+        if person.id in predicted:
+            p, hist = predicted[person.id]
+            if hist is not None:
+                finite = hist[np.isfinite(hist).all(axis=1)]
+                lines.append(LinePrimitive(0, _ORIGIN, 0.05, False, _points(finite), _HISTORY))
+            best = p.trajectories[p.best].points
+            lines.append(
+                LinePrimitive(0, _ORIGIN, 0.1, False, _points([(person.x_m, person.y_m), *best]), _BEST if p.on_map else _OFF_MAP)
+            )
+        entities.append(
+            SceneEntity(
+                timestamp=ts, frame_id=tracks.frame_id, id=f"{source}/{person.id}", lifetime=LIFETIME,
+                frame_locked=False, spheres=spheres, lines=lines,
+            )
+        )
+    return SceneUpdate(deletions=[], entities=entities)

@@ -1,0 +1,183 @@
+"""The one path from track frames to predictions and map refinement, shared by `laced serve`
+and `laced replay`: track buffers, batch prediction, prediction messages, learning batches.
+
+Frame n of a run is predicted with ``np.random.default_rng((seed, n))`` and refinement depends
+on the data alone, so feeding the same frames in the same order gives the same predictions.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from laced.buffers import TrackBuffers
+from laced.config import Config
+from laced.errors import LacedError
+from laced.lace_map import LaceMap
+from laced.messages import MapEvent, PersonPrediction, PredictionFrame, TrackFrame, Trajectory
+from laced.methods import MethodOptions, make_predictors
+from laced.observations import Observations
+from laced.predictors.base import History, Prediction
+from laced.refine import OnlineRefiner, RefineSettings
+
+log = logging.getLogger(__name__)
+
+# Published coordinates are rounded to 0.1 mm: far below tracking noise, and it halves the JSON.
+POINT_DECIMALS = 4
+
+
+@dataclass
+class FrameOutput:
+    """What one frame produced. ids, history (P, O + 1, 2) and prediction cover the persons
+    predicted, in the order of ``message.persons``; observations are the new learning-grid
+    points of the frame."""
+
+    source: str
+    index: int
+    stamp_s: float
+    ids: list[str]
+    history: np.ndarray
+    prediction: Prediction | None
+    message: PredictionFrame | None
+    observations: Observations
+    rejected: Counter = field(default_factory=Counter)
+    encoded: bytes | None = None  # the JSON the daemon published, reused by the recorder
+
+
+def common_dt(maps: dict[str, Any]) -> float:
+    dts = {float(m.dt_s) for m in maps.values() if getattr(m, "dt_s", None)}
+    if len(dts) > 1:
+        raise LacedError(f"maps have different time steps {sorted(dts)}; build them at one dt")
+    return dts.pop() if dts else 1.0
+
+
+class Pipeline:
+    """Buffers, predictor and (optionally) the online refiner of one run.
+
+    maps: loaded maps by kind; the 'lace' map, if any, gives on_map and laminar dominance and is
+    the one refined (it is mutated in place). learn: override ``config.learn.enabled``.
+    """
+
+    def __init__(self, maps: dict[str, Any], config: Config, learn: bool | None = None) -> None:
+        self.config = config
+        p = config.predict
+        self.maps = maps
+        self.dt_s = common_dt(maps)
+        self.horizon_steps = max(1, int(round(p.horizon_s / self.dt_s)))
+        self.method = p.method
+        self.predictor = make_predictors([p.method], maps, MethodOptions(radius_m=p.radius_m))[p.method]
+        self.lace_map: LaceMap | None = maps.get("lace")
+        lim = config.limits
+        # Enough raw samples per person to cover O * dt at the highest accepted frame rate.
+        ring = int(np.clip(np.ceil(p.obs_steps * self.dt_s * lim.max_frames_per_s) + 2, 8, 512))
+        self.buffers = TrackBuffers(self.dt_s, p.obs_steps, p.max_gap_s, lim.track_timeout_s, lim.max_persons, ring)
+        self.sources: dict[str, int] = {}
+        self.refiner: OnlineRefiner | None = None
+        want_learning = config.learn.enabled if learn is None else learn
+        if want_learning:
+            self.refiner = self._make_refiner()
+
+    def _make_refiner(self) -> OnlineRefiner | None:
+        m, lc = self.lace_map, self.config.learn
+        if m is None:
+            log.warning("learning is on but no LaCE map is loaded; serving without refinement")
+            return None
+        if not m.has_running_sums_:
+            log.warning("the LaCE map has no running sums (imported); serving it frozen")
+            return None
+        if lc.half_life_s is not None:
+            m.half_life_s = lc.half_life_s
+        return OnlineRefiner(
+            m,
+            RefineSettings(lc.batch_observations, lc.growth, lc.growth_radius_m, lc.growth_min_observations, lc.max_pooled),
+        )
+
+    @property
+    def learning(self) -> bool:
+        return self.refiner is not None
+
+    def source_id(self, source: str) -> int | None:
+        """Integer id of a source; None once ``limits.max_sources`` distinct ones are known."""
+        sid = self.sources.get(source)
+        if sid is None:
+            if len(self.sources) >= self.config.limits.max_sources:
+                return None
+            sid = self.sources[source] = len(self.sources)
+        return sid
+
+    def process(self, source: str, frame: TrackFrame, index: int) -> FrameOutput:
+        """Ingest frame ``index`` of ``source`` and predict its predictable persons in one batch."""
+        sid = self.source_id(source)
+        if sid is None:
+            raise LacedError(f"more than {self.config.limits.max_sources} sources")
+        ids = [p.id for p in frame.persons]
+        xy = np.array([(p.x_m, p.y_m) for p in frame.persons], dtype=float).reshape(-1, 2)
+        ing = self.buffers.update(sid, frame.stamp_s, ids, xy)
+        keep = np.flatnonzero(ing.predictable)
+        out = FrameOutput(
+            source=source, index=index, stamp_s=frame.stamp_s, ids=[ing.ids[i] for i in keep],
+            history=ing.history[keep], prediction=None, message=None, observations=ing.observations,
+            rejected=ing.rejected,
+        )
+        if len(keep) == 0:
+            return out
+        rng = np.random.default_rng((self.config.predict.seed, index))
+        pred = self.predictor.predict(
+            History(out.history, self.dt_s), self.horizon_steps, self.config.predict.samples, rng
+        )
+        out.prediction = pred
+        out.message = self._message(source, frame, out.ids, out.history[:, -1], pred)
+        return out
+
+    def learn(self, obs: Observations) -> list[MapEvent]:
+        return self.refiner.add(obs) if self.refiner is not None and len(obs) else []
+
+    def flush(self) -> list[MapEvent]:
+        return self.refiner.flush() if self.refiner is not None else []
+
+    @property
+    def map_version(self) -> int:
+        return int(getattr(self.lace_map, "version_", 0)) if self.lace_map is not None else 0
+
+    def _message(self, source: str, frame: TrackFrame, ids: list[str], current: np.ndarray, pred: Prediction) -> PredictionFrame:
+        on_map, kl = self._dominance(current, pred)
+        score = pred.log_prob  # (P, S)
+        rank = np.argsort(-score, axis=1, kind="stable")
+        score = np.take_along_axis(score, rank, axis=1)
+        finite = np.where(np.isfinite(score), score, -1e300)
+        w = np.exp(finite - finite[:, :1])
+        prob = w / w.sum(axis=1, keepdims=True)
+        points = np.round(np.take_along_axis(pred.positions, rank[:, :, None, None], axis=1), POINT_DECIMALS).tolist()
+        score_l = np.round(finite, 6).tolist()
+        prob_l = np.round(prob, 6).tolist()
+        kl_l = [None if not np.isfinite(v) else round(float(v), 6) for v in kl]
+        persons = [
+            PersonPrediction(
+                id=pid,
+                on_map=bool(on_map[i]),
+                laminar_dominance=kl_l[i],
+                best=0,
+                trajectories=[
+                    Trajectory(points=points[i][j], log_prob=score_l[i][j], probability=prob_l[i][j])
+                    for j in range(len(points[i]))
+                ],
+            )
+            for i, pid in enumerate(ids)
+        ]
+        return PredictionFrame(
+            stamp_s=frame.stamp_s, frame_id=frame.frame_id, map_version=self.map_version, dt_s=self.dt_s,
+            horizon_s=self.horizon_steps * self.dt_s, persons=persons, method=self.method, source=source,
+        )
+
+    def _dominance(self, current: np.ndarray, pred: Prediction) -> tuple[np.ndarray, np.ndarray]:
+        """On the map (a usable centre within r_s) and the KL of that cluster, per person."""
+        m = self.lace_map
+        if m is None:
+            return pred.on_map[:, :, 0].any(axis=1), np.full(len(current), np.nan)
+        labels, dist = m.assign(current)
+        on = (dist <= self.config.predict.radius_m) & m.usable_[labels]
+        return on, np.where(on, m.kl_[labels], np.nan)

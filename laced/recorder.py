@@ -1,0 +1,173 @@
+"""The MCAP recorder of the daemon: its own thread and bounded queue, small chunks flushed often,
+files rotated by size and age.
+
+The worker hands over messages as Structs (or callables that build one); encoding and writing
+happen on the recorder's thread. A full queue drops the message and counts it. Every
+``flush_interval_s`` the open chunk is closed and written, so a killed daemon loses at most
+that much; a file cut short that way is still read up to its last complete chunk.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import msgspec
+
+from laced.config import RecordSettings
+from laced.mcaplog import MAP_ATTACHMENT, METADATA_NAME, LogWriter
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class _Item:
+    topic: str
+    schema: str
+    log_time_ns: int
+    sequence: int
+    payload: Any  # bytes, a Struct, or a callable returning a Struct
+    metadata: dict[str, str] | None
+
+
+_STOP = object()
+
+
+class Recorder:
+    """Writes MCAP files ``laced-<UTC time>-<instance>-<n>.mcap`` into ``settings.dir``.
+
+    header: metadata written into every file (``laced`` record: config, instance, ...);
+    start_map: map file bytes attached to the first file, so the log replays on its own.
+    """
+
+    def __init__(self, settings: RecordSettings, instance: str, header: dict[str, str], start_map: bytes | None = None) -> None:
+        if settings.dir is None:
+            raise ValueError("recording needs record.dir")
+        self.settings = settings
+        self.dir = Path(settings.dir)
+        self.instance = instance
+        self.header = header
+        self._start_map = start_map
+        self._queue: queue.Queue = queue.Queue(maxsize=settings.queue_messages)
+        self._thread = threading.Thread(target=self._run, name="laced-recorder", daemon=True)
+        self._encoder = msgspec.json.Encoder()
+        self.dropped = 0
+        self.written = 0
+        self.files: list[Path] = []
+        self.error: str | None = None
+        self._fh: BinaryIO | None = None
+        self._writer: LogWriter | None = None
+        self._opened_at = 0.0
+
+    @property
+    def current_file(self) -> str | None:
+        return str(self.files[-1]) if self.files else None
+
+    def start(self) -> "Recorder":
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self._open()  # in the caller's thread, so a bad folder fails the start
+        self._thread.start()
+        return self
+
+    def put(self, topic: str, schema: str, payload: Any, log_time_ns: int | None = None, sequence: int = 0,
+            metadata: dict[str, str] | None = None) -> None:
+        """Queue one message; never blocks (a full queue drops it and counts the drop)."""
+        item = _Item(topic, schema, time.time_ns() if log_time_ns is None else log_time_ns, sequence, payload, metadata)
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
+
+    def close(self, timeout_s: float = 1.0) -> None:
+        """Write what is queued (within ``timeout_s``), finish the file and stop the thread."""
+        if not self._thread.is_alive():
+            self._finish_file()
+            return
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self._queue.put(_STOP, timeout=max(0.0, deadline - time.monotonic()))
+                break
+            except queue.Full:
+                if time.monotonic() >= deadline:
+                    # Cannot even queue the stop: drop what is waiting so the thread sees it.
+                    self._drain_dropping()
+        self._thread.join(max(0.05, deadline - time.monotonic()))
+        if self._thread.is_alive():
+            log.warning("recorder did not finish in time; the last file may end without its summary")
+
+    # ------------------------------------------------------------------ thread
+    def _drain_dropping(self) -> None:
+        while True:
+            try:
+                self._queue.get_nowait()
+                self.dropped += 1
+            except queue.Empty:
+                return
+
+    def _run(self) -> None:
+        s = self.settings
+        next_flush = time.monotonic() + s.flush_interval_s
+        try:
+            while True:
+                try:
+                    item = self._queue.get(timeout=max(0.0, next_flush - time.monotonic()))
+                except queue.Empty:
+                    item = None
+                if item is _STOP:
+                    break
+                if item is not None:
+                    self._write(item)
+                now = time.monotonic()
+                if now >= next_flush:
+                    self._writer.flush()
+                    next_flush = now + s.flush_interval_s
+                    if self._fh.tell() >= s.rotate_bytes or time.time() - self._opened_at >= s.rotate_s:
+                        self._finish_file()
+                        self._open()
+        except Exception as exc:  # the recorder must never take the daemon down
+            self.error = f"{type(exc).__name__}: {exc}"
+            log.exception("recorder stopped")
+        finally:
+            self._finish_file()
+
+    def _write(self, item: _Item) -> None:
+        payload = item.payload
+        if callable(payload):
+            payload = payload()
+        data = payload if isinstance(payload, (bytes, bytearray)) else self._encoder.encode(payload)
+        self._writer.write(item.topic, item.schema, bytes(data), item.log_time_ns, item.sequence, metadata=item.metadata)
+        self.written += 1
+
+    def _open(self) -> None:
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        path = self.dir / f"laced-{stamp}-{self.instance}-{len(self.files):03d}.mcap"
+        self._fh = open(path, "wb")
+        self._writer = LogWriter(self._fh, self.settings.chunk_bytes)
+        self._writer.metadata(METADATA_NAME, {**self.header, "file_index": str(len(self.files))})
+        if self._start_map is not None:
+            self._writer.attach(MAP_ATTACHMENT, self._start_map, time.time_ns())
+            self._start_map = None
+        self._writer.flush()
+        self._opened_at = time.time()
+        self.files.append(path)
+        log.info("recording to %s", path)
+
+    def _finish_file(self) -> None:
+        if self._writer is None:
+            return
+        try:
+            self._writer.finish()
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        finally:
+            self._fh.close()
+            self._writer = None
+            self._fh = None
+

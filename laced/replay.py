@@ -1,0 +1,233 @@
+"""`laced replay`: feed a recorded log through the daemon's pipeline and score its predictions.
+
+The logged track frames go through `laced.pipeline.Pipeline` (the daemon's buffers, predictor and
+refinement) as fast as possible, each with the frame number the daemon gave it, so with the same
+map, settings and seed the predictions are the ones the daemon published. Every prediction is
+scored against where that person was actually observed later in the log (their raw samples,
+interpolated at t + k dt within the same continuous track), with the metrics of `laced eval`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from laced import mapfile
+from laced.config import Config, with_overrides
+from laced.errors import DataError
+from laced.evaluation import EvalConfig, EvalResult, method_result, score_prediction
+from laced.keys import Keys
+from laced.mcaplog import (
+    MAP_ATTACHMENT, LogContents, LoggedFrame, frames_to_tracks, read_track_frames, recorded_settings,
+)
+from laced.messages import MapEvent, PredictionFrame
+from laced.pipeline import FrameOutput, Pipeline
+from laced.tracks import Tracks
+from laced.windows import Windows
+
+log = logging.getLogger(__name__)
+
+
+class TrackTruth:
+    """Where each person was observed: raw samples split into continuous pieces at gaps longer
+    than ``max_gap_s`` (as `laced.tracks.resample` splits them), interpolated at any time
+    inside a piece."""
+
+    def __init__(self, tracks: Tracks, max_gap_s: float) -> None:
+        order = np.lexsort((tracks.t, tracks.person))
+        t, person, xy = tracks.t[order], tracks.person[order], tracks.xy[order]
+        if len(t):
+            keep = np.concatenate([[True], (np.diff(person) != 0) | (np.diff(t) > 0)])
+            t, person, xy = t[keep], person[keep], xy[keep]
+        self._t0 = float(t.min()) if len(t) else 0.0
+        # All persons on one increasing axis, person p's samples in [p * stride, (p + 1) * stride).
+        self._stride = (float(t.max()) - self._t0 if len(t) else 0.0) + 4.0 * max_gap_s + 1.0
+        self._u = person * self._stride + (t - self._t0)
+        self._xy = xy
+        new = np.concatenate([[True], (np.diff(person) != 0) | (np.diff(t) > max_gap_s)]) if len(t) else np.zeros(0, bool)
+        first = np.flatnonzero(new)
+        last = np.concatenate([first[1:] - 1, [len(t) - 1]]) if len(first) else first
+        self._start, self._end = self._u[first], self._u[last]
+
+    def future(self, person: np.ndarray, t_now: np.ndarray, dt_s: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (W, steps, 2) at t_now + k dt, k = 1..steps, and whether the person's
+        observed track covers all of them (W,)."""
+        q = person * self._stride + (t_now - self._t0)
+        piece = np.searchsorted(self._start, q, side="right") - 1
+        ok = piece >= 0
+        piece = np.maximum(piece, 0)
+        ok &= q + steps * dt_s <= self._end[piece] + 1e-9
+        u = q[:, None] + dt_s * np.arange(1, steps + 1)[None, :]
+        pos = np.stack([np.interp(u, self._u, self._xy[:, j]) for j in (0, 1)], axis=-1)
+        return pos, ok
+
+
+@dataclass
+class ReplayLog:
+    """The frames of one or more log files (rotated files in order) and what they carried."""
+
+    paths: list[Path]
+    frames: list[LoggedFrame]
+    contents: LogContents
+
+    @classmethod
+    def read(cls, paths: Sequence[str | Path]) -> "ReplayLog":
+        contents = LogContents({}, {})
+        frames: list[LoggedFrame] = []
+        for p in paths:
+            part = LogContents({}, {})
+            frames += read_track_frames(p, part)
+            for k, v in part.metadata.items():
+                contents.metadata.setdefault(k, v)
+            for k, v in part.attachments.items():
+                contents.attachments.setdefault(k, v)
+            contents.truncated |= part.truncated
+            contents.messages += part.messages
+        if not frames:
+            raise DataError(f"{', '.join(map(str, paths))}: no track frames in the log")
+        return cls([Path(p) for p in paths], frames, contents)
+
+    def recorded_config(self) -> dict[str, Any] | None:
+        return recorded_settings(self.contents)
+
+    def start_map(self) -> Any | None:
+        data = self.contents.attachments.get(MAP_ATTACHMENT)
+        return None if data is None else mapfile.from_bytes(data, f"{self.paths[0]}:{MAP_ATTACHMENT}")
+
+
+def config_for(log_: ReplayLog, base: Config | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Settings to replay with: ``base`` if given, else the ones the daemon recorded, else the
+    defaults; then ``overrides`` ("section.key" -> value)."""
+    recorded = log_.recorded_config()
+    if base is None:
+        base = msgspec.convert(recorded, Config) if recorded else Config()
+    return with_overrides(base, overrides or {})
+
+
+def run_pipeline(frames: Sequence[LoggedFrame], pipeline: Pipeline, on_events: Callable[[list[MapEvent]], None] | None = None) -> Iterator[FrameOutput]:
+    """Every logged frame through the pipeline, in log order, as the daemon's worker does."""
+    for f in frames:
+        out = pipeline.process(f.source, f.frame, f.sequence)
+        yield out
+        events = pipeline.learn(out.observations)
+        if on_events is not None and events:
+            on_events(events)
+
+
+@dataclass
+class ReplayResult:
+    result: EvalResult
+    frames: int
+    predictions: list[PredictionFrame] = field(default_factory=list)
+    events: list[MapEvent] = field(default_factory=list)
+    map_version_start: int = 0
+    map_version_end: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        return self.result.to_json()
+
+
+def replay(
+    log_: ReplayLog,
+    maps: dict[str, Any],
+    config: Config,
+    learn: bool,
+    keep_predictions: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> ReplayResult:
+    """Replay ``log_`` through a fresh pipeline over ``maps`` and score every prediction."""
+    pipeline = Pipeline(maps, config, learn=learn)
+    tracks, keys = frames_to_tracks(log_.frames)
+    number = {k: i for i, k in enumerate(keys)}
+    truth = TrackTruth(tracks, config.predict.max_gap_s)
+    steps, dt = pipeline.horizon_steps, pipeline.dt_s
+    cfg = EvalConfig(
+        obs_steps=config.predict.obs_steps, horizon_steps=steps, n_samples=config.predict.samples,
+        seeds=(config.predict.seed,), select="most-likely", protocol="full",
+    )
+    stochastic = not pipeline.predictor.deterministic
+    parts, hist, fut, person, t_now = [], [], [], [], []
+    out = ReplayResult(result=None, frames=0, map_version_start=pipeline.map_version)  # type: ignore[arg-type]
+    total = len(log_.frames)
+    for n, o in enumerate(run_pipeline(log_.frames, pipeline, out.events.extend)):
+        out.frames += 1
+        if progress is not None and n % 200 == 0:
+            progress(n, total)
+        if o.prediction is None:
+            continue
+        if keep_predictions:
+            out.predictions.append(o.message)
+        who = np.array([number[(o.source, pid)] for pid in o.ids], dtype=np.int64)
+        now = np.full(len(who), o.stamp_s)
+        future, ok = truth.future(who, now, dt, steps)
+        if not ok.any():
+            continue
+        pred = o.prediction
+        if not ok.all():
+            pred = type(pred)(pred.positions[ok], pred.step_log_prob[ok], pred.on_map[ok])
+        parts.append(score_prediction(pred, future[ok], cfg, stochastic))
+        hist.append(o.history[ok])
+        fut.append(future[ok])
+        person.append(who[ok])
+        t_now.append(now[ok])
+    if progress is not None:
+        progress(total, total)
+    if not parts:
+        raise DataError(
+            f"no prediction in the log could be scored: no person was observed for the {steps * dt:g} s "
+            f"after a prediction (the horizon)"
+        )
+    windows = Windows(
+        history=np.concatenate(hist), future=np.concatenate(fut), person=np.concatenate(person),
+        t_now=np.concatenate(t_now), segment=np.zeros(sum(len(p) for p in person), dtype=np.int64), dt_s=dt,
+    )
+    result = EvalResult(windows=windows, config=cfg, methods={pipeline.method: method_result(parts, stochastic)})
+    out.map_version_end = pipeline.map_version
+    result.extra_config.update(
+        replay=[str(p) for p in log_.paths], learn=pipeline.learning, frames=out.frames,
+        truncated=log_.contents.truncated, radius_m=config.predict.radius_m, max_gap_s=config.predict.max_gap_s,
+        map_version_start=out.map_version_start, map_version_end=out.map_version_end,
+        maps={k: list(getattr(m, "sources_", ())) for k, m in maps.items()},
+    )
+    out.result = result
+    return out
+
+
+def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Callable[[], bool] | None = None,
+            on_frame: Callable[[LoggedFrame, float], None] | None = None) -> int:
+    """Put the logged frames onto Zenoh at the recorded pace (by frame stamps) times ``speed``;
+    returns the number of frames sent."""
+    if not speed > 0:
+        raise ValueError(f"speed must be positive, got {speed}")
+    enc = msgspec.json.Encoder()
+    publishers: dict[str, Any] = {}
+    t_first = log_.frames[0].frame.stamp_s
+    wall0 = time.perf_counter()
+    sent = 0
+    try:
+        for f in log_.frames:
+            if stop is not None and stop():
+                break
+            due = wall0 + (f.frame.stamp_s - t_first) / speed
+            delay = due - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            pub = publishers.get(f.source)
+            if pub is None:
+                pub = publishers[f.source] = session.declare_publisher(keys.tracks(f.source))
+            t_put = time.perf_counter()
+            pub.put(enc.encode(f.frame), encoding="application/json")
+            sent += 1
+            if on_frame is not None:
+                on_frame(f, t_put)
+    finally:
+        for pub in publishers.values():
+            pub.undeclare()
+    return sent

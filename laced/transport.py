@@ -1,0 +1,77 @@
+"""Zenoh plumbing shared by the daemon and its clients (replay --publish, demo, benchmarks):
+the mapping of `ZenohSettings` onto a `zenoh.Config`, and payload encodings."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import msgspec
+import zenoh
+
+from laced.config import DEFAULT_LISTEN, ZenohSettings
+from laced.errors import LacedError
+
+JSON = "application/json"
+MSGPACK = "application/msgpack"
+OCTET = "application/octet-stream"
+ENCODINGS = {"json": JSON, "msgpack": MSGPACK}
+
+
+def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
+    """One `zenoh.Config` from the settings. Without a config file: mode peer, listening on
+    tcp/127.0.0.1:7447 (when ``default_listen`` and not a client); multicast scouting is off
+    unless asked for, so only explicit endpoints connect."""
+    if z.config_file:
+        try:
+            cfg = zenoh.Config.from_file(z.config_file)
+        except Exception as exc:  # zenoh raises its own error type for any bad file
+            raise LacedError(f"{z.config_file}: not a usable zenoh config ({exc})") from None
+    else:
+        cfg = zenoh.Config()
+    mode = z.mode or (None if z.config_file else "peer")
+    listen = z.listen
+    if listen is None and not z.config_file and default_listen and mode != "client":
+        listen = [DEFAULT_LISTEN]
+    try:
+        if mode is not None:
+            cfg.insert_json5("mode", json.dumps(mode))
+        if listen is not None:
+            cfg.insert_json5("listen/endpoints", json.dumps(listen))
+        if z.connect is not None:
+            cfg.insert_json5("connect/endpoints", json.dumps(z.connect))
+        if not z.config_file or not z.multicast_scouting:
+            cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
+    except Exception as exc:
+        raise LacedError(f"zenoh settings rejected: {exc}") from None
+    return cfg
+
+
+def open_session(z: ZenohSettings, default_listen: bool = True) -> zenoh.Session:
+    try:
+        return zenoh.open(zenoh_config(z, default_listen))
+    except zenoh.ZError as exc:
+        raise LacedError(f"cannot open the zenoh session ({exc}); is the listen endpoint in use?") from None
+
+
+def client_settings(endpoint: str) -> ZenohSettings:
+    """A client that connects to one endpoint and listens nowhere."""
+    return ZenohSettings(mode="client", connect=[endpoint], listen=[])
+
+
+def encoding_name(encoding: Any) -> str:
+    """The bare media type of a zenoh Encoding (no schema suffix)."""
+    return str(encoding).split(";", 1)[0] if encoding is not None else ""
+
+
+def is_msgpack(encoding: Any) -> bool:
+    return encoding_name(encoding) == MSGPACK
+
+
+_json = msgspec.json.Encoder()
+_msgpack = msgspec.msgpack.Encoder()
+
+
+def encode(obj: Any, msgpack: bool = False) -> tuple[bytes, str]:
+    """Payload bytes and their encoding name."""
+    return (_msgpack.encode(obj), MSGPACK) if msgpack else (_json.encode(obj), JSON)

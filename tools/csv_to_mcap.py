@@ -1,0 +1,51 @@
+"""Convert dataset track CSVs (ATC-style, as `laced build` reads them) into a TrackFrame MCAP log
+at a tracker-like rate, the format `laced serve --record` writes and `laced replay` reads.
+
+    python tools/csv_to_mcap.py TRACKS.csv[.gz]... -o LOG.mcap [--rate 5] [--start S] [--duration S]
+        [--source tracker] [--prefix laced] [--site default]
+
+Every person's position is interpolated at each frame time (multiples of 1/rate s) inside the
+continuous pieces of their track (split at gaps longer than --max-gap s); empty frames are left
+out. --start/--duration (s from the first sample) cut a time window.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from laced.datasets import load_tracks
+from laced.framing import frames_from_tracks, write_track_log
+from laced.keys import Keys
+from laced.tracks import Tracks
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("tracks", nargs="+", type=Path)
+    ap.add_argument("-o", "--output", type=Path, required=True)
+    ap.add_argument("--rate", type=float, default=5.0, help="frames per second (Hz)")
+    ap.add_argument("--max-gap", type=float, default=1.5, help="split tracks at gaps longer than this (s)")
+    ap.add_argument("--start", type=float, default=0.0, help="skip this many seconds from the first sample")
+    ap.add_argument("--duration", type=float, default=None, help="keep this many seconds (default: all)")
+    ap.add_argument("--source", default="tracker")
+    ap.add_argument("--prefix", default="laced")
+    ap.add_argument("--site", default="default")
+    args = ap.parse_args()
+
+    tracks = load_tracks(args.tracks)
+    t0 = float(tracks.t.min()) + args.start
+    t1 = np.inf if args.duration is None else t0 + args.duration
+    keep = (tracks.t >= t0) & (tracks.t <= t1)
+    tracks = Tracks(tracks.t[keep], tracks.person[keep], tracks.xy[keep], tracks.sources)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    n = write_track_log(
+        frames_from_tracks(tracks, args.rate, args.max_gap), args.output, Keys(args.prefix, args.site), args.source
+    )
+    print(f"wrote {args.output}: {n:,} frames at {args.rate:g} Hz from {tracks.n_persons:,} persons ({args.output.stat().st_size:,} bytes)")
+
+
+if __name__ == "__main__":
+    main()
