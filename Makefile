@@ -14,9 +14,9 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
+# the daemon demo: laced serve on a free loopback port, the bundled sample log replayed into it
 run: $(STAMP)
-	$(BIN)/laced build -o .cache/sample.lace --bounds=-25,0,-10,15
-	$(BIN)/laced eval --map .cache/sample.lace --bounds=-25,0,-10,15
+	$(BIN)/laced demo --out .cache/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

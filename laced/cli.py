@@ -340,6 +340,47 @@ def replay(
         console.print(f"wrote {json_out}")
 
 
+@app.command()
+@user_errors
+def demo(
+    speed: Annotated[float, typer.Option(help="Replay pace: 60 sends an hour of tracks in a minute.")] = 60.0,
+    out: Annotated[Path, typer.Option(help="Folder for the daemon's recording, snapshots and log.")] = Path("laced-demo"),
+    log_file: Annotated[Optional[Path], typer.Option("--log", help="Track log to replay (default: the bundled sample log).")] = None,
+) -> None:
+    """Run the daemon with the default map, feed it the sample log over Zenoh, show live scores."""
+    from rich.live import Live
+    from rich.table import Table
+
+    from laced.demo import run_demo
+    from laced.resources import sample_log
+
+    def view(st) -> Table:
+        t = Table(title=f"laced demo · sample log at {speed:g}x · daemon log {st.log_file}", title_justify="left")
+        for col in ("frames sent", "predictions", "persons predicted", "latency p50 / p99 (ms)", f"rolling ADE / FDE @20 s (m), last {len(st.ade)}"):
+            t.add_column(col, justify="right")
+        p50, p99 = st.latency_p(50), st.latency_p(99)
+        ade, fde = st.rolling()
+        t.add_row(
+            f"{st.frames_sent:,} / {st.frames_total:,}", f"{st.predictions:,}", f"{st.persons:,}",
+            "-" if p50 is None else f"{p50:.1f} / {p99:.1f}", "-" if ade is None else f"{ade:.2f} / {fde:.2f}",
+        )
+        return t
+
+    with Live(console=err_console, refresh_per_second=4, transient=False) as live:
+        state = run_demo(log_file or sample_log(), out, speed, on_update=lambda st: live.update(view(st)))
+    err_console.print()
+    s = state.status
+    if s is not None:
+        console.print(
+            f"daemon: {s.frames_in:,} frames in, {s.frames_dropped} dropped, rejected {s.rejected or 'none'}, "
+            f"{s.predictions_out:,} prediction frames, {s.observations_learned:,} observations learned "
+            f"(map version {s.map_version}, {s.map_clusters} clusters), latency in the daemon p50 "
+            f"{s.latency.p50_ms} ms"
+        )
+    if state.recording:
+        console.print(f"recorded {state.recording}\nscore it with: laced replay {state.recording}")
+
+
 def main() -> None:
     app(prog_name="laced")
 

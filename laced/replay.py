@@ -22,7 +22,8 @@ import numpy as np
 from laced import mapfile
 from laced.config import Config, with_overrides
 from laced.errors import DataError
-from laced.evaluation import EvalConfig, EvalResult, method_result, score_prediction
+from laced.evaluation import EvalConfig, EvalResult, evaluate, method_result, score_prediction
+from laced.methods import MethodOptions, make_predictors
 from laced.keys import Keys
 from laced.mcaplog import (
     MAP_ATTACHMENT, LogContents, LoggedFrame, frames_to_tracks, read_track_frames, recorded_settings,
@@ -140,9 +141,11 @@ def replay(
     config: Config,
     learn: bool,
     keep_predictions: bool = False,
+    baseline: bool = True,
     progress: Callable[[int, int], None] | None = None,
 ) -> ReplayResult:
-    """Replay ``log_`` through a fresh pipeline over ``maps`` and score every prediction."""
+    """Replay ``log_`` through a fresh pipeline over ``maps`` and score every prediction (and,
+    with ``baseline``, CVM from the same histories)."""
     pipeline = Pipeline(maps, config, learn=learn)
     tracks, keys = frames_to_tracks(log_.frames)
     number = {k: i for i, k in enumerate(keys)}
@@ -188,7 +191,13 @@ def replay(
         history=np.concatenate(hist), future=np.concatenate(fut), person=np.concatenate(person),
         t_now=np.concatenate(t_now), segment=np.zeros(sum(len(p) for p in person), dtype=np.int64), dt_s=dt,
     )
-    result = EvalResult(windows=windows, config=cfg, methods={pipeline.method: method_result(parts, stochastic)})
+    methods = {}
+    if baseline and pipeline.method != "cvm":
+        # CVM on the very same histories: the reference row of the table, as in laced eval.
+        cvm = make_predictors(["cvm"], maps, MethodOptions(radius_m=config.predict.radius_m))
+        methods.update(evaluate(cvm, windows, cfg).methods)
+    methods[pipeline.method] = method_result(parts, stochastic)
+    result = EvalResult(windows=windows, config=cfg, methods=methods)
     out.map_version_end = pipeline.map_version
     result.extra_config.update(
         replay=[str(p) for p in log_.paths], learn=pipeline.learning, frames=out.frames,

@@ -4,6 +4,8 @@ the mapping of `ZenohSettings` onto a `zenoh.Config`, and payload encodings."""
 from __future__ import annotations
 
 import json
+import time
+from collections.abc import Callable
 from typing import Any
 
 import msgspec
@@ -31,8 +33,8 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
         cfg = zenoh.Config()
     mode = z.mode or (None if z.config_file else "peer")
     listen = z.listen
-    if listen is None and not z.config_file and default_listen and mode != "client":
-        listen = [DEFAULT_LISTEN]
+    if listen is None and not z.config_file:
+        listen = [DEFAULT_LISTEN] if default_listen and mode != "client" else []
     try:
         if mode is not None:
             cfg.insert_json5("mode", json.dumps(mode))
@@ -47,11 +49,18 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
     return cfg
 
 
-def open_session(z: ZenohSettings, default_listen: bool = True) -> zenoh.Session:
-    try:
-        return zenoh.open(zenoh_config(z, default_listen))
-    except zenoh.ZError as exc:
-        raise LacedError(f"cannot open the zenoh session ({exc}); is the listen endpoint in use?") from None
+def open_session(z: ZenohSettings, default_listen: bool = True, retry_s: float = 0.0,
+                 alive: Callable[[], bool] | None = None) -> zenoh.Session:
+    """Open a session; a client whose peer is not up yet retries for ``retry_s`` seconds
+    (while ``alive()`` holds)."""
+    deadline = time.monotonic() + retry_s
+    while True:
+        try:
+            return zenoh.open(zenoh_config(z, default_listen))
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline or (alive is not None and not alive()):
+                raise LacedError(f"cannot open the zenoh session ({exc}); is the endpoint in use, or not up?") from None
+            time.sleep(0.1)
 
 
 def client_settings(endpoint: str) -> ZenohSettings:

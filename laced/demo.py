@@ -1,0 +1,196 @@
+"""`laced demo`: a real daemon, a real tracker feed and live scores, all on this machine.
+
+Starts `laced serve` as a subprocess on a free loopback port (default map, recording on),
+replays the bundled sample log into it over Zenoh at a high pace, and follows the predictions
+coming back: frames, persons, end-to-end latency (track put -> prediction received) and the
+rolling ADE/FDE of the live best trajectories against where each person really went (from the
+log). At the end the daemon is stopped with SIGTERM, leaving the MCAP recording it wrote.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+import numpy as np
+
+from laced.errors import LacedError
+from laced.keys import Keys
+from laced.mcaplog import frames_to_tracks
+from laced.messages import PredictionFrame, Status
+from laced.replay import ReplayLog, TrackTruth, publish
+from laced.transport import client_settings, open_session
+
+ROLLING = 500  # predictions in the rolling ADE/FDE
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class DemoState:
+    """What the demo has seen so far (updated by its main loop only)."""
+
+    frames_sent: int = 0
+    frames_total: int = 0
+    predictions: int = 0
+    persons: int = 0
+    latency_ms: deque = field(default_factory=lambda: deque(maxlen=2000))
+    ade: deque = field(default_factory=lambda: deque(maxlen=ROLLING))
+    fde: deque = field(default_factory=lambda: deque(maxlen=ROLLING))
+    status: Status | None = None
+    recording: str | None = None
+    log_file: str | None = None
+
+    def latency_p(self, q: float) -> float | None:
+        return float(np.percentile(self.latency_ms, q)) if self.latency_ms else None
+
+    def rolling(self) -> tuple[float | None, float | None]:
+        if not self.ade:
+            return None, None
+        return float(np.mean(self.ade)), float(np.mean(self.fde))
+
+
+def wait_for_status(session, keys: Keys, timeout_s: float, process: subprocess.Popen | None = None) -> Status:
+    """Query the daemon's status until it answers (it is up) or ``timeout_s`` passes."""
+    decoder = msgspec.json.Decoder(Status)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process is not None and process.poll() is not None:
+            raise LacedError(f"the daemon exited with code {process.returncode} before answering")
+        for reply in session.get(keys.status, timeout=1.0):
+            if reply.ok is not None:
+                return decoder.decode(reply.ok.payload.to_bytes())
+        time.sleep(0.1)
+    raise LacedError(f"the daemon did not answer {keys.status} within {timeout_s:g} s")
+
+
+def run_demo(
+    log_path: Path,
+    out_dir: Path,
+    speed: float = 60.0,
+    on_update: Callable[[DemoState], None] | None = None,
+    extra_args: list[str] | None = None,
+) -> DemoState:
+    keys = Keys()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    record_dir = out_dir / "recordings"
+    existing = set(record_dir.glob("*.mcap")) if record_dir.exists() else set()
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    log_ = ReplayLog.read([log_path])
+    tracks, keys_of = frames_to_tracks(log_.frames)
+    number = {k: i for i, k in enumerate(keys_of)}
+    state = DemoState(frames_total=len(log_.frames), log_file=str(out_dir / "serve.log"))
+    # The sample comes faster than any tracker would send it: lift the per-source frame limit.
+    rate = max(50.0, 4.0 * speed * len(log_.frames) / max(1.0, log_.frames[-1].frame.stamp_s - log_.frames[0].frame.stamp_s))
+    cmd = [
+        sys.executable, "-m", "laced", "serve", "--listen", endpoint, "--record", str(record_dir),
+        "--state-dir", str(out_dir / "state"), "--set", f"limits.max_frames_per_s={rate:.0f}", *(extra_args or []),
+    ]
+    with open(out_dir / "serve.log", "wb") as serve_log:
+        proc = subprocess.Popen(cmd, stdout=serve_log, stderr=subprocess.STDOUT)
+        session = None
+        try:
+            session = open_session(client_settings(endpoint), retry_s=30.0, alive=lambda: proc.poll() is None)
+            wait_for_status(session, keys, 30.0, proc)
+            state = _follow(session, keys, log_, speed, TrackTruth(tracks, 1.5), number, state, on_update)
+            state.status = wait_for_status(session, keys, 5.0, proc)
+        finally:
+            if session is not None:
+                session.close()
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+    new = sorted(set(record_dir.glob("*.mcap")) - existing)
+    state.recording = str(new[-1]) if new else None
+    if on_update is not None:
+        on_update(state)
+    return state
+
+
+def _follow(session, keys: Keys, log_: ReplayLog, speed: float, truth: TrackTruth, number: dict, state: DemoState,
+            on_update: Callable[[DemoState], None] | None) -> DemoState:
+    inbox: queue.Queue = queue.Queue(maxsize=10_000)
+    put_times: dict[tuple[str, float], float] = {}
+    lock = threading.Lock()
+
+    def on_prediction(sample) -> None:
+        try:
+            inbox.put_nowait((time.perf_counter(), sample.payload.to_bytes()))
+        except queue.Full:
+            pass
+
+    def on_frame(frame, t_put: float) -> None:
+        with lock:
+            put_times[(frame.source, frame.frame.stamp_s)] = t_put
+            state.frames_sent += 1
+
+    sub = session.declare_subscriber(keys.predictions_all, on_prediction)
+    sender = threading.Thread(target=publish, args=(log_, session, keys, speed), kwargs={"on_frame": on_frame}, daemon=True)
+    decoder = msgspec.json.Decoder(PredictionFrame)
+    sender.start()
+    last_update = 0.0
+    idle_since = None
+    try:
+        while True:
+            try:
+                t_recv, data = inbox.get(timeout=0.1)
+            except queue.Empty:
+                t_recv = None
+            if t_recv is not None:
+                idle_since = None
+                msg = decoder.decode(data)
+                with lock:
+                    t_put = put_times.pop((msg.source, msg.stamp_s), None)
+                if t_put is not None:
+                    state.latency_ms.append((t_recv - t_put) * 1e3)
+                state.predictions += 1
+                state.persons += len(msg.persons)
+                _score(msg, truth, number, state)
+            elif not sender.is_alive():
+                idle_since = idle_since or time.monotonic()
+                if time.monotonic() - idle_since > 1.0:
+                    break
+            now = time.monotonic()
+            if on_update is not None and now - last_update > 0.25:
+                on_update(state)
+                last_update = now
+    finally:
+        sub.undeclare()
+    return state
+
+
+def _score(msg: PredictionFrame, truth: TrackTruth, number: dict, state: DemoState) -> None:
+    """ADE/FDE at the full horizon of each person's best trajectory, where the log shows the
+    person long enough."""
+    if not msg.persons:
+        return
+    who = np.array([number.get((msg.source, p.id), -1) for p in msg.persons])
+    steps = len(msg.persons[0].trajectories[0].points)
+    future, ok = truth.future(np.maximum(who, 0), np.full(len(who), msg.stamp_s), msg.dt_s, steps)
+    ok &= who >= 0
+    for i in np.flatnonzero(ok):
+        p = msg.persons[i]
+        best = np.asarray(p.trajectories[p.best].points)
+        err = np.linalg.norm(best - future[i], axis=1)
+        state.ade.append(float(err.mean()))
+        state.fde.append(float(err[-1]))

@@ -1,0 +1,92 @@
+import numpy as np
+import pytest
+
+from laced.buffers import TrackBuffers
+from laced.observations import Observations
+from laced.tracks import Tracks, resample
+
+
+def _tracker_rows(seed=1, n_persons=25, n_frames=2500):
+    """Raw samples of a 10 Hz tracker with jittered frame times, persons entering and leaving,
+    and some tracks interrupted by gaps longer than max_gap."""
+    rng = np.random.default_rng(seed)
+    frame_t = 1e9 + np.cumsum(rng.uniform(0.08, 0.12, n_frames))
+    rows = []
+    for p in range(n_persons):
+        a, b = sorted(rng.choice(n_frames, 2, replace=False))
+        idx = np.arange(a, b)
+        if p % 3 == 0 and len(idx) > 100:
+            g = int(rng.integers(20, len(idx) - 40))
+            idx = np.concatenate([idx[:g], idx[g + int(rng.integers(5, 40)):]])
+        xy = np.cumsum(rng.normal(0, 0.1, (len(idx), 2)), axis=0) + rng.normal(0, 10, 2)
+        rows += [(frame_t[i], p, q[0], q[1]) for i, q in zip(idx, xy)]
+    rows = np.array(rows)
+    return rows[np.argsort(rows[:, 0], kind="stable")]
+
+
+def _feed(buf, rows, source=0):
+    ts, starts = np.unique(rows[:, 0], return_index=True)
+    ends = np.append(starts[1:], len(rows))
+    for t, a, b in zip(ts, starts, ends):
+        yield t, rows[a:b], buf.update(source, float(t), [str(int(x)) for x in rows[a:b, 1]], rows[a:b, 2:4])
+
+
+def _sorted(o: Observations) -> Observations:
+    return o[np.lexsort((o.xy[:, 1], o.xy[:, 0], o.t))]
+
+
+def test_online_learning_grid_equals_offline_resample():
+    rows = _tracker_rows()
+    tracks = Tracks(rows[:, 0].copy(), rows[:, 1].astype(np.int64), rows[:, 2:4].copy())
+    offline = _sorted(Observations.from_segments(resample(tracks, 1.0, 1.5)))
+    buf = TrackBuffers(1.0, 3, 1.5, 3.0, 100, ring=64)
+    online = _sorted(Observations.concatenate([ing.observations for _, _, ing in _feed(buf, rows)]))
+    assert len(online) == len(offline) > 1000
+    np.testing.assert_allclose(online.t, offline.t, atol=1e-9)
+    np.testing.assert_allclose(online.xy, offline.xy, atol=1e-9)
+    np.testing.assert_allclose(online.speed, offline.speed, atol=1e-9)
+    np.testing.assert_allclose(np.cos(online.direction - offline.direction), 1.0, atol=1e-9)
+
+
+def test_history_is_the_track_at_now_minus_j_dt():
+    rows = _tracker_rows(seed=2, n_persons=6)
+    buf = TrackBuffers(1.0, 3, 1.5, 3.0, 100, ring=64)
+    checked = 0
+    for t, frame, ing in _feed(buf, rows):
+        for pid, hist, ok in zip(ing.ids, ing.history, ing.predictable):
+            mine = rows[rows[:, 1] == int(pid)]
+            mine = mine[mine[:, 0] <= t]
+            # the current piece of this person: back to the last gap longer than max_gap
+            gaps = np.flatnonzero(np.diff(mine[:, 0]) > 1.5)
+            piece = mine[gaps[-1] + 1:] if len(gaps) else mine
+            q = t - np.arange(3, -1, -1)
+            inside = q >= piece[0, 0]
+            want = np.column_stack([np.interp(q, piece[:, 0], piece[:, 2]), np.interp(q, piece[:, 0], piece[:, 3])])
+            np.testing.assert_allclose(hist[inside], want[inside], atol=1e-9)
+            assert np.isnan(hist[~inside]).all()
+            assert ok == inside[-2:].all()
+            checked += 1
+    assert checked > 1000
+
+
+def test_expiry_limits_and_stale_samples():
+    buf = TrackBuffers(1.0, 3, 1.5, timeout_s=3.0, max_persons=2)
+    xy = np.zeros((3, 2))
+    ing = buf.update(0, 100.0, ["a", "b", "c"], xy)
+    assert ing.ids == ["a", "b"] and ing.rejected["persons_limit"] == 1 and buf.n_tracked == 2
+    ing = buf.update(0, 100.0, ["a"], xy[:1])
+    assert ing.ids == [] and ing.rejected["stale_sample"] == 1
+    ing = buf.update(0, 101.0, ["a", "a"], np.array([[0.0, 0.0], [1.0, 0.0]]))
+    assert ing.ids == ["a"] and ing.rejected["duplicate_person"] == 1
+    np.testing.assert_allclose(ing.history[0, -2:], [[0, 0], [1, 0]])
+    # b has not been seen for more than 3 s of its source's time: forgotten, the slot reused
+    ing = buf.update(0, 103.5, ["c"], xy[:1])
+    assert ing.ids == ["c"] and buf.n_tracked == 2
+    # another source's clock does not expire source 0's persons
+    buf.update(1, 200.0, [], np.zeros((0, 2)))
+    assert buf.n_tracked == 2
+
+
+def test_invalid_settings_are_named():
+    with pytest.raises(ValueError, match="dt_s=0"):
+        TrackBuffers(0, 3, 1.5, 3.0, 10)

@@ -1,0 +1,70 @@
+import json
+import tomllib
+
+import pytest
+from typer.testing import CliRunner
+
+from laced.cli import app
+from laced.config import Config, load_config, parse_assignment, to_toml, with_overrides
+from laced.errors import LacedError
+from laced.transport import zenoh_config
+
+runner = CliRunner()
+
+
+def test_defaults_file_and_overrides(tmp_path):
+    f = tmp_path / "laced.toml"
+    f.write_text('site = "mall"\n[limits]\nmax_persons = 300\n[learn]\nenabled = false\n')
+    cfg = load_config(f, {"limits.max_persons": 400, "predict.horizon_s": None})
+    assert cfg.site == "mall" and cfg.limits.max_persons == 400 and not cfg.learn.enabled
+    assert cfg.predict.horizon_s == 20.0 and cfg.limits.track_timeout_s == 3.0
+    assert with_overrides(cfg, {"predict.seed": 7}).predict.seed == 7
+
+
+def test_printed_toml_reads_back_to_the_same_config():
+    cfg = load_config(None, {"zenoh.connect": ["tcp/127.0.0.1:7000"], "learn.half_life_s": 3600.0})
+    text = to_toml(cfg)
+    assert "# observations farther than this from every centre are pooled (m)" in text
+    from msgspec import convert
+
+    assert convert(tomllib.loads(text), Config) == cfg
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"limits.max_persons": 0}, "$.limits.max_persons"),
+        ({"limits.nonsense": 1}, "unknown field `nonsense`"),
+        ({"site": "a/b"}, "one Zenoh key chunk"),
+        ({"zenoh.mode": "satellite"}, "$.zenoh.mode"),
+    ],
+)
+def test_bad_settings_name_the_field(overrides, message):
+    with pytest.raises(LacedError) as info:
+        load_config(None, overrides)
+    assert message in str(info.value)
+
+
+def test_set_values_and_config_show(tmp_path):
+    assert parse_assignment("learn.enabled=false") == ("learn.enabled", False)
+    assert parse_assignment("predict.method=cvm") == ("predict.method", "cvm")
+    r = runner.invoke(app, ["config", "show", "--set", "limits.max_persons=12"])
+    assert r.exit_code == 0, r.output
+    assert tomllib.loads(r.output)["limits"]["max_persons"] == 12
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[limits\n")
+    r = runner.invoke(app, ["config", "show", "--config", str(bad)])
+    assert r.exit_code == 2 and "not valid TOML" in r.output
+
+
+def test_zenoh_config_defaults_to_a_loopback_peer_without_multicast():
+    def get(cfg, key):
+        return json.loads(cfg.get_json(key))
+
+    z = zenoh_config(Config().zenoh)
+    assert get(z, "mode") == "peer"
+    assert get(z, "listen/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert get(z, "scouting/multicast/enabled") is False
+    c = zenoh_config(load_config(None, {"zenoh.mode": "client", "zenoh.connect": ["tcp/127.0.0.1:9"]}).zenoh)
+    assert get(c, "mode") == "client" and get(c, "connect/endpoints") == ["tcp/127.0.0.1:9"]
+    assert get(c, "listen/endpoints") == []

@@ -1,0 +1,204 @@
+"""The daemon as users run it: `laced serve` in a subprocess, driven over real Zenoh sessions on
+127.0.0.1 from this process, then stopped and its recording replayed."""
+
+import json
+import signal
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import jsonschema
+import msgspec
+import pytest
+from typer.testing import CliRunner
+
+from laced import mapfile
+from laced.cli import app
+from laced.mcaplog import LogContents, read_log
+from laced.messages import MapSummary, PredictionFrame
+from laced.replay import ReplayLog, config_for, replay
+from tests.daemon_proc import Daemon
+from tests.walkers import walker_frames
+
+SCHEMAS = Path(__file__).resolve().parents[1] / "schemas"
+SETTINGS = ["--set", "predict.horizon_s=6", "--set", "predict.samples=3"]
+runner = CliRunner()
+
+
+def drive(d: Daemon, feeds: dict[str, tuple[list, str]], pause_s: float = 0.004):
+    """Publish each source's frames (interleaved) and collect the predictions that come back."""
+    got = defaultdict(list)
+    sub = d.session.declare_subscriber(
+        d.keys.predictions_all, lambda s: got[str(s.key_expr).rsplit("/", 1)[1]].append((str(s.encoding), s.payload.to_bytes()))
+    )
+    pubs = {src: d.session.declare_publisher(d.keys.tracks(src)) for src in feeds}
+    deadline = time.monotonic() + 10
+    while not all(p.matching_status.matching for p in pubs.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)  # let the daemon learn about our subscriber before its first prediction
+    longest = max(len(frames) for frames, _ in feeds.values())
+    for k in range(longest):
+        for src, (frames, encoding) in feeds.items():
+            if k < len(frames):
+                enc = msgspec.msgpack.encode if encoding == "application/msgpack" else msgspec.json.encode
+                pubs[src].put(enc(frames[k]), encoding=encoding)
+        time.sleep(pause_s)
+    return got, sub, pubs
+
+
+def wait_until(fn, timeout_s=10.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if fn():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("served")
+    d = Daemon(tmp, "--no-learn", *SETTINGS)
+    try:
+        feeds = {
+            "cam1": (walker_frames(seed=1), "application/json"),
+            "cam2": (walker_frames(seed=2, n_persons=6), "application/msgpack"),
+        }
+        got, sub, pubs = drive(d, feeds)
+        d.session.put(d.keys.tracks("cam1"), b'{"stamp_s": 1.4e9, "persons": [{"id": 1, "x_m": "left", "y_m": 0}]}')
+        d.session.put(d.keys.tracks("cam1"), b"x" * 2_000_000)
+        assert wait_until(lambda: d.status().predictions_out == sum(len(v) for v in got.values())
+                          and sum(d.status().rejected.values()) >= 2)
+        status = d.status()
+        summary = [r.ok.payload.to_bytes() for r in d.session.get(d.keys.map, timeout=5) if r.ok]
+        map_bytes = [r.ok.payload.to_bytes() for r in d.session.get(d.keys.map + "?format=lace", timeout=10) if r.ok]
+        alive = [str(r.ok.key_expr) for r in d.session.liveliness().get(d.keys.alive_all, timeout=5) if r.ok]
+        sub.undeclare()
+        code, took = d.terminate(signal.SIGTERM)
+        yield dict(d=d, feeds=feeds, got=got, status=status, summary=summary, map_bytes=map_bytes, alive=alive,
+                   code=code, took=took)
+    finally:
+        d.close()
+
+
+def test_tracks_in_schema_valid_predictions_out(served):
+    schema = json.loads((SCHEMAS / "laced.PredictionFrame.schema.json").read_text())
+    cam1 = served["got"]["cam1"]
+    assert len(cam1) > 200
+    for enc, data in cam1:
+        assert enc.startswith("application/json")
+        jsonschema.validate(json.loads(data), schema)
+    frame = msgspec.json.decode(cam1[-1][1], type=PredictionFrame)
+    assert frame.source == "cam1" and frame.horizon_s == 6.0 and frame.dt_s == 1.0
+    person = frame.persons[0]
+    assert len(person.trajectories) == 3 and len(person.trajectories[0].points) == 6
+    assert person.best == 0 and abs(sum(t.probability for t in person.trajectories) - 1) < 1e-5
+    assert any(p.on_map and p.laminar_dominance is not None for p in frame.persons)
+
+
+def test_msgpack_tracks_get_msgpack_predictions(served):
+    cam2 = served["got"]["cam2"]
+    assert cam2 and all(enc.startswith("application/msgpack") for enc, _ in cam2)
+    frame = msgspec.msgpack.decode(cam2[0][1], type=PredictionFrame)
+    assert frame.source == "cam2"
+
+
+def test_status_map_and_liveliness_answer(served):
+    s, d = served["status"], served["d"]
+    assert s.frames_dropped == 0 and s.learning is False
+    assert s.frames_in == sum(len(f) for f, _ in served["feeds"].values()) + 2
+    assert s.rejected == {"invalid": 1, "payload_too_large": 1}
+    assert "x_m" in s.last_rejection
+    assert s.predictions_out == sum(len(v) for v in served["got"].values())
+    assert s.latency.count > 0 and s.latency.p50_ms > 0
+    assert s.recorder_file and s.recorder_file.endswith(".mcap")
+    assert s.map_source.startswith("bundled default map")
+    summary = msgspec.json.decode(served["summary"][0], type=MapSummary)
+    assert summary.kind == "lace" and summary.clusters == 500 and summary.has_running_sums
+    served_map = mapfile.from_bytes(served["map_bytes"][0])
+    assert served_map.n_clusters_ == 500 and served_map.version_ == summary.version
+    assert served["alive"] == [d.keys.alive(s.instance)]
+
+
+def test_sigterm_leaves_a_readable_mcap_and_a_loadable_snapshot(served):
+    d = served["d"]
+    assert served["code"] == 0 and served["took"] < 2.0, d.log_text()
+    (rec,) = d.recordings()
+    contents = LogContents({}, {})
+    kinds = defaultdict(int)
+    for m in read_log(rec, contents):
+        kinds[m.schema] += 1
+    assert not contents.truncated
+    assert kinds["laced.TrackFrame"] == sum(len(f) for f, _ in served["feeds"].values())
+    assert kinds["laced.PredictionFrame"] == served["status"].predictions_out
+    assert kinds["foxglove.SceneUpdate"] == kinds["laced.TrackFrame"] and kinds["laced.MapEvent"] == 1  # the snapshot
+    (snap,) = d.state_dir.glob("snapshot-*.lace")
+    assert mapfile.load(snap).n_clusters_ == 500
+    assert "snapshot" in d.log_text() and "stopped" in d.log_text()
+
+
+def test_replay_reproduces_the_published_predictions(served):
+    d = served["d"]
+    (rec,) = d.recordings()
+    log_ = ReplayLog.read([rec])
+    cfg = config_for(log_)
+    assert cfg.predict.samples == 3 and not cfg.learn.enabled
+    out = replay(log_, {"lace": log_.start_map()}, cfg, learn=False, keep_predictions=True)
+    by_source = defaultdict(list)
+    for p in out.predictions:
+        by_source[p.source].append(p)
+    assert [data for _, data in served["got"]["cam1"]] == [msgspec.json.encode(p) for p in by_source["cam1"]]
+    assert [data for _, data in served["got"]["cam2"]] == [msgspec.msgpack.encode(p) for p in by_source["cam2"]]
+    assert out.to_json()["windows"] > 100
+    r = runner.invoke(app, ["replay", str(rec), "--json", str(d.tmp / "replay.json")])
+    assert r.exit_code == 0, r.output
+    assert "LaCE-LHMP" in r.output and "CVM" in r.output and "learning off" in r.output
+    result = json.loads((d.tmp / "replay.json").read_text())
+    assert set(result) == {"windows", "persons", "horizons_s", "methods", "config"}
+    assert result["horizons_s"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0] and result["methods"]["lace"]["ade"][-1] > 0
+
+
+def test_learning_daemon_killed_hard_loses_at_most_about_a_second(tmp_path):
+    d = Daemon(tmp_path, "--learn", *SETTINGS, "--set", "learn.batch_observations=20",
+               "--set", "record.flush_interval_s=0.2")
+    try:
+        frames = walker_frames(seed=3, n_persons=20)
+        got, sub, _ = drive(d, {"cam": (frames, "application/json")}, pause_s=0.01)
+        assert wait_until(lambda: d.status().predictions_out == len(got["cam"]))
+        status = d.status()
+        assert status.refinement_batches > 0 and status.map_version > d.first_status.map_version
+        time.sleep(1.0)  # a killed daemon may lose the last flush interval (0.2 s here), no more
+        code, _ = d.terminate(signal.SIGKILL)
+        assert code == -signal.SIGKILL
+        (rec,) = d.recordings()
+        log_ = ReplayLog.read([rec])
+        assert log_.contents.truncated and len(log_.frames) == len(frames)
+        # online refinement depends on the data only: replaying with learning on gives the same
+        # predictions, map versions included
+        out = replay(log_, {"lace": log_.start_map()}, config_for(log_), learn=True, keep_predictions=True)
+        assert [data for _, data in got["cam"]] == [msgspec.json.encode(p) for p in out.predictions]
+        assert out.map_version_end == status.map_version
+    finally:
+        d.close()
+
+
+def test_newest_valid_snapshot_wins_over_the_map_and_corrupt_ones_are_skipped(served, tmp_path, caplog):
+    from laced.config import load_config
+    from laced.resources import default_map
+    from laced.service import load_serving_maps
+
+    served_file = tmp_path / "served.lace"
+    served_file.write_bytes(served["map_bytes"][0])  # the map queryable's bytes are a map file
+    assert runner.invoke(app, ["info", str(served_file)]).exit_code == 0
+    state = tmp_path / "state"
+    state.mkdir()
+    model = mapfile.load(default_map())
+    model.version_ = 41
+    mapfile.save(model, state / "snapshot-000000000000001-v000000041.lace")
+    (state / "snapshot-000000000000002-v000000042.lace").write_bytes(b"PK\x03\x04 cut short")
+    cfg = load_config(None, {"maps": [str(served_file)], "snapshot.state_dir": str(state)})
+    maps, source = load_serving_maps(cfg)
+    assert maps["lace"].version_ == 41 and source.endswith("v000000041.lace")
+    assert "skipping snapshot" in caplog.text and "v000000042" in caplog.text
+    maps, source = load_serving_maps(load_config(None, {"maps": [str(served_file)]}))
+    assert source == str(served_file) and maps["lace"].n_clusters_ == 500

@@ -1,0 +1,102 @@
+import io
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from laced import schemas
+from laced.cli import app
+from laced.datasets import load_tracks
+from laced.errors import DataError
+from laced.foxglove import scene_update
+from laced.framing import frames_from_tracks, write_track_log
+from laced.mcaplog import LogContents, read_log, read_track_frames
+from laced.resources import sample_log
+from laced.tracks import Tracks
+from tests.test_cli import write_csv
+from tests.synthetic import l_corridor_tracks
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+def test_frames_interpolate_each_person_at_the_frame_times():
+    tracks = Tracks(np.array([0.0, 1.0, 2.0, 0.5, 1.5]), np.array([1, 1, 1, 2, 2]),
+                    np.array([[0, 0], [1, 0], [2, 0], [0, 0], [0, 2.0]]))
+    frames = list(frames_from_tracks(tracks, rate_hz=4.0))
+    assert [f.stamp_s for f in frames] == [k / 4 for k in range(9)]
+    at_1 = {p.id: (p.x_m, p.y_m) for p in frames[4].persons}
+    assert at_1 == {"1": (1.0, 0.0), "2": (0.0, 1.0)}
+    assert [p.id for p in frames[0].persons] == ["1"]
+
+
+def test_converter_tool_writes_a_log_that_reads_back(tmp_path):
+    csv = write_csv(tmp_path / "c.csv", l_corridor_tracks(n_persons=5, seed=0))
+    out = tmp_path / "c.mcap"
+    r = subprocess.run([sys.executable, str(ROOT / "tools" / "csv_to_mcap.py"), str(csv), "-o", str(out), "--rate", "10"],
+                       capture_output=True, text=True, check=True)
+    assert "frames at 10 Hz from 5 persons" in r.stdout
+    frames = read_track_frames(out)
+    assert len(frames) > 300 and frames[0].source == "tracker"
+    assert [f.sequence for f in frames] == list(range(len(frames)))
+    raw = load_tracks([csv])
+    assert abs(frames[0].frame.stamp_s - raw.t.min()) < 0.1
+
+
+def test_log_schemas_are_the_wire_schemas_and_a_cut_file_reads_to_the_last_chunk(tmp_path):
+    frames = list(frames_from_tracks(l_corridor_tracks(n_persons=8, seed=1), rate_hz=10.0))
+    path = tmp_path / "x.mcap"
+    n = write_track_log(frames, path, chunk_bytes=2048)
+    full = read_track_frames(path)
+    assert len(full) == n
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        (schema,) = summary.schemas.values()
+        assert schema.encoding == "jsonschema" and schema.name == "laced.TrackFrame"
+        assert json.loads(schema.data) == schemas.generate_one("laced.TrackFrame")
+        assert {c.message_encoding for c in summary.channels.values()} == {"json"}
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    contents = LogContents({}, {})
+    part = read_track_frames(cut, contents)
+    assert contents.truncated and 0.4 * n < len(part) < 0.75 * n
+    assert [f.frame for f in part] == [f.frame for f in full[: len(part)]]
+    garbage = tmp_path / "g.mcap"
+    garbage.write_bytes(b"not an mcap file at all")
+    with pytest.raises(DataError, match="not a readable MCAP"):
+        list(read_log(garbage))
+
+
+def test_eval_accepts_an_mcap_track_log():
+    r = runner.invoke(app, ["eval", str(sample_log()), "--seeds", "1", "--samples", "2", "--horizon", "10"])
+    assert r.exit_code == 0, r.output
+    assert "LaCE-LHMP" in r.output and "windows" in r.output
+
+
+def test_scene_update_is_valid_foxglove_json():
+    from laced.messages import PersonPrediction, PredictionFrame, Trajectory
+
+    frames = list(frames_from_tracks(l_corridor_tracks(n_persons=2, seed=1), rate_hz=1.0))
+    tf = frames[5]
+    pf = PredictionFrame(
+        stamp_s=tf.stamp_s, frame_id="map", map_version=1, dt_s=1.0, horizon_s=2.0,
+        persons=[PersonPrediction(id=tf.persons[0].id, on_map=True, laminar_dominance=0.5, best=0,
+                                  trajectories=[Trajectory(points=[(1.0, 2.0), (2.0, 3.0)], log_prob=-1.0, probability=1.0)])],
+    )
+    import msgspec
+
+    doc = json.loads(msgspec.json.encode(scene_update("cam", tf, pf, np.zeros((1, 4, 2)))))
+    jsonschema.validate(doc, schemas.generate_one("foxglove.SceneUpdate"))
+    entity = doc["entities"][0]
+    assert entity["id"] == f"cam/{tf.persons[0].id}" and len(entity["lines"]) == 2
+    assert entity["lines"][1]["points"][1] == {"x": 1.0, "y": 2.0, "z": 0.0}
+    assert {"arrows", "cubes", "cylinders", "triangles", "texts", "models", "metadata"} <= set(entity)

@@ -1,0 +1,46 @@
+import copy
+
+import numpy as np
+
+from laced.lace_map import LaceMap
+from laced.observations import Observations
+from laced.refine import OnlineRefiner, RefineSettings
+from laced.tracks import resample
+from tests.synthetic import flow_with_noise, l_corridor_tracks
+
+
+def test_batches_without_growth_equal_one_partial_fit(corridor_map, corridor_tracks):
+    more = Observations.from_segments(resample(l_corridor_tracks(n_persons=30, seed=5, t0=2e9)))
+    online, batch = copy.deepcopy(corridor_map), copy.deepcopy(corridor_map)
+    refiner = OnlineRefiner(online, RefineSettings(batch_observations=97, growth=False))
+    events = []
+    for lo in range(0, len(more), 41):
+        events += refiner.add(more[lo : lo + 41])
+    events += refiner.flush()
+    batch.partial_fit(more)
+    np.testing.assert_allclose(online.laminar_, batch.laminar_, atol=1e-12)
+    np.testing.assert_allclose(online.kl_, batch.kl_, atol=1e-9)
+    assert refiner.learned == len(more[corridor_map.bounds_.contains(more.xy)])
+    assert [e.map_version for e in events] == list(range(corridor_map.version_ + 1, online.version_ + 1))
+    assert online.version_ - corridor_map.version_ == refiner.batches == len(events)
+
+
+def test_growth_adds_clusters_where_the_map_has_never_been(corridor_map):
+    model = copy.deepcopy(corridor_map)
+    k0 = model.n_clusters_
+    far = flow_with_noise(400, noise_share=0.0, seed=3, centre=(60.0, -40.0))
+    far = Observations(far.t + 3e9, far.xy, far.speed, far.direction)
+    refiner = OnlineRefiner(model, RefineSettings(batch_observations=50, growth_radius_m=2.0, growth_min_observations=50))
+    events = [e for lo in range(0, len(far), 40) for e in refiner.add(far[lo : lo + 40])] + refiner.flush()
+    grown = [e for e in events if type(e).__name__ == "GrowEvent"]
+    assert grown and model.n_clusters_ > k0 == len(corridor_map.cluster_centers_)
+    new = model.cluster_centers_[k0:]
+    assert np.all(np.linalg.norm(new - [60.0, -40.0], axis=1) < 3.0)
+    assert model.bounds_.contains(np.array([60.0, -40.0]))
+    # the new clusters learned the flow there (east, 1.2 m/s) and predictions can use them
+    labels, dist = model.assign(np.array([[60.0, -40.0]]))
+    assert dist[0] < 2.0 and model.n_obs_[labels[0]] > 0
+    lam = model.laminar_[labels[0]]
+    speed_bin, direction_bin = np.unravel_index(np.argmax(lam), lam.shape)
+    assert direction_bin in (0, 35) and 5 <= speed_bin <= 6
+    assert refiner.learned + refiner.pooled == len(far)
