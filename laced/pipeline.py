@@ -134,7 +134,20 @@ class Pipeline:
         return out
 
     def learn(self, obs: Observations) -> list[MapEvent]:
-        return self.refiner.add(obs) if self.refiner is not None and len(obs) else []
+        """Refine the map with a frame's observations; when that changed the map, rebuild the
+        predictor's tables now (between frames) rather than on the next frame's clock."""
+        if self.refiner is None or not len(obs):
+            return []
+        events = self.refiner.add(obs)
+        if events:
+            self._warm_up()
+        return events
+
+    def _warm_up(self) -> None:
+        """A throw-away prediction (its own generator: the frames' draws are untouched), so that
+        tables derived lazily from the map are fresh before the next frame arrives."""
+        xy = np.array([[[0.0, 0.0], [self.dt_s, 0.0]]])
+        self.predictor.predict(History(xy, self.dt_s), 1, 1, np.random.default_rng(0))
 
     def flush(self) -> list[MapEvent]:
         return self.refiner.flush() if self.refiner is not None else []

@@ -10,10 +10,12 @@ snapshot, finish the MCAP file, close the Zenoh session.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -38,6 +40,7 @@ from laced.recorder import Recorder
 log = logging.getLogger(__name__)
 
 SNAPSHOT_GLOB = "snapshot-*.lace"
+GIL_SWITCH_S = 0.0005
 STOP_TIMEOUT_S = 1.5  # of the 2 s a service manager waits after SIGTERM
 _QUERY_SLOTS = 64  # inbox room kept for queries beyond limits.queue_frames
 
@@ -170,6 +173,11 @@ class Service:
             k.predictions_all, "on" if self.pipeline.learning else "off", self.pipeline.method,
         )
         self._next_snapshot = time.monotonic() + cfg.snapshot.interval_s
+        # Long-lived objects (modules, the maps) leave the collector's view: a full collection
+        # over them would stall a frame by tens of milliseconds. Threads hand over the GIL more
+        # often than the 5 ms default so the recorder never holds up a frame for long.
+        gc.freeze()
+        sys.setswitchinterval(GIL_SWITCH_S)
         return self
 
     def run(self) -> None:

@@ -6,6 +6,13 @@ Data: every atc-1024 file, middle area (-25,0,-10,15), when ../shared is present
 bundled sample (said in the output as "data"). Targets on the 2-core development machine:
 build_s <= 5 (K = 500, about 137k observations, clustering included), load_s <= 0.05,
 predict_1000x5x20_s <= 0.05, partial_fit_obs_per_s >= 200k (batches of 1000).
+
+Daemon figures (``daemon``; skip with --no-daemon): `laced serve` as a second process on a free
+loopback port (bundled default map, learning and recording on, 5 samples, 20 s horizon), fed by
+this process over Zenoh with synthetic walkers inside the map's area. Targets: end-to-end
+latency from track put to prediction received with 50 persons per frame at 10 Hz p50 <= 5 ms,
+p99 <= 20 ms; 200 persons at 10 Hz for 60 s with no frame dropped, the daemon under one core
+(cpu_percent < 100) and refinement keeping up (observations learned ~ observations made).
 """
 
 from __future__ import annotations
@@ -50,6 +57,8 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="also write the figures to this file")
     ap.add_argument("--atc", type=Path, default=DEFAULT_ATC)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--daemon", action=argparse.BooleanOptionalAction, default=True, help="measure laced serve too")
+    ap.add_argument("--daemon-seconds", type=float, default=60.0, help="length of the 200-person run (s)")
     args = ap.parse_args()
 
     files = sorted(args.atc.glob("atc-1024-*.csv")) if args.atc.is_dir() else []
@@ -88,6 +97,10 @@ def main() -> None:
         partial_fit_batch=1000,
         partial_fit_observations=sum(len(b) for b in batches),
     )
+    if args.daemon:
+        from daemon_bench import daemon_figures
+
+        figures["daemon"] = daemon_figures(args.daemon_seconds)
     text = json.dumps(figures, indent=1)
     print(text)
     if args.json:

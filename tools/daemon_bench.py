@@ -1,0 +1,158 @@
+"""Daemon figures for tools/bench.py: `laced serve` in its own process, driven over Zenoh on
+loopback by this one (see bench.py for the targets)."""
+
+from __future__ import annotations
+
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import psutil
+
+from laced.demo import free_port, wait_for_status
+from laced.keys import Keys
+from laced.messages import PersonObservation, TrackFrame
+from laced.transport import client_settings, open_session
+
+AREA = (-24.0, -1.0, -9.0, 14.0)  # inside the bundled map's middle area
+
+
+class Walkers:
+    """``n`` persons walking at 1-1.5 m/s, turning back at the edges of AREA."""
+
+    def __init__(self, n: int, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        self.xy = np.column_stack([rng.uniform(AREA[0], AREA[1], n), rng.uniform(AREA[2], AREA[3], n)])
+        heading = rng.uniform(0, 2 * np.pi, n)
+        self.v = rng.uniform(1.0, 1.5, n)[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+        self.ids = [f"w{i}" for i in range(n)]
+
+    def step(self, dt: float) -> np.ndarray:
+        self.xy += self.v * dt
+        for j, (lo, hi) in enumerate(((AREA[0], AREA[1]), (AREA[2], AREA[3]))):
+            out = (self.xy[:, j] < lo) | (self.xy[:, j] > hi)
+            self.v[out, j] *= -1
+            self.xy[:, j] = np.clip(self.xy[:, j], lo, hi)
+        return self.xy
+
+
+def _run(session, keys: Keys, proc: psutil.Process, n_persons: int, rate_hz: float, seconds: float, warmup_s: float) -> dict:
+    walkers = Walkers(n_persons)
+    enc = msgspec.json.Encoder()
+    sent: dict[float, float] = {}
+    received: dict[float, float] = {}
+    lock = threading.Lock()
+
+    def on_prediction(sample) -> None:
+        t = time.perf_counter()
+        stamp = msgspec.json.decode(sample.payload.to_bytes())["stamp_s"]
+        with lock:
+            received[stamp] = t
+
+    sub = session.declare_subscriber(keys.predictions("bench"), on_prediction)
+    pub = session.declare_publisher(keys.tracks("bench"))
+    while not pub.matching_status.matching:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    t0_data = time.time()
+    n_frames = int(seconds * rate_hz)
+    cpu0, wall0 = None, None
+    start = time.perf_counter()
+    for k in range(n_frames):
+        due = start + k / rate_hz
+        delay = due - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        if cpu0 is None and k / rate_hz >= warmup_s:
+            c = proc.cpu_times()
+            cpu0, wall0 = c.user + c.system, time.perf_counter()
+        xy = walkers.step(1.0 / rate_hz)
+        stamp = round(t0_data + k / rate_hz, 3)
+        frame = TrackFrame(stamp_s=stamp, persons=[PersonObservation(id=i, x_m=float(x), y_m=float(y)) for i, (x, y) in zip(walkers.ids, xy)])
+        data = enc.encode(frame)
+        t_put = time.perf_counter()
+        pub.put(data, encoding="application/json")
+        sent[stamp] = t_put
+    time.sleep(1.0)
+    c = proc.cpu_times()
+    cpu_s, wall_s = c.user + c.system - cpu0, time.perf_counter() - 1.0 - wall0
+    sub.undeclare()
+    pub.undeclare()
+    warm = sorted(sent)[int(warmup_s * rate_hz):]
+    lat = np.array([(received[s] - sent[s]) * 1e3 for s in warm if s in received])
+    return {
+        "persons": n_persons,
+        "rate_hz": rate_hz,
+        "seconds": seconds,
+        "frames_sent": n_frames,
+        "predictions_received": len(received),
+        "latency_ms_p50": round(float(np.percentile(lat, 50)), 2) if len(lat) else None,
+        "latency_ms_p99": round(float(np.percentile(lat, 99)), 2) if len(lat) else None,
+        "latency_ms_max": round(float(lat.max()), 2) if len(lat) else None,
+        "daemon_cpu_percent": round(100 * cpu_s / wall_s, 1),
+        "daemon_rss_mb": round(proc.memory_info().rss / 2**20, 1),
+        "frame_payload_bytes": len(data),
+    }
+
+
+def daemon_figures(seconds: float = 60.0, record: bool = True) -> dict:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    keys = Keys()
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "laced", "serve", "--listen", endpoint, "--state-dir", str(Path(tmp) / "state"), "--learn"]
+        if record:
+            cmd += ["--record", str(Path(tmp) / "rec")]
+        log = open(Path(tmp) / "serve.log", "wb")
+        daemon = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        session = open_session(client_settings(endpoint), retry_s=30.0, alive=lambda: daemon.poll() is None)
+        try:
+            wait_for_status(session, keys, 30.0, daemon)
+            proc = psutil.Process(daemon.pid)
+            small = _run(session, keys, proc, 50, 10.0, 20.0, 2.0)
+            s0 = wait_for_status(session, keys, 5.0, daemon)
+            small.update(daemon_latency_ms_p50=s0.latency.p50_ms, daemon_latency_ms_p99=s0.latency.p99_ms)
+            large = _run(session, keys, proc, 200, 10.0, seconds, 2.0)
+            s1 = wait_for_status(session, keys, 5.0, daemon)
+        finally:
+            session.close()
+            daemon.terminate()
+            daemon.wait(10)
+            log.close()
+        rec = sorted((Path(tmp) / "rec").glob("*.mcap"))
+        rec_bytes = sum(p.stat().st_size for p in rec)
+    # Each walker makes one dt = 1 s grid observation per second of data.
+    made = 200 * seconds
+    learned = s1.observations_learned - s0.observations_learned
+    large.update(
+        frames_dropped=s1.frames_dropped - s0.frames_dropped,
+        frames_rejected=sum(s1.rejected.values()) - sum(s0.rejected.values()),
+        observations_made=int(made),
+        observations_learned=learned,
+        observations_pooled=s1.observations_pooled,
+        refinement_batches=s1.refinement_batches - s0.refinement_batches,
+        map_version=s1.map_version,
+        map_clusters=s1.map_clusters,
+        recorder_dropped=s1.recorder_dropped,
+        daemon_latency_ms_p50=s1.latency.p50_ms,
+        daemon_latency_ms_p99=s1.latency.p99_ms,
+        recorded_mb=round(rec_bytes / 2**20, 1),
+    )
+    return {
+        "setup": "laced serve subprocess on 127.0.0.1 (default map, learning + recording on, 5 samples, 20 s horizon), "
+                 "one publisher/subscriber session in the bench process; synthetic walkers in the map area",
+        "latency_50_persons": small,
+        "sustained_200_persons": large,
+    }
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(daemon_figures(float(sys.argv[1]) if len(sys.argv) > 1 else 60.0, "--no-record" not in sys.argv), indent=1))
