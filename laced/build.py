@@ -6,6 +6,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from laced.cliff_map import CliffMap
 from laced.datasets import load_tracks
 from laced.errors import DataError
 from laced.geometry import Bounds
@@ -50,5 +51,38 @@ def build_lace_map(paths: Sequence[str | Path], opts: BuildOptions = BuildOption
         sigma_speed_m_s=opts.sigma_speed_m_s,
         half_life_s=opts.half_life_s,
         random_state=opts.seed,
+    )
+    return model.fit(obs, sources=tuple(str(p) for p in paths))
+
+
+# ---- CLiFF-map (issue 5)
+@dataclass(frozen=True)
+class CliffBuildOptions:
+    grid_spacing_m: float = 1.0
+    radius_m: float = 1.0
+    bounds: Bounds | None = None
+    dt_s: float = 1.0
+    max_gap_s: float = 1.5
+    bandwidth_direction_deg: float = 20.0
+    bandwidth_speed_m_s: float = 0.3
+    min_speed_m_s: float = 0.1
+
+
+def build_cliff_map(
+    paths: Sequence[str | Path], opts: CliffBuildOptions = CliffBuildOptions(), stage: Stage | None = None
+) -> CliffMap:
+    """Build a CLiFF-map from track files (`laced build --kind cliff`)."""
+    stage = stage or (lambda _: None)
+    stage("reading and resampling tracks")
+    obs = observations_from_files(paths, opts.dt_s, opts.max_gap_s)
+    stage(f"mean shift and EM on {len(obs):,} observations")
+    model = CliffMap(
+        grid_spacing_m=opts.grid_spacing_m,
+        radius_m=opts.radius_m,
+        dt_s=opts.dt_s,
+        bounds=None if opts.bounds is None else tuple(opts.bounds),
+        bandwidth_direction_deg=opts.bandwidth_direction_deg,
+        bandwidth_speed_m_s=opts.bandwidth_speed_m_s,
+        min_speed_m_s=opts.min_speed_m_s,
     )
     return model.fit(obs, sources=tuple(str(p) for p in paths))

@@ -78,10 +78,17 @@ def build(
     sigma_speed: Annotated[float, typer.Option(help="Measurement model speed sigma (m/s).")] = 0.3,
     half_life: Annotated[Optional[float], typer.Option(help="Forgetting half-life for later refinement (s of data time).")] = None,
     compact: Annotated[bool, typer.Option(help="Store tables as float32, deflated (smaller file).")] = False,
+    kind: Annotated[str, typer.Option(help="Map kind: lace (K-means clusters) or cliff (CLiFF-map on a grid).")] = "lace",
+    grid: Annotated[float, typer.Option(help="cliff: grid spacing (m).")] = 1.0,
+    radius: Annotated[float, typer.Option(help="cliff: a grid location uses the observations within this radius (m).")] = 1.0,
 ) -> None:
-    """Build a LaCE map of dynamics from person tracks."""
+    """Build a map of dynamics from person tracks: LaCE (default) or CLiFF (--kind cliff)."""
     from laced.build import BuildOptions, build_lace_map
 
+    if kind == "cliff":
+        return _build_cliff(tracks, output, bounds, dt, max_gap, grid, radius, compact)
+    if kind != "lace":
+        raise LacedError(f"unknown map kind {kind!r}; choose lace or cliff")
     opts = BuildOptions(clusters, _bounds(bounds), dt, max_gap, seed, sigma_direction, sigma_speed, half_life)
     with err_console.status("building map") as status:
         model = build_lace_map(_default_tracks(tracks, "train"), opts, stage=status.update)
@@ -90,6 +97,20 @@ def build(
     console.print(
         f"wrote {output}: {s['clusters']} clusters from {s['observations']:,} observations, "
         f"KL median {s['kl_nats']['median']:.3f} nats"
+    )
+
+
+def _build_cliff(tracks, output, bounds, dt, max_gap, grid, radius, compact) -> None:
+    from laced.build import CliffBuildOptions, build_cliff_map
+
+    opts = CliffBuildOptions(grid_spacing_m=grid, radius_m=radius, bounds=_bounds(bounds), dt_s=dt, max_gap_s=max_gap)
+    with err_console.status("building CLiFF-map") as status:
+        model = build_cliff_map(_default_tracks(tracks, "train"), opts, stage=status.update)
+    mapfile.save(model, output, compact=compact)
+    s = model.summary()
+    console.print(
+        f"wrote {output}: CLiFF-map of {s['locations']} locations, {s['components']} components "
+        f"from {s['observations']:,} observations"
     )
 
 
@@ -130,19 +151,38 @@ def import_mat(
     console.print(f"wrote {output}: {model.n_clusters_} clusters (no running sums: predicts, cannot be refined)")
 
 
+@app.command("import-cliff")
+@user_errors
+def import_cliff(
+    csv: Annotated[Path, typer.Argument(help="Authors' CLiFF-map CSV (x, y, theta_mean_rad, speed_mean, cov_tt, cov_ts, cov_st, cov_ss, weight, motion_ratio, observation_ratio).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Map file to write.")] = Path("imported.cliff"),
+    dt: Annotated[float, typer.Option(help="Time step (s) the map describes (the authors' ATC maps: 1).")] = 1.0,
+    bounds: BoundsOpt = None,
+) -> None:
+    """Import a CLiFF-map published by the CLiFF-LHMP authors."""
+    from laced.import_cliff import import_cliff_csv
+
+    model, lifted = import_cliff_csv(csv, dt, _bounds(bounds))
+    mapfile.save(model, output)
+    s = model.summary()
+    note = f"; {lifted} near-singular covariances lifted to eigenvalues >= 1e-6" if lifted else ""
+    console.print(f"wrote {output}: CLiFF-map of {s['locations']} locations, {s['components']} components{note}")
+
+
 @app.command("eval")
 @user_errors
 def eval_(
     tracks: Annotated[Optional[list[Path]], typer.Argument(help="Track files to score on. Default: the bundled sample's test split.")] = None,
-    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the bundled default map.")] = None,
-    methods: Annotated[str, typer.Option(help="Comma-separated methods (cvm, lace).")] = "cvm,lace",
+    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s), any kind; default: the bundled default maps.")] = None,
+    cliff_maps: Annotated[Optional[list[Path]], typer.Option("--cliff-map", help="A CLiFF map file (the same as giving it to --map).")] = None,
+    methods: Annotated[str, typer.Option(help="Comma-separated methods (cvm, lace, cliff).")] = "cvm,lace",
     obs: Annotated[int, typer.Option(help="Observed steps O_p (velocities) before the current point.")] = 3,
     horizon: Annotated[int, typer.Option(help="Prediction horizon in steps of the map's dt.")] = 20,
     samples: Annotated[int, typer.Option(help="Samples per person (k of top-k).")] = 5,
     seeds: Annotated[int, typer.Option(help="Number of seeds (0..N-1); mean and std are over seeds.")] = 3,
     select: Annotated[str, typer.Option(help="Single output: most-likely, per-horizon or mean.")] = "most-likely",
     bounds: BoundsOpt = None,
-    protocol: Annotated[str, typer.Option(help="full (every window, full horizon) or paper (the authors').")] = "full",
+    protocol: Annotated[str, typer.Option(help="full (every window, full horizon), paper (the authors') or both.")] = "full",
     radius: Annotated[float, typer.Option(help="Map reach r_s (m): farther from every centre is off the map.")] = 1.0,
     max_gap: Annotated[float, typer.Option(help="Split tracks at gaps longer than this (s).")] = 1.5,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here.")] = None,
@@ -152,29 +192,39 @@ def eval_(
     from laced.commands import evaluate_tracks, load_maps
     from laced.evaluation import EvalConfig
     from laced.methods import MethodOptions, parse_methods
-    from laced.report import eval_table
-    from laced.resources import default_map
+    from laced.report import comparison_table, eval_table
+    from laced.resources import default_cliff_map, default_map
 
     names = parse_methods(methods)
-    cfg = EvalConfig(obs, horizon, samples, tuple(range(seeds)), select, protocol)
-    maps = load_maps(map_files or [default_map()])
-    with _progress() as progress:
-        task = progress.add_task("predicting", total=None)
-        result = evaluate_tracks(
-            _default_tracks(tracks, "test"), maps, names, cfg, _bounds(bounds), MethodOptions(radius_m=radius),
-            max_gap, progress=lambda done, total: progress.update(task, completed=done, total=total),
-        )
-    out = result.to_json()
-    console.print(eval_table(out))
+    protocols = ["full", "paper"] if protocol == "both" else [protocol]
+    configs = [EvalConfig(obs, horizon, samples, tuple(range(seeds)), select, p) for p in protocols]
+    if not map_files:
+        map_files = [default_map()] + ([default_cliff_map()] if "cliff" in names and not cliff_maps else [])
+    maps = load_maps(map_files, cliff_maps or [])
+    runs = {}
+    for cfg in configs:
+        with _progress() as progress:
+            task = progress.add_task(f"predicting ({cfg.protocol})", total=None)
+            result = evaluate_tracks(
+                _default_tracks(tracks, "test"), maps, names, cfg, _bounds(bounds), MethodOptions(radius_m=radius),
+                max_gap, progress=lambda done, total: progress.update(task, completed=done, total=total),
+            )
+        runs[cfg.protocol] = result.to_json(per_window=json_out is not None)
+        console.print(eval_table(runs[cfg.protocol]))
+    if len(runs) > 1:
+        console.print(comparison_table(runs))
     if json_out:
         json_out.parent.mkdir(parents=True, exist_ok=True)
+        out = runs[protocols[0]] if len(runs) == 1 else {"protocols": runs}
         json_out.write_text(json.dumps(out, indent=1))
         console.print(f"wrote {json_out}")
     if plot:
         from laced import plots
 
-        plots.curves(out, plot)
-        console.print(f"wrote {plot}")
+        for name, run in runs.items():
+            path = plot if len(runs) == 1 else plot.with_name(f"{plot.stem}-{name}{plot.suffix}")
+            plots.curves(run, path)
+            console.print(f"wrote {path}")
 
 
 @app.command()
@@ -187,6 +237,154 @@ def schemas(
 
     for path in wire_schemas.write(out):
         console.print(f"wrote {path}")
+
+
+# ---- figures: laced plot ... (issue 5)
+plot_app = typer.Typer(help="Figures as PNG: map, cluster, kl, fde, curves, examples.", no_args_is_help=True)
+app.add_typer(plot_app, name="plot")
+OutOpt = Annotated[Path, typer.Option("-o", "--output", help="PNG file to write.")]
+
+
+def _wrote(path: Path) -> None:
+    console.print(f"wrote {path}")
+
+
+def _lace_map(path: Path):
+    model = mapfile.load(path)
+    if model.kind != "lace":
+        raise LacedError(f"{path}: a {model.kind} map; this figure needs a LaCE map")
+    return model
+
+
+def _result(path: Path, protocol: Optional[str]) -> dict:
+    from laced.report import runs_of
+
+    try:
+        runs = runs_of(json.loads(path.read_text()))
+    except FileNotFoundError:
+        raise LacedError(f"{path}: no such file") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise LacedError(f"{path}: not a 'laced eval --json' result ({exc})") from None
+    if protocol is None:
+        return next(iter(runs.values()))
+    if protocol not in runs:
+        raise LacedError(f"{path}: no {protocol!r} run (it has {', '.join(runs)})")
+    return runs[protocol]
+
+
+ProtocolOpt = Annotated[Optional[str], typer.Option(help="Which run of a --protocol both result (default: the first).")]
+
+
+@plot_app.command("map")
+@user_errors
+def plot_map(
+    map_files: Annotated[list[Path], typer.Argument(help="Map file(s), LaCE or CLiFF; one panel each.")],
+    output: OutOpt = Path("map.png"),
+    bounds: BoundsOpt = None,
+) -> None:
+    """Most likely flow direction per cluster / location as coloured arrows."""
+    from laced import plots
+
+    _wrote(plots.flow_map([(p.name, mapfile.load(p)) for p in map_files], output, _bounds(bounds)))
+
+
+@plot_app.command("cluster")
+@user_errors
+def plot_cluster(
+    index: Annotated[int, typer.Argument(help="Cluster index (0-based, as in 'laced info').")],
+    tracks: Annotated[Optional[list[Path]], typer.Argument(help="Tracks for the observations panel. Default: the bundled train split.")] = None,
+    map_file: Annotated[Optional[Path], typer.Option("--map", help="LaCE map; default: the bundled default map.")] = None,
+    max_speed: Annotated[float, typer.Option(help="Top of the speed axis (m/s).")] = 3.0,
+    max_gap: Annotated[float, typer.Option(help="Split tracks at gaps longer than this (s).")] = 1.5,
+    output: OutOpt = Path("cluster.png"),
+) -> None:
+    """Raw histogram, laminar component and observations of one cluster (direction x speed)."""
+    from laced import plots
+    from laced.commands import cluster_observations
+    from laced.resources import default_map
+
+    model = _lace_map(map_file or default_map())
+    obs = cluster_observations(model, _default_tracks(tracks, "train"), index, max_gap)
+    _wrote(plots.cluster(model, index, output, obs, max_speed))
+
+
+@plot_app.command("kl")
+@user_errors
+def plot_kl(
+    map_file: Annotated[Optional[Path], typer.Argument(help="LaCE map; default: the bundled default map.")] = None,
+    resolution: Annotated[float, typer.Option(help="Pixel size (m).")] = 0.2,
+    reach: Annotated[float, typer.Option(help="Blank farther than this from every cluster centre (m).")] = 1.0,
+    output: OutOpt = Path("kl.png"),
+) -> None:
+    """KL(raw || laminar) per cluster as a heatmap over the area."""
+    from laced import plots
+    from laced.resources import default_map
+
+    _wrote(plots.kl_heatmap(_lace_map(map_file or default_map()), output, resolution, reach))
+
+
+@plot_app.command("fde")
+@user_errors
+def plot_fde(
+    result: Annotated[Path, typer.Argument(help="JSON written by 'laced eval --json'.")],
+    method: Annotated[str, typer.Option(help="Method to map (cvm, lace, cliff).")] = "lace",
+    horizon: Annotated[Optional[float], typer.Option(help="Horizon (s); default: the longest.")] = None,
+    bin_size: Annotated[float, typer.Option("--bin", help="Bin size (m).")] = 1.0,
+    min_windows: Annotated[int, typer.Option(help="Leave bins with fewer windows blank.")] = 3,
+    protocol: ProtocolOpt = None,
+    output: OutOpt = Path("fde.png"),
+) -> None:
+    """FDE at a horizon, binned over the area by each window's current position."""
+    from laced import plots
+
+    _wrote(plots.fde_heatmap(_result(result, protocol), output, method, horizon, bin_size, min_windows))
+
+
+@plot_app.command("curves")
+@user_errors
+def plot_curves(
+    result: Annotated[Path, typer.Argument(help="JSON written by 'laced eval --json'.")],
+    protocol: ProtocolOpt = None,
+    output: OutOpt = Path("curves.png"),
+) -> None:
+    """ADE / FDE and top-k against horizon for every method of an eval run."""
+    from laced import plots
+
+    _wrote(plots.curves(_result(result, protocol), output))
+
+
+@plot_app.command("examples")
+@user_errors
+def plot_examples(
+    tracks: Annotated[Optional[list[Path]], typer.Argument(help="Track files. Default: the bundled sample's test split.")] = None,
+    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s), any kind; default: the bundled default maps.")] = None,
+    methods: Annotated[str, typer.Option(help="Comma-separated methods, one column each.")] = "cvm,cliff,lace",
+    count: Annotated[int, typer.Option(help="Number of windows (rows), drawn at random.")] = 3,
+    window: Annotated[Optional[list[int]], typer.Option(help="Pick windows by index instead (repeatable).")] = None,
+    min_travel: Annotated[float, typer.Option(help="Draw only windows whose person ends this far away (m).")] = 5.0,
+    obs: Annotated[int, typer.Option(help="Observed steps O_p.")] = 3,
+    horizon: Annotated[int, typer.Option(help="Prediction horizon in steps of the map's dt.")] = 15,
+    samples: Annotated[int, typer.Option(help="Samples per person.")] = 10,
+    seed: Annotated[int, typer.Option(help="Seed of the window draw and the samples.")] = 0,
+    bounds: BoundsOpt = None,
+    radius: Annotated[float, typer.Option(help="Map reach r_s (m).")] = 1.0,
+    output: OutOpt = Path("examples.png"),
+) -> None:
+    """Observed track, ground truth and ranked samples of each method over its map."""
+    from laced import plots
+    from laced.commands import example_predictions, load_maps
+    from laced.evaluation import EvalConfig
+    from laced.methods import MethodOptions, parse_methods
+    from laced.resources import default_cliff_map, default_map
+
+    names = parse_methods(methods)
+    maps = load_maps(map_files or [default_map(), default_cliff_map()])
+    cfg = EvalConfig(obs_steps=obs, horizon_steps=horizon, n_samples=samples)
+    windows, preds = example_predictions(
+        _default_tracks(tracks, "test"), maps, names, cfg, _bounds(bounds), count, seed, window or (),
+        min_travel, MethodOptions(radius_m=radius),
+    )
+    _wrote(plots.examples(windows, preds, maps, output))
 
 
 def main() -> None:

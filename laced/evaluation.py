@@ -9,6 +9,7 @@ Two protocols:
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -85,7 +86,9 @@ class EvalResult:
     def horizons_s(self) -> list[float]:
         return [float(h * self.windows.dt_s) for h in range(1, self.config.horizon_steps + 1)]
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self, per_window: bool = False) -> dict[str, Any]:
+        """Summary curves per method; with ``per_window`` also each window's current position
+        and its displacement errors at every horizon (mean over seeds), for maps of errors."""
         methods = {}
         for name, r in self.methods.items():
             entry = r.summary()
@@ -96,13 +99,27 @@ class EvalResult:
         cfg["seeds"] = list(self.config.seeds)
         cfg["dt_s"] = self.windows.dt_s
         cfg.update(self.extra_config)
-        return {
+        out = {
             "windows": len(self.windows),
             "persons": self.windows.n_persons,
             "horizons_s": self.horizons_s,
             "methods": methods,
             "config": cfg,
         }
+        if per_window:
+            out["per_window"] = self.per_window()
+        return out
+
+    def per_window(self) -> dict[str, Any]:
+        """Current position (W, 2) and, per method, errors (W, T) of the chosen output averaged
+        over seeds (None where no seed predicted that step), rounded to millimetres."""
+        errors = {}
+        for name, r in self.methods.items():
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: not predicted
+                mean = np.nanmean(r.errors, axis=0)
+            errors[name] = [_floats(row, 3) for row in mean]
+        return {"xy": np.round(self.windows.current, 3).tolist(), "errors": errors}
 
 
 def prepare_windows(seg: Segments, cfg: EvalConfig, bounds: Bounds | None) -> Windows:
@@ -183,5 +200,5 @@ def _combine(per_seed: list[dict], n_seeds: int, stochastic: bool) -> MethodResu
     )
 
 
-def _floats(a: np.ndarray) -> list[float | None]:
-    return [None if not np.isfinite(v) else round(float(v), 6) for v in a]
+def _floats(a: np.ndarray, digits: int = 6) -> list[float | None]:
+    return [None if not np.isfinite(v) else round(float(v), digits) for v in a]

@@ -35,7 +35,7 @@ class MapKind(Protocol):
 Loader = Callable[[dict[str, Any], dict[str, np.ndarray]], Any]
 LOADERS: dict[str, Loader] = {}
 # Modules that register a map kind when imported; loaded on first use to avoid import cycles.
-KIND_MODULES = {"lace": "laced.lace_map"}
+KIND_MODULES = {"lace": "laced.lace_map", "cliff": "laced.cliff_map"}
 
 
 def register_kind(kind: str, loader: Loader) -> None:

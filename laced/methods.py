@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from laced.errors import LacedError
-from laced.predictors import CvmPredictor, LacePredictor, Predictor
+from laced.predictors import CliffPredictor, CvmPredictor, LacePredictor, Predictor
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,15 @@ def _lace(maps: dict[str, Any], opts: MethodOptions) -> Predictor:
     if m is None:
         raise LacedError("method 'lace' needs a LaCE map (--map)")
     return LacePredictor(m, radius_m=opts.radius_m, sigma_obs_steps=opts.sigma_obs_steps)
+
+
+# ---- CLiFF-LHMP (issue 5)
+@register("cliff")
+def _cliff(maps: dict[str, Any], opts: MethodOptions) -> Predictor:
+    m = maps.get("cliff")
+    if m is None:
+        raise LacedError("method 'cliff' needs a CLiFF map (--cliff-map, or --map with a cliff map file)")
+    return CliffPredictor(m, radius_m=opts.radius_m, sigma_obs_steps=opts.sigma_obs_steps)
 
 
 def parse_methods(text: str) -> list[str]:

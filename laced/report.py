@@ -72,3 +72,37 @@ def eval_table(result: dict[str, Any]) -> Group:
     for name, m in result["methods"].items():
         curve.add_row(label(name), *(f"{_num(m['ade'][i], 2)}/{_num(m['fde'][i], 2)}" for i in cols))
     return Group(main, curve)
+
+
+# ---- the paper's Table I under several protocols (issue 5)
+def runs_of(data: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The eval runs in a result file by protocol: one run, or {"protocols": {name: run}}."""
+    if "protocols" in data:
+        return dict(data["protocols"])
+    return {data["config"]["protocol"]: data}
+
+
+def comparison_table(runs: dict[str, dict[str, Any]]) -> Table:
+    """Table I of the paper: per protocol and method, ADE / FDE (mean±std over seeds) and top-k
+    ADE / FDE at the full horizon."""
+    first = next(iter(runs.values()))
+    hz = first["horizons_s"][-1]
+    k = first["config"]["n_samples"]
+    table = Table(
+        title=f"Table I: at {hz:g} s, metres; {first['config']['select']} of {k}, top-k: best of {k}",
+        title_justify="left", box=box.SIMPLE_HEAD,
+    )
+    for col in ("protocol", "method", "ADE / FDE", "top-k ADE / FDE", "scored"):
+        table.add_column(col, justify="left" if col in ("protocol", "method") else "right", no_wrap=True)
+    for protocol, run in runs.items():
+        for i, (name, m) in enumerate(run["methods"].items()):
+            scored = m["scored_windows"][-1] if "scored_windows" in m else run["windows"]
+            table.add_row(
+                protocol if i == 0 else "",
+                label(name),
+                f"{_pm(m['ade'][-1], m['ade_std'][-1])} / {_pm(m['fde'][-1], m['fde_std'][-1])}",
+                "-" if m["topk_ade"] is None else f"{_num(m['topk_ade'][-1])} / {_num(m['topk_fde'][-1])}",
+                f"{scored:,}",
+                end_section=i == len(run["methods"]) - 1,
+            )
+    return table

@@ -22,3 +22,8 @@ def sample_tracks(split: str = "test") -> Path:
 def default_map() -> Path:
     """The default LaCE map, built from the bundled sample's train split (tools/make_sample.py)."""
     return data_path("default.lace")
+
+
+def default_cliff_map() -> Path:
+    """The default CLiFF-map, built from the bundled sample's train split (tools/make_sample.py)."""
+    return data_path("default.cliff")

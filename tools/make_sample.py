@@ -2,9 +2,10 @@
 
 Writes laced/data/atc-sample_{train,test}.csv.gz (hours 10-13 of 2012-10-24 (hour 12 has only a test file), persons who enter
 the middle area, rows cropped to it plus a 5 m margin, the dataset's own train/test split) and
-laced/data/default.lace (a LaCE map of the middle area built from the sample's train split).
+laced/data/default.lace (a LaCE map of the middle area built from the sample's train split) and
+laced/data/default.cliff (a CLiFF-map of the same; --cliff-only rebuilds just that one).
 
-    python tools/make_sample.py [--atc ../shared/data/atc-1024]
+    python tools/make_sample.py [--atc ../shared/data/atc-1024] [--cliff-only]
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from laced import mapfile
-from laced.build import BuildOptions, build_lace_map
+from laced.build import BuildOptions, CliffBuildOptions, build_cliff_map, build_lace_map
 from laced.geometry import Bounds
 
 MIDDLE = Bounds(-25.0, 0.0, -10.0, 15.0)
@@ -53,8 +54,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--atc", type=Path, default=Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "atc-1024")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "laced" / "data")
+    ap.add_argument("--cliff-only", action="store_true", help="rebuild only default.cliff from the shipped sample")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    if not args.cliff_only:
+        make_sample_and_lace_map(args)
+    model = build_cliff_map([args.out / "atc-sample_train.csv.gz"], CliffBuildOptions(bounds=MIDDLE))
+    model.sources_ = ("laced/data/atc-sample_train.csv.gz",)
+    path = mapfile.save(model, args.out / "default.cliff", compact=True)
+    print(f"{path}: {model.n_locations_} locations, {len(model.weights_)} components, {path.stat().st_size:,} bytes")
+
+
+def make_sample_and_lace_map(args) -> None:
     for split in ("train", "test"):
         files = [args.atc / f"atc-1024-{h}_{split}.csv" for h in HOURS]
         parts = [np.loadtxt(f, delimiter=",", ndmin=2) for f in files if f.exists()]
