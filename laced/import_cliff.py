@@ -29,11 +29,12 @@ def import_cliff_csv(path: str | Path, dt_s: float = 1.0, bounds: Bounds | None 
     weights are kept as published (some locations sum to less than 1; sampling normalises
     them). The file has no observation counts, time step or bounds: n_obs_ is NaN, ``dt_s`` is
     the time step the map is taken to describe (the authors' ATC maps: 1 s), bounds default to
-    the extent of the locations and the grid spacing is read off the locations.
+    the extent of the locations plus half a grid spacing, and the grid spacing is read off the locations.
 
-    The published maps hold a few covariances that rounding made singular or indefinite
-    (21 of 1,389 in the middle-area map); their eigenvalues are lifted to EIGEN_FLOOR so they can
-    be sampled. Returns the map and how many covariances were lifted.
+    The published maps hold a few covariances that rounding made singular or indefinite (32 of
+    1,389 in the middle-area map have an eigenvalue below EIGEN_FLOOR); those eigenvalues are
+    lifted to EIGEN_FLOOR so the components can be sampled. Returns the map and how many
+    covariances were lifted.
     """
     path = Path(path)
     try:
@@ -63,7 +64,11 @@ def import_cliff_csv(path: str | Path, dt_s: float = 1.0, bounds: Bounds | None 
     cov = np.empty((len(rows), 2, 2))
     cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1] = rows[:, 4], rows[:, 5], rows[:, 5], rows[:, 7]
     cov, n_lifted = _lift(cov)
-    model = CliffMap(grid_spacing_m=_spacing(locations), dt_s=dt_s, bounds=None if bounds is None else tuple(bounds))
+    spacing = _spacing(locations)
+    model = CliffMap(grid_spacing_m=spacing, dt_s=dt_s, bounds=None if bounds is None else tuple(bounds))
+    if bounds is None:
+        lo, hi = locations.min(axis=0) - spacing / 2, locations.max(axis=0) + spacing / 2
+        bounds = Bounds(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
     model._set_learned(
         locations=locations,
         n_obs=np.full(len(locations), np.nan),
@@ -73,7 +78,7 @@ def import_cliff_csv(path: str | Path, dt_s: float = 1.0, bounds: Bounds | None 
         means=np.column_stack([rows[:, 2] % TWO_PI, rows[:, 3]]),
         covariances=cov,
         weights=rows[:, 8],
-        bounds=bounds or Bounds.of_points(locations),
+        bounds=bounds,
         n_seen=0,
         time_span=(float("nan"), float("nan")),
         sources=(str(path),),

@@ -21,16 +21,17 @@ def curves(result: dict[str, Any], path: str | Path, topk: bool = True) -> Path:
     rows = 2 if has_topk else 1
     fig, axes = plt.subplots(rows, 2, figsize=(10, 4 * rows), squeeze=False, constrained_layout=True)
     k = result["config"]["n_samples"]
-    for name, m in result["methods"].items():
+    for i, (name, m) in enumerate(result["methods"].items()):
         name_label = label(name)
+        color = f"C{i}"  # one colour per method in every panel
         for col, key in enumerate(("ade", "fde")):
             ax = axes[0, col]
-            ax.plot(hz, m[key], label=name_label, marker=".")
+            ax.plot(hz, m[key], label=name_label, marker=".", color=color)
             lo = [a - s for a, s in zip(m[key], m[f"{key}_std"])]
             hi = [a + s for a, s in zip(m[key], m[f"{key}_std"])]
-            ax.fill_between(hz, lo, hi, alpha=0.2)
+            ax.fill_between(hz, lo, hi, alpha=0.2, color=color)
             if has_topk and m[f"topk_{key}"] is not None:
-                axes[1, col].plot(hz, m[f"topk_{key}"], label=name_label, marker=".")
+                axes[1, col].plot(hz, m[f"topk_{key}"], label=name_label, marker=".", color=color)
     for col, key in enumerate(("ADE", "FDE")):
         axes[0, col].set(title=key, xlabel="prediction horizon (s)", ylabel=f"{key} (m)")
         if has_topk:

@@ -21,3 +21,10 @@ def corridor_map(corridor_tracks):
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="session")
+def corridor_cliff_map(corridor_tracks):
+    from laced.cliff_map import CliffMap
+
+    return CliffMap().fit(Observations.from_segments(resample(corridor_tracks)))
