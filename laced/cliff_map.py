@@ -33,15 +33,17 @@ class CliffMap:
       min_mode_share: mean-shift modes holding a smaller share of a location's moving
         observations do not seed a component (the largest always does).
       max_components: at most this many components per location (the largest modes).
-      max_iter, tol: EM limits (tol: change of mean log-likelihood per observation).
+      max_iter, tol: EM limits (tol: change of the mean log-likelihood per observation, as
+        scikit-learn's GaussianMixture).
       reg_direction_deg, reg_speed_m_s: added (squared) to covariance diagonals against collapse.
 
     Learned attributes: locations_ (L, 2) of the locations with a mixture, n_obs_ (L,)
     observations within reach, motion_ratio_ (L,) share of them moving, observation_ratio_ (L,)
     n_obs_ over the largest n_obs_ of the map; components, sorted by location:
     component_location_ (C,), means_ (C, 2) as (direction rad in [0, 2 pi), speed m/s),
-    covariances_ (C, 2, 2), weights_ (C,) summing to 1 per location; bounds_, n_seen_,
-    t_min_, t_max_, sources_, version_, em_iterations_.
+    covariances_ (C, 2, 2), weights_ (C,) summing to 1 per location; bounds_, n_seen_ (the
+    observations within reach of some grid location), t_min_, t_max_, sources_, version_,
+    em_iterations_.
     """
 
     kind = "cliff"
@@ -60,7 +62,7 @@ class CliffMap:
         min_mode_share: float = 0.05,
         max_components: int = 6,
         max_iter: int = 100,
-        tol: float = 1e-4,
+        tol: float = 1e-3,
         reg_direction_deg: float = 1.0,
         reg_speed_m_s: float = 0.01,
     ) -> None:
@@ -132,6 +134,7 @@ class CliffMap:
             raise ValueError("no observations to fit the map on")
         nodes = grid_nodes(self.bounds_, self.grid_spacing_m)
         node, obs = _pairs_within(nodes, self.bounds_, self.grid_spacing_m, self.radius_m, X.xy)
+        within = np.unique(obs)  # the observations within reach of the grid (the map's data)
         n_all = np.bincount(node, minlength=len(nodes))
         moving = X.speed[obs] >= self.min_speed_m_s
         n_moving = np.bincount(node[moving], minlength=len(nodes))
@@ -153,9 +156,9 @@ class CliffMap:
         self.covariances_ = mixture.covariances
         self.weights_ = mixture.weights
         self.em_iterations_ = iterations
-        self.n_seen_ = int(len(X))
-        self.t_min_ = float(X.t.min()) if len(X) else float("nan")
-        self.t_max_ = float(X.t.max()) if len(X) else float("nan")
+        self.n_seen_ = int(len(within))
+        self.t_min_ = float(X.t[within].min()) if len(within) else float("nan")
+        self.t_max_ = float(X.t[within].max()) if len(within) else float("nan")
         self.sources_ = tuple(sources)
         self.version_ = 0
         return self
@@ -364,10 +367,11 @@ def _pairs_within(nodes, bounds: Bounds, spacing_m: float, radius_m: float, xy: 
     ny = len(nodes) // nx
     u = (xy[:, 0] - bounds.xmin) / spacing_m
     v = (xy[:, 1] - bounds.ymin) / spacing_m
-    reach = int(np.ceil(radius_m / spacing_m))
-    offsets = np.arange(-reach, reach + 2)
-    ix = np.floor(u).astype(np.int64)[:, None, None] + offsets[None, :, None]
-    iy = np.floor(v).astype(np.int64)[:, None, None] + offsets[None, None, :]
+    # A node within r of u is at most r / s + 1/2 from the node nearest to u, per axis.
+    reach = int(np.floor(radius_m / spacing_m + 0.5))
+    offsets = np.arange(-reach, reach + 1)
+    ix = np.rint(u).astype(np.int64)[:, None, None] + offsets[None, :, None]
+    iy = np.rint(v).astype(np.int64)[:, None, None] + offsets[None, None, :]
     ix, iy = np.broadcast_arrays(ix, iy)
     obs = np.broadcast_to(np.arange(len(xy))[:, None, None], ix.shape)
     inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)

@@ -61,11 +61,16 @@ def log_density(theta: np.ndarray, rho: np.ndarray, means, covariances, weights)
     padded with weight 0 where a mixture has fewer than C. Directions in [0, 2 pi).
     """
     a, b, d, log_norm = precision_terms(covariances)
+    with np.errstate(divide="ignore"):
+        return log_density_terms(theta, rho, means, a, b, d, log_norm + np.log(weights))
+
+
+def log_density_terms(theta, rho, means, a, b, d, base) -> np.ndarray:
+    """`log_density` from precomputed precision entries (a, b, d) and base = log normaliser +
+    log weight, each (N, C) (-inf for padding), for callers that reuse them."""
     d_theta = (theta[:, None] - means[..., 0])[..., None] + WINDINGS  # (N, C, 3)
     d_rho = (rho[:, None] - means[..., 1])[..., None]
-    lp = component_log_pdf(d_theta, d_rho, a[..., None], b[..., None], d[..., None], log_norm[..., None])
-    with np.errstate(divide="ignore"):
-        lp = lp + np.log(weights)[..., None]
+    lp = component_log_pdf(d_theta, d_rho, a[..., None], b[..., None], d[..., None], base[..., None])
     lp = lp.reshape(len(theta), -1)
     top = lp.max(axis=1)
     safe = np.where(np.isfinite(top), top, 0.0)
@@ -241,11 +246,12 @@ def assign_to_modes(ptr, theta, rho, mode_group, modes, bandwidth) -> np.ndarray
     d = (wrap_angle(theta[point] - modes[mode, 0]) / h[0]) ** 2 + ((rho[point] - modes[mode, 1]) / h[1]) ** 2
     label = np.full(len(theta), -1, dtype=np.int64)
     if len(d):
-        # Sort by (point, distance): the first row of each point holds its nearest mode.
-        order = np.lexsort((d, point))
-        first = np.ones(len(order), dtype=bool)
-        first[1:] = point[order][1:] != point[order][:-1]
-        label[point[order][first]] = mode[order][first]
+        # Pairs are point-major, so each point's distances are one contiguous run.
+        starts = np.flatnonzero(np.r_[True, point[1:] != point[:-1]])
+        nearest = np.minimum.reduceat(d, starts)
+        first = np.repeat(nearest, np.diff(np.r_[starts, len(d)]))
+        hit = d == first
+        label[point[hit]] = mode[hit]  # on a tie the later mode wins; either is nearest
     return label
 
 
@@ -294,12 +300,13 @@ def fit_em(
     n_point = np.diff(ptr).astype(float)
     comp_ptr = np.searchsorted(mix.group, np.arange(n_groups + 1))
     active = np.flatnonzero(np.diff(comp_ptr) > 0)
+    rows = np.diff(ptr) * np.diff(comp_ptr)
     old = np.full(n_groups, -np.inf)
     tri = None
     iterations = 0
     for iterations in range(1, max_iter + 1):
-        # Converged groups drop out of the triples once they are a good share of them.
-        if tri is None or len(active) < 0.7 * len(tri.groups):
+        # Converged groups drop out of the triples once they hold a good share of the rows.
+        if tri is None or rows[active].sum() < 0.7 * len(tri.comp):
             tri = _Triples.build(ptr, comp_ptr, active, theta, rho)
         loglik, stats = _em_step(tri, mix, alive)
         n_c, step_t, step_r, s_tt, s_tr, s_rr = stats

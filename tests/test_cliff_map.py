@@ -166,3 +166,19 @@ def test_import_the_authors_middle_area_map():
     hist = np.array([[[-12.0, 4.0], [-13.0, 4.0], [-14.0, 4.0], [-15.0, 4.0]]])
     pred = CliffPredictor(model).predict(History(hist, 1.0), 10, 5, np.random.default_rng(0))
     assert pred.on_map[0, :, 0].all() and np.isfinite(pred.step_log_prob).all()
+
+
+def test_reach_lookup_matches_brute_force(rng):
+    from laced.predictors.cliff import _Reach
+
+    locations = rng.uniform(0, 10, (300, 2))
+    priority = rng.integers(0, 5, 300) / 5.0  # many ties, broken by distance
+    reach = _Reach.build(locations, priority, 1.0)
+    pos = rng.uniform(-2, 12, (4000, 2))
+    loc, hit = reach.best(pos)
+    d = np.linalg.norm(pos[:, None] - locations[None], axis=2)
+    key = np.where(d <= 1.0, priority[None] * 1e3 - d, -np.inf)
+    want = np.argmax(key, axis=1)
+    want_hit = np.isfinite(key.max(axis=1))
+    np.testing.assert_array_equal(hit, want_hit)
+    np.testing.assert_array_equal(loc[hit], want[want_hit])

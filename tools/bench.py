@@ -6,6 +6,8 @@ Data: every atc-1024 file, middle area (-25,0,-10,15), when ../shared is present
 bundled sample (said in the output as "data"). Targets on the 2-core development machine:
 build_s <= 5 (K = 500, about 137k observations, clustering included), load_s <= 0.05,
 predict_1000x5x20_s <= 0.05, partial_fit_obs_per_s >= 200k (batches of 1000).
+CLiFF-map (issue 5): cliff_build_s, the 1 m grid of the same area and observations (mean shift
+and EM included; target: seconds), and cliff_predict_1000x5x20_s.
 """
 
 from __future__ import annotations
@@ -88,10 +90,28 @@ def main() -> None:
         partial_fit_batch=1000,
         partial_fit_observations=sum(len(b) for b in batches),
     )
+    figures.update(cliff_figures(obs, history, rng, args.repeat))
     text = json.dumps(figures, indent=1)
     print(text)
     if args.json:
         args.json.write_text(text + "\n")
+
+
+# ---- CLiFF-map (issue 5)
+def cliff_figures(obs, history, rng, repeat: int) -> dict[str, object]:
+    from laced.cliff_map import CliffMap
+    from laced.predictors import CliffPredictor
+
+    build_s, model = timed(lambda: CliffMap(bounds=tuple(MIDDLE)).fit(obs), max(1, repeat // 2))
+    predictor = CliffPredictor(model)
+    predictor.predict(history, 20, 5, rng)  # build the lookup tables outside the timing
+    predict_s, _ = timed(lambda: predictor.predict(history, 20, 5, rng), repeat)
+    return {
+        "cliff_build_s": round(build_s, 3),
+        "cliff_locations": model.n_locations_,
+        "cliff_components": int(len(model.weights_)),
+        "cliff_predict_1000x5x20_s": round(predict_s, 4),
+    }
 
 
 if __name__ == "__main__":

@@ -48,23 +48,17 @@ class CliffPredictor:
         key = (id(m), m.version_, self.radius_m)
         if self._tables_key != key:
             means, cov, weights = m.padded()
-            self._means, self._cov, self._weights = means, cov, weights
+            self._means = means
+            self._chol = np.linalg.cholesky(cov)  # (L, C, 2, 2), lower
+            a, b, d, log_norm = swgmm.precision_terms(cov)
+            with np.errstate(divide="ignore"):
+                self._terms = (a, b, d, log_norm + np.log(weights))  # log w folded in; -inf in the padding
             total = weights.sum(axis=1, keepdims=True)
             cdf = np.cumsum(weights / np.where(total > 0, total, 1.0), axis=1)
             cdf[:, -1] = np.inf  # guards against rounding: u < 1 always finds a component
             self._cdf = cdf
             self._n_comp = np.count_nonzero(weights > 0, axis=1)
-            chol = np.linalg.cholesky(cov)  # (L, C, 2, 2), lower
-            self._chol = chol
-            n_loc = m.n_locations_
-            # Padding index n_loc (kd-tree "no neighbour") scores -inf.
-            self._ratio = np.append(m.observation_ratio_, -np.inf)
-            self._tree = cKDTree(m.locations_) if n_loc else None
-            # No disk of radius r holds more locations than the densest disk of radius 2 r
-            # around a location, so that many neighbours always include every one within r.
-            if n_loc:
-                reach = self._tree.query_ball_point(m.locations_, 2 * self.radius_m, return_length=True)
-                self._k = int(min(n_loc, max(1, reach.max())))
+            self._reach = _Reach.build(m.locations_, m.observation_ratio_, self.radius_m) if m.n_locations_ else None
             self._tables_key = key
         return self
 
@@ -83,8 +77,8 @@ class CliffPredictor:
         logp = np.full((h, n), self.off_map_log_prob)
         on = np.zeros((h, n), dtype=bool)
         for k in range(h):
-            if t._tree is not None:
-                loc, hit = self._best_location(pos)
+            if t._reach is not None:
+                loc, hit = t._reach.best(pos)
                 if hit.any():
                     lh = loc[hit]
                     comp = np.minimum((rng.random(lh.size)[:, None] > t._cdf[lh]).sum(axis=1), t._n_comp[lh] - 1)
@@ -93,7 +87,7 @@ class CliffPredictor:
                     chol = t._chol[lh, comp]
                     theta = (mean[:, 0] + chol[:, 0, 0] * z[:, 0]) % TWO_PI
                     rho = mean[:, 1] + chol[:, 1, 0] * z[:, 0] + chol[:, 1, 1] * z[:, 1]
-                    logp[k, hit] = swgmm.log_density(theta, rho, t._means[lh], t._cov[lh], t._weights[lh])
+                    logp[k, hit] = swgmm.log_density_terms(theta, rho, t._means[lh], *(x[lh] for x in t._terms))
                     delta = wrap_angle(theta - w[hit])
                     w[hit] = w[hit] + delta * np.exp(-self.beta * delta**2)
                     on[k] = hit
@@ -109,12 +103,55 @@ class CliffPredictor:
             on_map=on.T.reshape(p, s, h),
         )
 
-    def _best_location(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For positions (N, 2): the index of the location within reach with the highest
-        observation ratio, and whether there is one."""
-        _, idx = self._tree.query(pos, k=self._k, distance_upper_bound=self.radius_m)
-        idx = idx.reshape(len(pos), -1)
-        # Neighbours come nearest first, so a tie goes to the nearest location.
-        best = np.argmax(self._ratio[idx], axis=1)
-        loc = idx[np.arange(len(pos)), best]
-        return loc, loc < self.cliff_map.n_locations_
+
+
+class _Reach:
+    """The location within ``radius`` with the highest priority (ties: the nearest), exactly,
+    for many positions at once: a raster of cells of radius / 2 lists every location that can
+    be within reach of some point of the cell, so a query compares a handful of candidates."""
+
+    def __init__(self, locations, rank, radius, origin, cell, candidates) -> None:
+        self.locations = locations
+        self.rank = rank
+        self.radius = radius
+        self.origin = origin
+        self.cell = cell
+        self.candidates = candidates  # (nx, ny, K) location indices, len(locations) = none
+
+    @classmethod
+    def build(cls, locations: np.ndarray, priority: np.ndarray, radius: float) -> "_Reach":
+        cell = radius / 2
+        origin = locations.min(axis=0) - radius
+        shape = np.ceil((locations.max(axis=0) + radius - origin) / cell).astype(np.int64) + 1
+        gx, gy = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+        centres = origin + (np.column_stack([gx.ravel(), gy.ravel()]) + 0.5) * cell
+        pairs = cKDTree(centres).sparse_distance_matrix(
+            cKDTree(locations), radius + cell * np.sqrt(0.5) + 1e-9, output_type="ndarray"
+        )
+        c, loc = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+        order = np.lexsort((loc, c))
+        c, loc = c[order], loc[order]
+        count = np.bincount(c, minlength=len(centres))
+        slot = np.arange(len(c)) - (np.cumsum(count) - count)[c]
+        table = np.full((len(centres), max(1, int(count.max()) if len(count) else 1)), len(locations), dtype=np.int64)
+        table[c, slot] = loc
+        # Dense integer ranks: a difference in priority always outweighs one in distance.
+        rank = np.unique(priority, return_inverse=True)[1].ravel().astype(float)
+        return cls(locations, np.append(rank, -np.inf), radius, origin,
+                   cell, table.reshape(int(shape[0]), int(shape[1]), -1))
+
+    def best(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Location index (N,) for positions (N, 2) and whether there is one within reach."""
+        n_loc = len(self.locations)
+        ij = np.floor((pos - self.origin) / self.cell).astype(np.int64)
+        shape = np.array(self.candidates.shape[:2])
+        inside = ((ij >= 0) & (ij < shape)).all(axis=1)
+        ij = np.where(inside[:, None], ij, 0)
+        cand = np.where(inside[:, None], self.candidates[ij[:, 0], ij[:, 1]], n_loc)  # (N, K)
+        safe = np.minimum(cand, n_loc - 1)
+        dist = np.hypot(self.locations[safe, 0] - pos[:, :1], self.locations[safe, 1] - pos[:, 1:])
+        near = (cand < n_loc) & (dist <= self.radius)
+        key = np.where(near, self.rank[safe] - dist / (2 * self.radius + 1), -np.inf)
+        best = np.argmax(key, axis=1)
+        rows = np.arange(len(pos))
+        return cand[rows, best], near[rows, best]
