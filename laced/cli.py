@@ -185,8 +185,8 @@ def eval_(
     protocol: Annotated[str, typer.Option(help="full (every window, full horizon), paper (the authors') or both.")] = "full",
     radius: Annotated[float, typer.Option(help="Map reach r_s (m): farther from every centre is off the map.")] = 1.0,
     max_gap: Annotated[float, typer.Option(help="Split tracks at gaps longer than this (s).")] = 1.5,
-    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here.")] = None,
-    plot: Annotated[Optional[Path], typer.Option(help="Draw ADE/FDE against horizon into this PNG.")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here (with per-window errors, for 'laced plot fde').")] = None,
+    plot: Annotated[Optional[Path], typer.Option(help="Draw ADE/FDE against horizon into this PNG (--protocol both: OUT-full.png, OUT-paper.png).")] = None,
 ) -> None:
     """Score predictors on identical windows: ADE/FDE and top-k against horizon."""
     from laced.commands import evaluate_tracks, load_maps
@@ -196,6 +196,8 @@ def eval_(
     from laced.resources import default_cliff_map, default_map
 
     names = parse_methods(methods)
+    if protocol not in ("full", "paper", "both"):
+        raise LacedError(f"unknown protocol {protocol!r}; choose one of full, paper, both")
     protocols = ["full", "paper"] if protocol == "both" else [protocol]
     configs = [EvalConfig(obs, horizon, samples, tuple(range(seeds)), select, p) for p in protocols]
     if not map_files:

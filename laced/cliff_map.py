@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from laced import __version__, mapfile, swgmm
+from laced import mapfile, swgmm
 from laced.errors import NotFittedError
 from laced.geometry import Bounds
 from laced.observations import Observations
@@ -267,13 +267,7 @@ class CliffMap:
         meta = {
             "params": self.get_params(),
             "bounds_m": list(self.bounds_),
-            "provenance": {
-                "sources": list(self.sources_),
-                "observations": int(self.n_seen_),
-                "time_span_s": [self.t_min_, self.t_max_],
-                "saved_unix_s": time.time(),
-                "laced_version": __version__,
-            },
+            "provenance": mapfile.provenance(self),
             "map_version": int(self.version_),
             "arrays": {
                 "locations": "grid locations with a mixture (L, 2), metres",
@@ -301,7 +295,6 @@ class CliffMap:
     @classmethod
     def from_archive(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> "CliffMap":
         model = cls(**dict(meta["params"]))
-        prov = meta.get("provenance", {})
         model._set_learned(
             locations=arrays["locations"],
             n_obs=arrays["n_obs"],
@@ -312,9 +305,7 @@ class CliffMap:
             covariances=arrays["covariances"],
             weights=arrays["weights"],
             bounds=Bounds.from_values(meta["bounds_m"]),
-            n_seen=int(prov.get("observations", 0)),
-            time_span=tuple(prov.get("time_span_s", [float("nan"), float("nan")])),
-            sources=tuple(prov.get("sources", ())),
+            **mapfile.read_provenance(meta),
             version=int(meta.get("map_version", 0)),
         )
         return model

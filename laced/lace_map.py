@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
@@ -325,13 +324,7 @@ class LaceMap:
         meta = {
             "params": self.get_params(),
             "bounds_m": list(self.bounds_),
-            "provenance": {
-                "sources": list(self.sources_),
-                "observations": int(self.n_seen_),
-                "time_span_s": [self.t_min_, self.t_max_],
-                "saved_unix_s": time.time(),
-                "laced_version": _laced_version(),
-            },
+            "provenance": mapfile.provenance(self),
             "kl_epsilon": KL_EPSILON,
             "map_version": int(self.version_),
             "has_running_sums": bool(self.has_running_sums_),
@@ -365,7 +358,6 @@ class LaceMap:
     def from_archive(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> "LaceMap":
         params = dict(meta["params"])
         model = cls(**params)
-        prov = meta.get("provenance", {})
         model._set_learned(
             centers=arrays["centers"],
             bounds=Bounds.from_values(meta["bounds_m"]),
@@ -379,9 +371,7 @@ class LaceMap:
             )
             if meta.get("has_running_sums")
             else None,
-            n_seen=int(prov.get("observations", 0)),
-            time_span=tuple(prov.get("time_span_s", [float("nan"), float("nan")])),
-            sources=tuple(prov.get("sources", ())),
+            **mapfile.read_provenance(meta),
             version=int(meta.get("map_version", 0)),
         )
         return model
@@ -455,12 +445,6 @@ def _kmeans(xy: np.ndarray, k: int, seed: int) -> np.ndarray:
     sub = xy if len(xy) <= n_sub else xy[rng.choice(len(xy), n_sub, replace=False)]
     init, _ = kmeans_plusplus(sub, k, random_state=seed)
     return KMeans(n_clusters=k, init=init, n_init=1).fit(xy).cluster_centers_
-
-
-def _laced_version() -> str:
-    from laced import __version__
-
-    return __version__
 
 
 mapfile.register_kind(LaceMap.kind, LaceMap.from_archive)

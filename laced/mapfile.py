@@ -12,6 +12,7 @@ import io
 import json
 import os
 import tempfile
+import time
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -40,6 +41,30 @@ KIND_MODULES = {"lace": "laced.lace_map", "cliff": "laced.cliff_map"}
 
 def register_kind(kind: str, loader: Loader) -> None:
     LOADERS[kind] = loader
+
+
+def provenance(model: Any) -> dict[str, Any]:
+    """The header's provenance of a fitted map: its sources, observation count and data time
+    span (``sources_``, ``n_seen_``, ``t_min_``, ``t_max_``), and when and by which laced it was saved."""
+    from laced import __version__
+
+    return {
+        "sources": list(model.sources_),
+        "observations": int(model.n_seen_),
+        "time_span_s": [model.t_min_, model.t_max_],
+        "saved_unix_s": time.time(),
+        "laced_version": __version__,
+    }
+
+
+def read_provenance(meta: dict[str, Any]) -> dict[str, Any]:
+    """n_seen, time_span and sources from a header, for a map kind's loader."""
+    prov = meta.get("provenance", {})
+    return {
+        "n_seen": int(prov.get("observations", 0)),
+        "time_span": tuple(prov.get("time_span_s", [float("nan"), float("nan")])),
+        "sources": tuple(prov.get("sources", ())),
+    }
 
 
 def to_bytes(model: MapKind, compact: bool = False) -> bytes:

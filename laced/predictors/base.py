@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -85,3 +86,44 @@ def check_request(history: History, horizon_steps: int, n_samples: int) -> None:
         raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
     if int(n_samples) < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+
+
+# steer(pos (N, 2), heading (N,), log_prob (N,), on_map (N,)): one step of a map-based method.
+Steer = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], None]
+
+
+def roll_out(
+    history: History, horizon_steps: int, n_samples: int, sigma_obs_steps: float, off_map_log_prob: float,
+    steer: Steer,
+) -> Prediction:
+    """The sampling loop map-based predictors share, vectorised over persons x samples.
+
+    Every (person, sample) starts at the current position with the observed speed and heading.
+    Each step, ``steer`` turns the headings in place and fills that step's log-probability
+    (preset to ``off_map_log_prob``) and on-map flag (preset False) where the map applies; then
+    every position moves by speed * dt along its heading, so the speed is held throughout.
+    """
+    from laced.observations import observed_motion
+
+    p, s, h = history.n_persons, int(n_samples), int(horizon_steps)
+    speed, heading = observed_motion(history.xy, history.dt_s, sigma_obs_steps)
+    n = p * s
+    pos = np.repeat(history.current, s, axis=0)  # (N, 2), person-major
+    w = np.repeat(heading, s)
+    step_len = np.repeat(speed, s) * history.dt_s
+    out = np.empty((h, n, 2))
+    logp = np.full((h, n), off_map_log_prob)
+    on = np.zeros((h, n), dtype=bool)
+    for k in range(h):
+        steer(pos, w, logp[k], on[k])
+        step = out[k]
+        np.cos(w, out=step[:, 0])
+        np.sin(w, out=step[:, 1])
+        step *= step_len[:, None]
+        step += pos
+        pos = step
+    return Prediction(
+        positions=out.transpose(1, 0, 2).reshape(p, s, h, 2),
+        step_log_prob=logp.T.reshape(p, s, h),
+        on_map=on.T.reshape(p, s, h),
+    )

@@ -9,8 +9,7 @@ from scipy.spatial import cKDTree
 from laced import swgmm
 from laced.cliff_map import CliffMap
 from laced.geometry import TWO_PI, wrap_angle
-from laced.observations import observed_motion
-from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request
+from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request, roll_out
 
 
 class CliffPredictor:
@@ -67,42 +66,26 @@ class CliffPredictor:
         if not self.radius_m > 0:
             raise ValueError(f"radius_m must be positive, got {self.radius_m}")
         t = self._tables()
-        p, s, h = history.n_persons, int(n_samples), int(horizon_steps)
-        speed, heading = observed_motion(history.xy, history.dt_s, self.sigma_obs_steps)
-        n = p * s
-        pos = np.repeat(history.current, s, axis=0)  # (N, 2), person-major
-        w = np.repeat(heading, s)
-        step_len = np.repeat(speed, s) * history.dt_s
-        out = np.empty((h, n, 2))
-        logp = np.full((h, n), self.off_map_log_prob)
-        on = np.zeros((h, n), dtype=bool)
-        for k in range(h):
-            if t._reach is not None:
-                loc, hit = t._reach.best(pos)
-                if hit.any():
-                    lh = loc[hit]
-                    comp = np.minimum((rng.random(lh.size)[:, None] > t._cdf[lh]).sum(axis=1), t._n_comp[lh] - 1)
-                    z = rng.standard_normal((lh.size, 2))
-                    mean = t._means[lh, comp]
-                    chol = t._chol[lh, comp]
-                    theta = (mean[:, 0] + chol[:, 0, 0] * z[:, 0]) % TWO_PI
-                    rho = mean[:, 1] + chol[:, 1, 0] * z[:, 0] + chol[:, 1, 1] * z[:, 1]
-                    logp[k, hit] = swgmm.log_density_terms(theta, rho, t._means[lh], *(x[lh] for x in t._terms))
-                    delta = wrap_angle(theta - w[hit])
-                    w[hit] = w[hit] + delta * np.exp(-self.beta * delta**2)
-                    on[k] = hit
-            step = out[k]
-            np.cos(w, out=step[:, 0])
-            np.sin(w, out=step[:, 1])
-            step *= step_len[:, None]
-            step += pos
-            pos = step
-        return Prediction(
-            positions=out.transpose(1, 0, 2).reshape(p, s, h, 2),
-            step_log_prob=logp.T.reshape(p, s, h),
-            on_map=on.T.reshape(p, s, h),
-        )
 
+        def steer(pos, w, lp, on):
+            if t._reach is None:
+                return
+            loc, hit = t._reach.best(pos)
+            on[:] = hit
+            lh = loc[hit]
+            if lh.size == 0:
+                return
+            comp = np.minimum((rng.random(lh.size)[:, None] > t._cdf[lh]).sum(axis=1), t._n_comp[lh] - 1)
+            z = rng.standard_normal((lh.size, 2))
+            mean = t._means[lh, comp]
+            chol = t._chol[lh, comp]
+            theta = (mean[:, 0] + chol[:, 0, 0] * z[:, 0]) % TWO_PI
+            rho = mean[:, 1] + chol[:, 1, 0] * z[:, 0] + chol[:, 1, 1] * z[:, 1]
+            lp[hit] = swgmm.log_density_terms(theta, rho, t._means[lh], *(x[lh] for x in t._terms))
+            delta = wrap_angle(theta - w[hit])
+            w[hit] = w[hit] + delta * np.exp(-self.beta * delta**2)
+
+        return roll_out(history, horizon_steps, n_samples, self.sigma_obs_steps, self.off_map_log_prob, steer)
 
 
 class _Reach:

@@ -8,8 +8,7 @@ from scipy.spatial import cKDTree
 
 from laced.geometry import wrap_angle
 from laced.lace_map import LaceMap
-from laced.observations import observed_motion
-from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request
+from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request, roll_out
 
 
 class LacePredictor:
@@ -68,51 +67,30 @@ class LacePredictor:
         if not self.radius_m > 0:
             raise ValueError(f"radius_m must be positive, got {self.radius_m}")
         t = self._tables()
-        p, s, h = history.n_persons, int(n_samples), int(horizon_steps)
-        speed, heading = observed_motion(history.xy, history.dt_s, self.sigma_obs_steps)
-        n = p * s
-        pos = np.repeat(history.current, s, axis=0)  # (N, 2), person-major
-        w = np.repeat(heading, s)
-        step_len = np.repeat(speed, s) * history.dt_s
-        out = np.empty((h, n, 2))
-        logp = np.empty((h, n))
-        on = np.empty((h, n), dtype=bool)
         ns = t._n_states
-        for k in range(h):
+
+        def steer(pos, w, lp, on):
             dist, cl = t._tree.query(pos, k=1, distance_upper_bound=self.radius_m)
             hit = dist <= self.radius_m
-            on[k] = hit
-            lp = logp[k]
-            if hit.all():
-                c = cl
-                w_hit = w
+            on[:] = hit
+            every = hit.all()  # the common case: no fancy-index copies
+            c = cl if every else cl[hit]
+            if c.size == 0:
+                return
+            key = c + rng.random(c.size)
+            # searchsorted is about twice as fast on sorted keys (cache locality).
+            order = np.argsort(key)
+            flat = np.empty_like(c)
+            flat[order] = np.searchsorted(t._flat_cdf, key[order], side="right")
+            cell = np.clip(flat - c * ns, 0, ns - 1)
+            w_hit = w if every else w[hit]
+            delta = wrap_angle(t._grid.cell_direction(cell) - w_hit)
+            turned = w_hit + delta * np.exp(-t._beta[c] * delta**2)
+            if every:
+                w[:] = turned
+                lp[:] = t._log_lam[c, cell]
             else:
-                lp.fill(self.off_map_log_prob)
-                c = cl[hit]
-                w_hit = w[hit]
-            if c.size:
-                key = c + rng.random(c.size)
-                # searchsorted is about twice as fast on sorted keys (cache locality).
-                order = np.argsort(key)
-                flat = np.empty_like(c)
-                flat[order] = np.searchsorted(t._flat_cdf, key[order], side="right")
-                cell = np.clip(flat - c * ns, 0, ns - 1)
-                delta = wrap_angle(t._grid.cell_direction(cell) - w_hit)
-                w_hit = w_hit + delta * np.exp(-t._beta[c] * delta**2)
-                if c is cl:
-                    w = w_hit
-                    lp[:] = t._log_lam[c, cell]
-                else:
-                    w[hit] = w_hit
-                    lp[hit] = t._log_lam[c, cell]
-            step = out[k]
-            np.cos(w, out=step[:, 0])
-            np.sin(w, out=step[:, 1])
-            step *= step_len[:, None]
-            step += pos
-            pos = step
-        return Prediction(
-            positions=out.transpose(1, 0, 2).reshape(p, s, h, 2),
-            step_log_prob=logp.T.reshape(p, s, h),
-            on_map=on.T.reshape(p, s, h),
-        )
+                w[hit] = turned
+                lp[hit] = t._log_lam[c, cell]
+
+        return roll_out(history, horizon_steps, n_samples, self.sigma_obs_steps, self.off_map_log_prob, steer)
