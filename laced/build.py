@@ -85,4 +85,10 @@ def build_cliff_map(
         bandwidth_speed_m_s=opts.bandwidth_speed_m_s,
         min_speed_m_s=opts.min_speed_m_s,
     )
-    return model.fit(obs, sources=tuple(str(p) for p in paths))
+    model.fit(obs, sources=tuple(str(p) for p in paths))
+    if model.n_locations_ == 0:
+        raise DataError(
+            f"no grid location has {model.min_observations} moving observations within {opts.radius_m:g} m"
+            + (f" inside {opts.bounds}" if opts.bounds else "")
+        )
+    return model

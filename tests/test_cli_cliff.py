@@ -85,3 +85,11 @@ def test_import_cliff_command(tmp_path):
     bad.write_text("0,0,0.1\n")
     r = runner.invoke(app, ["import-cliff", str(bad), "-o", str(out)])
     assert r.exit_code == 2 and "expected 11 columns" in r.output
+
+
+def test_build_cliff_without_usable_locations_is_one_line(corridor_csvs, tmp_path):  # noqa: F811
+    train, _ = corridor_csvs
+    r = runner.invoke(app, ["build", str(train), "--kind", "cliff", "--bounds", "100,110,100,110", "-o", str(tmp_path / "x.cliff")])
+    assert r.exit_code == 2 and "no grid location has 5 moving observations" in r.output
+    r = runner.invoke(app, ["build", str(train), "--kind", "magic"])
+    assert r.exit_code == 2 and "unknown map kind 'magic'" in r.output
