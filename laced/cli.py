@@ -185,7 +185,8 @@ def eval_(
     protocol: Annotated[str, typer.Option(help="full (every window, full horizon), paper (the authors') or both.")] = "full",
     radius: Annotated[float, typer.Option(help="Map reach r_s (m): farther from every centre is off the map.")] = 1.0,
     max_gap: Annotated[float, typer.Option(help="Split tracks at gaps longer than this (s).")] = 1.5,
-    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here (with per-window errors, for 'laced plot fde').")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here.")] = None,
+    per_window: Annotated[bool, typer.Option("--per-window", help="Also write each window's position and errors into --json (for 'laced plot fde').")] = False,
     plot: Annotated[Optional[Path], typer.Option(help="Draw ADE/FDE against horizon into this PNG (--protocol both: OUT-full.png, OUT-paper.png).")] = None,
 ) -> None:
     """Score predictors on identical windows: ADE/FDE and top-k against horizon."""
@@ -211,7 +212,7 @@ def eval_(
                 _default_tracks(tracks, "test"), maps, names, cfg, _bounds(bounds), MethodOptions(radius_m=radius),
                 max_gap, progress=lambda done, total: progress.update(task, completed=done, total=total),
             )
-        runs[cfg.protocol] = result.to_json(per_window=json_out is not None)
+        runs[cfg.protocol] = result.to_json(per_window=per_window)
         console.print(eval_table(runs[cfg.protocol]))
     if len(runs) > 1:
         console.print(comparison_table(runs))

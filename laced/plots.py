@@ -159,7 +159,7 @@ def fde_heatmap(
     current position), from an eval run written with per-window errors (Fig. 4 right)."""
     pw = result.get("per_window")
     if pw is None:
-        raise ValueError("this result has no per-window errors; write it with 'laced eval --json'")
+        raise ValueError("this result has no per-window errors; write it with 'laced eval --json OUT --per-window'")
     if method not in pw["errors"]:
         raise ValueError(f"method {method!r} is not in this result (it has {', '.join(pw['errors'])})")
     hz = result["horizons_s"]

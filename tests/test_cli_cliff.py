@@ -38,7 +38,7 @@ def test_eval_all_methods_both_protocols(corridor_csvs, corridor_maps, tmp_path)
     lace, cliff = corridor_maps
     js = tmp_path / "r.json"
     args = ["eval", str(test), "--map", str(lace), "--cliff-map", str(cliff), "--methods", "cvm,cliff,lace",
-            "--seeds", "2", "--protocol", "both", "--json", str(js), "--plot", str(tmp_path / "c.png")]
+            "--seeds", "2", "--protocol", "both", "--json", str(js), "--per-window", "--plot", str(tmp_path / "c.png")]
     r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     assert "Table I" in r.output and "CLiFF-LHMP" in r.output and "paper" in r.output
