@@ -18,7 +18,7 @@ import numpy as np
 from laced.geometry import Bounds
 from laced.metrics import ade_fde, displacement, topk_ade_fde
 from laced.predictors.base import History, Predictor
-from laced.selection import SELECT_MODES, select
+from laced.selection import DEFAULT_SELECT, DEFAULT_SELECT_SAMPLES, SELECT_MODES, select
 from laced.tracks import Segments
 from laced.windows import Windows, cut_windows, paper_track_filter
 
@@ -32,15 +32,24 @@ class EvalConfig:
     horizon_steps: int = 20
     n_samples: int = 5
     seeds: tuple[int, ...] = (0, 1, 2)
-    select: str = "most-likely"
+    select: str = DEFAULT_SELECT
     protocol: str = "full"
     batch_size: int = 2000
+    # Samples drawn for the single output; top-k always uses the first n_samples of them. None
+    # or fewer than n_samples: n_samples.
+    select_samples: int | None = DEFAULT_SELECT_SAMPLES
+
+    @property
+    def drawn_samples(self) -> int:
+        return max(self.n_samples, self.select_samples or 0)
 
     def __post_init__(self) -> None:
         if self.select not in SELECT_MODES:
             raise ValueError(f"unknown selection {self.select!r}; choose one of {', '.join(SELECT_MODES)}")
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"unknown protocol {self.protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+        if self.select_samples is not None and self.select_samples < 1:
+            raise ValueError(f"select_samples must be >= 1 or None, got {self.select_samples}")
         if self.n_samples < 1 or not self.seeds or self.obs_steps < 1 or self.horizon_steps < 1:
             raise ValueError(f"invalid evaluation settings {self}")
 
@@ -141,18 +150,20 @@ def evaluate(
 
 
 def _score_batch(predictor: Predictor, w: Windows, cfg: EvalConfig, rng: np.random.Generator) -> dict:
-    pred = predictor.predict(History(w.history, w.dt_s), cfg.horizon_steps, cfg.n_samples, rng)
+    pred = predictor.predict(History(w.history, w.dt_s), cfg.horizon_steps, cfg.drawn_samples, rng)
     valid = None
     if cfg.protocol == "paper" and not predictor.deterministic:
         valid = np.cumprod(pred.on_map, axis=2).astype(bool)
     chosen, chosen_valid = select(pred, cfg.select, valid)
     err = displacement(chosen, w.future)
-    err_s = displacement(pred.positions, w.future)
+    # Top-k on exactly k samples: the first k of the draw (samples are exchangeable).
+    k = cfg.n_samples
+    err_s = displacement(pred.positions[:, :k], w.future)
     return {
         "err": np.where(chosen_valid, err, np.nan),
         "valid": chosen_valid,
         "err_s": err_s,
-        "valid_s": valid,
+        "valid_s": None if valid is None else valid[:, :k],
     }
 
 

@@ -6,7 +6,15 @@ import numpy as np
 
 from laced.predictors.base import Prediction
 
-SELECT_MODES = ("most-likely", "per-horizon", "mean")
+SELECT_MODES = ("most-likely", "per-horizon", "mean", "median", "mode")
+# The defaults of laced (see the README's ablation): the mean of 20 samples, whatever k of top-k.
+DEFAULT_SELECT = "mean"
+DEFAULT_SELECT_SAMPLES = 20
+# Kernel width (m) of the end-point density of "mode" selection.
+MODE_BANDWIDTH_M = 1.0
+# Weiszfeld iterations of "median" selection. Convergence is slow where the median sits on
+# samples (standing persons); on ATC, 50 iterations are within 5 mm of 200 on average.
+MEDIAN_ITERATIONS = 50
 
 
 def best_index(pred: Prediction) -> np.ndarray:
@@ -19,7 +27,10 @@ def select(pred: Prediction, mode: str = "most-likely", valid: np.ndarray | None
 
     most-likely: the sample with the highest score over the full horizon.
     per-horizon: for each horizon h, the sample with the best score up to h (the authors' code).
-    mean: the mean of the samples.
+    mean: the mean of the samples at each horizon.
+    median: the geometric median of the samples at each horizon (minimises the summed distance).
+    mode: the sample whose end point has the most other end points nearby (Gaussian kernel of
+      MODE_BANDWIDTH_M): the centre of the densest cluster of end points. Full protocol only.
     valid (P, S, T), optional: where each sample is still predicted (the paper protocol stops a
     trajectory when it leaves the map); the choice at h is made among the samples valid at h.
     """
@@ -38,8 +49,29 @@ def select(pred: Prediction, mode: str = "most-likely", valid: np.ndarray | None
         b = np.argmax(score, axis=1)  # (P, T)
         steps = np.arange(t)[None, :]
         return pos[rows[:, None], b, steps], valid[rows[:, None], b, steps]
+    if mode == "mode":
+        if not valid.all():
+            raise ValueError("mode selection needs every sample to the full horizon (the full protocol)")
+        end = pos[:, :, -1]
+        d2 = ((end[:, :, None, :] - end[:, None, :, :]) ** 2).sum(axis=-1)  # (P, S, S)
+        b = np.exp(-0.5 * d2 / MODE_BANDWIDTH_M**2).sum(axis=2).argmax(axis=1)
+        return pos[rows, b], valid[rows, b]
     n = valid.sum(axis=1)  # (P, T)
-    total = np.where(valid[..., None], pos, 0.0).sum(axis=1)
+    kept = np.where(valid[..., None], pos, 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = total / n[..., None]
-    return mean, n > 0
+        centre = kept.sum(axis=1) / n[..., None]
+        if mode == "median":
+            centre = _geometric_median(kept, valid.astype(float)[..., None], centre)
+    return centre, n > 0
+
+
+def _geometric_median(pos: np.ndarray, weight: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Weiszfeld's iteration per (person, horizon): pos (P, S, T, 2), weight (P, S, T, 1) (0 drops a
+    sample), start (P, T, 2). No validation."""
+    m = start
+    for _ in range(MEDIAN_ITERATIONS):
+        d = np.sqrt(((pos - m[:, None]) ** 2).sum(axis=-1, keepdims=True))
+        # A sample on the current estimate would divide by zero: a floor of 1 mm keeps it finite.
+        wd = weight / np.maximum(d, 1e-3)
+        m = (wd * pos).sum(axis=1) / wd.sum(axis=1)
+    return m

@@ -4,12 +4,21 @@ the laminar component of the nearest cluster, with a kernel set by its laminar d
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from laced.geometry import wrap_angle
 from laced.lace_map import LaceMap
-from laced.observations import observed_motion
+from laced.nearest import NearestCentre
+from laced.observations import SPEED_ESTIMATES, observed_motion, observed_turn_rate
 from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request
+
+# The settings of the paper's method (Section III-D), where the defaults of LacePredictor differ.
+PAPER_SETTINGS = {
+    "beta_scale": 1.0,
+    "speed_estimate": "speeds",
+    "stand_speed_m_s": 0.0,
+    "speed_relax_s": None,
+    "turn_half_life_s": None,
+}
 
 
 class LacePredictor:
@@ -17,9 +26,23 @@ class LacePredictor:
 
     Each step: the nearest usable cluster centre; within ``radius_m`` a (speed, direction) cell is
     drawn from its Gamma_L, Delta = wrap(w_cell - w), w += Delta * exp(-beta Delta^2) with
-    beta = beta_scale * beta_base ** KL of that cluster (the paper: 10 ** KL); speed stays the observed speed; the position moves by
-    speed * dt. Without a centre within reach the step is a CVM step scored ``off_map_log_prob``.
-    A sample's score is the sum of log Gamma_L of its drawn cells.
+    beta = beta_scale * beta_base ** KL of that cluster (the paper: 10 ** KL); the position moves
+    by speed * dt. Without a centre within reach the step is a CVM step scored
+    ``off_map_log_prob``. A sample's score is the sum of log Gamma_L of its drawn cells.
+
+    Beyond the paper (each measured in the README's ablation; ``PAPER_SETTINGS`` turns them off):
+      speed_estimate: "velocity" (default) measures the observed speed as the length of the
+        weighted mean velocity, "speeds" (the paper) as the weighted mean of the speeds.
+      stand_speed_m_s: persons observed slower than this are predicted to stand still (at 1 Hz
+        their observed motion is mostly tracker jitter): every sample stays at the current
+        point, draws no cell and scores 0 per step. 0 turns it off.
+      beta_scale: 0.3 by default (the paper: 1), i.e. the map's directions pull harder.
+      speed_relax_s: a speed model; with a time constant tau (s), each step moves a walker's
+        speed towards the drawn cell's speed by the fraction 1 - exp(-dt / tau). None (default,
+        the paper): the speed stays the observed speed.
+      turn_half_life_s: the observed turn rate carries on, fading with this half-life (s). None
+        (default, the paper): no turn carried over.
+    The map is only read, so it stays refinable with partial_fit; tables follow its version.
     """
 
     name = "lace"
@@ -32,20 +55,40 @@ class LacePredictor:
         sigma_obs_steps: float = 1.5,
         off_map_log_prob: float = OFF_MAP_LOG_PROB,
         beta_base: float = 10.0,
-        beta_scale: float = 1.0,
+        beta_scale: float = 0.3,
+        speed_estimate: str = "velocity",
+        stand_speed_m_s: float = 0.5,
+        speed_relax_s: float | None = None,
+        turn_half_life_s: float | None = None,
     ) -> None:
         self.lace_map = lace_map
-        self.beta_base = beta_base
-        self.beta_scale = beta_scale
         self.radius_m = radius_m
         self.sigma_obs_steps = sigma_obs_steps
         self.off_map_log_prob = off_map_log_prob
+        self.beta_base = beta_base
+        self.beta_scale = beta_scale
+        self.speed_estimate = speed_estimate
+        self.stand_speed_m_s = stand_speed_m_s
+        self.speed_relax_s = speed_relax_s
+        self.turn_half_life_s = turn_half_life_s
         self._tables_version = None
+
+    def _validate(self) -> None:
+        if not self.radius_m > 0:
+            raise ValueError(f"radius_m must be positive, got {self.radius_m}")
+        if self.speed_estimate not in SPEED_ESTIMATES:
+            raise ValueError(f"unknown speed_estimate {self.speed_estimate!r}; choose one of {', '.join(SPEED_ESTIMATES)}")
+        if not self.stand_speed_m_s >= 0:
+            raise ValueError(f"stand_speed_m_s must be >= 0, got {self.stand_speed_m_s}")
+        for name in ("speed_relax_s", "turn_half_life_s"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be positive or None, got {value}")
 
     def _tables(self):
         """Sampling tables of the map, rebuilt only when the map changes (online refinement)."""
         m = self.lace_map
-        key = (id(m), m.version_, self.beta_base, self.beta_scale)
+        key = (id(m), m.version_, self.beta_base, self.beta_scale, self.radius_m)
         if self._tables_version != key:
             usable = np.flatnonzero(m.usable_)
             lam = m.laminar_[usable].reshape(len(usable), m.grid.n_states)
@@ -57,30 +100,62 @@ class LacePredictor:
             with np.errstate(divide="ignore"):
                 self._log_lam = np.log(lam)
             self._beta = self.beta_scale * self.beta_base ** m.kl_[usable]
-            self._tree = cKDTree(m.cluster_centers_[usable].reshape(-1, 2))
+            self._nearest = NearestCentre(m.cluster_centers_[usable].reshape(-1, 2), self.radius_m)
             self._n_states = m.grid.n_states
+            self._label_dtype = np.int16 if len(usable) < 2**15 else np.int64
             self._grid = m.grid
             self._tables_version = key
         return self
 
     def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator) -> Prediction:
         check_request(history, horizon_steps, n_samples)
-        if not self.radius_m > 0:
-            raise ValueError(f"radius_m must be positive, got {self.radius_m}")
+        self._validate()
         t = self._tables()
         p, s, h = history.n_persons, int(n_samples), int(horizon_steps)
-        speed, heading = observed_motion(history.xy, history.dt_s, self.sigma_obs_steps)
-        n = p * s
-        pos = np.repeat(history.current, s, axis=0)  # (N, 2), person-major
-        w = np.repeat(heading, s)
-        step_len = np.repeat(speed, s) * history.dt_s
+        dt = history.dt_s
+        speed, heading = observed_motion(history.xy, dt, self.sigma_obs_steps, self.speed_estimate)
+        turn = None
+        if self.turn_half_life_s is not None:
+            turn = observed_turn_rate(history.xy, dt, self.sigma_obs_steps) * dt
+        # Only walkers are simulated; standing persons keep the current point.
+        walker = np.flatnonzero(~(speed < self.stand_speed_m_s))
+        positions = np.broadcast_to(history.current[:, None, None, :], (p, s, h, 2)).copy()
+        step_log_prob = np.zeros((p, s, h))
+        _, here = t._nearest.query(history.current)
+        on_map = np.broadcast_to(here[:, None, None], (p, s, h)).copy()
+        if walker.size:
+            pw = len(walker)
+            out, logp, on = self._walk(
+                t,
+                np.repeat(history.current[walker], s, axis=0),
+                np.repeat(heading[walker], s),
+                np.repeat(speed[walker], s),
+                None if turn is None else np.repeat(turn[walker], s),
+                h,
+                dt,
+                rng,
+            )
+            positions[walker] = out.transpose(1, 0, 2).reshape(pw, s, h, 2)
+            step_log_prob[walker] = logp.T.reshape(pw, s, h)
+            on_map[walker] = on.T.reshape(pw, s, h)
+        return Prediction(positions=positions, step_log_prob=step_log_prob, on_map=on_map)
+
+    def _walk(self, t, pos, w, v, turn, h, dt, rng):
+        """Simulate N walking samples for h steps: positions (h, N, 2), step log-probabilities
+        (h, N), on-map flags (h, N). No validation (hot path); pos (N, 2), w, v, turn (N,) (turn
+        in rad per step, or None)."""
+        n = len(pos)
+        relax = 0.0 if self.speed_relax_s is None else 1.0 - np.exp(-dt / self.speed_relax_s)
+        fade = 0.0 if self.turn_half_life_s is None else 0.5 ** (dt / self.turn_half_life_s)
         out = np.empty((h, n, 2))
         logp = np.empty((h, n))
         on = np.empty((h, n), dtype=bool)
         ns = t._n_states
         for k in range(h):
-            dist, cl = t._tree.query(pos, k=1, distance_upper_bound=self.radius_m)
-            hit = dist <= self.radius_m
+            if turn is not None:
+                turn = turn * fade
+                w = w + turn
+            cl, hit = t._nearest.query(pos)
             on[k] = hit
             lp = logp[k]
             if hit.all():
@@ -92,8 +167,9 @@ class LacePredictor:
                 w_hit = w[hit]
             if c.size:
                 key = c + rng.random(c.size)
-                # searchsorted is about twice as fast on sorted keys (cache locality).
-                order = np.argsort(key)
+                # searchsorted is several times faster on keys grouped by cluster (each group
+                # then searches its own, cached, CDF); a stable sort of small ints is a radix sort.
+                order = np.argsort(c.astype(t._label_dtype), kind="stable")
                 flat = np.empty_like(c)
                 flat[order] = np.searchsorted(t._flat_cdf, key[order], side="right")
                 cell = np.clip(flat - c * ns, 0, ns - 1)
@@ -105,14 +181,16 @@ class LacePredictor:
                 else:
                     w[hit] = w_hit
                     lp[hit] = t._log_lam[c, cell]
+                if relax:
+                    v_cell = t._grid.cell_speed(cell)
+                    if c is cl:
+                        v = v + relax * (v_cell - v)
+                    else:
+                        v[hit] += relax * (v_cell - v[hit])
             step = out[k]
             np.cos(w, out=step[:, 0])
             np.sin(w, out=step[:, 1])
-            step *= step_len[:, None]
+            step *= (v * dt)[:, None]
             step += pos
             pos = step
-        return Prediction(
-            positions=out.transpose(1, 0, 2).reshape(p, s, h, 2),
-            step_log_prob=logp.T.reshape(p, s, h),
-            on_map=on.T.reshape(p, s, h),
-        )
+        return out, logp, on
