@@ -140,30 +140,51 @@ def eval_(
     horizon: Annotated[int, typer.Option(help="Prediction horizon in steps of the map's dt.")] = 20,
     samples: Annotated[int, typer.Option(help="Samples per person (k of top-k).")] = 5,
     seeds: Annotated[int, typer.Option(help="Number of seeds (0..N-1); mean and std are over seeds.")] = 3,
-    select: Annotated[str, typer.Option(help="Single output: most-likely, per-horizon or mean.")] = "most-likely",
     bounds: BoundsOpt = None,
     protocol: Annotated[str, typer.Option(help="full (every window, full horizon) or paper (the authors').")] = "full",
-    radius: Annotated[float, typer.Option(help="Map reach r_s (m): farther from every centre is off the map.")] = 1.0,
     max_gap: Annotated[float, typer.Option(help="Split tracks at gaps longer than this (s).")] = 1.5,
+    # ---- method settings: a preset, and single settings that override it (README, "Beyond the paper")
+    preset: Annotated[str, typer.Option(help="Method settings: default (laced's) or paper (the LaCE-LHMP paper's method).")] = "default",
+    select: Annotated[Optional[str], typer.Option(help="Single output: most-likely, per-horizon, mean, weighted, median or mode. [preset]")] = None,
+    select_samples: Annotated[Optional[int], typer.Option(help="Samples drawn for the single output (top-k uses the first --samples of them; 0: --samples). [preset]")] = None,
+    select_temperature: Annotated[Optional[float], typer.Option(help="Temperature (nats) of --select weighted. [preset]")] = None,
+    radius: Annotated[Optional[float], typer.Option(help="Map reach r_s (m): farther from every centre is off the map. [preset]")] = None,
+    beta_scale: Annotated[Optional[float], typer.Option(help="Kernel width beta = scale * 10 ** KL (paper: 1). [preset]")] = None,
+    speed_estimate: Annotated[Optional[str], typer.Option(help="Observed speed: speeds (mean speed, paper) or velocity (length of the mean velocity). [preset]")] = None,
+    stand_speed: Annotated[Optional[float], typer.Option(help="Persons observed slower than this (m/s) stand still (0: off). [preset]")] = None,
+    speed_relax: Annotated[Optional[float], typer.Option(help="Speed relaxes to the map's speeds with this time constant (s; 0: off, speed held). [preset]")] = None,
+    turn_half_life: Annotated[Optional[float], typer.Option(help="The observed turn rate carries on, fading with this half-life (s; 0: off). [preset]")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here.")] = None,
     plot: Annotated[Optional[Path], typer.Option(help="Draw ADE/FDE against horizon into this PNG.")] = None,
 ) -> None:
     """Score predictors on identical windows: ADE/FDE and top-k against horizon."""
     from laced.commands import evaluate_tracks, load_maps
     from laced.evaluation import EvalConfig
-    from laced.methods import MethodOptions, parse_methods
+    from laced.methods import parse_methods, preset as method_preset
     from laced.report import eval_table
     from laced.resources import default_map
 
     names = parse_methods(methods)
-    cfg = EvalConfig(obs, horizon, samples, tuple(range(seeds)), select, protocol)
+    given = {
+        "select": select, "select_samples": select_samples, "select_temperature": select_temperature,
+        "radius_m": radius, "beta_scale": beta_scale, "speed_estimate": speed_estimate,
+        "stand_speed_m_s": stand_speed, "speed_relax_s": speed_relax, "turn_half_life_s": turn_half_life,
+    }
+    # 0 switches an optional setting off.
+    off = ("select_samples", "speed_relax_s", "turn_half_life_s")
+    opts = method_preset(preset, **{k: (None if k in off and v == 0 else v) for k, v in given.items() if v is not None})
+    cfg = EvalConfig(
+        obs, horizon, samples, tuple(range(seeds)), opts.select, protocol,
+        select_samples=opts.select_samples, select_temperature=opts.select_temperature,
+    )
     maps = load_maps(map_files or [default_map()])
     with _progress() as progress:
         task = progress.add_task("predicting", total=None)
         result = evaluate_tracks(
-            _default_tracks(tracks, "test"), maps, names, cfg, _bounds(bounds), MethodOptions(radius_m=radius),
+            _default_tracks(tracks, "test"), maps, names, cfg, _bounds(bounds), opts,
             max_gap, progress=lambda done, total: progress.update(task, completed=done, total=total),
         )
+    result.extra_config["preset"] = preset
     out = result.to_json()
     console.print(eval_table(out))
     if json_out:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,7 @@ def evaluate_tracks(
     result.extra_config.update(
         bounds=None if bounds is None else list(bounds),
         radius_m=options.radius_m,
+        method_options=asdict(options),
         max_gap_s=max_gap_s,
         tracks=[str(p) for p in track_paths],
         maps={k: list(getattr(m, "sources_", ())) for k, m in maps.items()},

@@ -18,7 +18,7 @@ import numpy as np
 from laced.geometry import Bounds
 from laced.metrics import ade_fde, displacement, topk_ade_fde
 from laced.predictors.base import History, Predictor
-from laced.selection import DEFAULT_SELECT, DEFAULT_SELECT_SAMPLES, SELECT_MODES, select
+from laced.selection import DEFAULT_SELECT, DEFAULT_SELECT_SAMPLES, DEFAULT_TEMPERATURE, SELECT_MODES, select
 from laced.tracks import Segments
 from laced.windows import Windows, cut_windows, paper_track_filter
 
@@ -38,6 +38,8 @@ class EvalConfig:
     # Samples drawn for the single output; top-k always uses the first n_samples of them. None
     # or fewer than n_samples: n_samples.
     select_samples: int | None = DEFAULT_SELECT_SAMPLES
+    # Of the "weighted" selection, in nats.
+    select_temperature: float = DEFAULT_TEMPERATURE
 
     @property
     def drawn_samples(self) -> int:
@@ -50,6 +52,8 @@ class EvalConfig:
             raise ValueError(f"unknown protocol {self.protocol!r}; choose one of {', '.join(PROTOCOLS)}")
         if self.select_samples is not None and self.select_samples < 1:
             raise ValueError(f"select_samples must be >= 1 or None, got {self.select_samples}")
+        if not self.select_temperature > 0:
+            raise ValueError(f"select_temperature must be positive, got {self.select_temperature}")
         if self.n_samples < 1 or not self.seeds or self.obs_steps < 1 or self.horizon_steps < 1:
             raise ValueError(f"invalid evaluation settings {self}")
 
@@ -154,7 +158,7 @@ def _score_batch(predictor: Predictor, w: Windows, cfg: EvalConfig, rng: np.rand
     valid = None
     if cfg.protocol == "paper" and not predictor.deterministic:
         valid = np.cumprod(pred.on_map, axis=2).astype(bool)
-    chosen, chosen_valid = select(pred, cfg.select, valid)
+    chosen, chosen_valid = select(pred, cfg.select, valid, cfg.select_temperature)
     err = displacement(chosen, w.future)
     # Top-k on exactly k samples: the first k of the draw (samples are exchangeable).
     k = cfg.n_samples

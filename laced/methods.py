@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from laced.errors import LacedError
 from laced.predictors import CvmPredictor, LacePredictor, Predictor
+from laced.predictors.lace import DEFAULT_SETTINGS, PAPER_SETTINGS
+from laced.selection import DEFAULT_SELECT, DEFAULT_SELECT_SAMPLES, DEFAULT_TEMPERATURE
 
 
 @dataclass(frozen=True)
@@ -16,6 +18,32 @@ class MethodOptions:
 
     radius_m: float = 1.0
     sigma_obs_steps: float = 1.5
+    # LaCE-LHMP beyond the paper (see LacePredictor; PRESETS["paper"] is the paper's method).
+    beta_scale: float = DEFAULT_SETTINGS["beta_scale"]
+    speed_estimate: str = DEFAULT_SETTINGS["speed_estimate"]
+    stand_speed_m_s: float = DEFAULT_SETTINGS["stand_speed_m_s"]
+    speed_relax_s: float | None = DEFAULT_SETTINGS["speed_relax_s"]
+    turn_half_life_s: float | None = DEFAULT_SETTINGS["turn_half_life_s"]
+    # The single output of a sampling method (laced.selection): how it is chosen, from how many
+    # samples (top-k always uses the first k of them) and the temperature of "weighted".
+    select: str = DEFAULT_SELECT
+    select_samples: int | None = DEFAULT_SELECT_SAMPLES
+    select_temperature: float = DEFAULT_TEMPERATURE
+
+
+# Named configurations: "default" is laced's, "paper" the LaCE-LHMP paper's method
+# (most likely of the k samples, speed held, beta = 10 ** KL, no standing or turn handling).
+PRESETS: dict[str, MethodOptions] = {
+    "default": MethodOptions(),
+    "paper": MethodOptions(**PAPER_SETTINGS, select="most-likely", select_samples=None),
+}
+
+
+def preset(name: str, **overrides: Any) -> MethodOptions:
+    """The options of a named preset with some fields replaced."""
+    if name not in PRESETS:
+        raise LacedError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    return replace(PRESETS[name], **overrides)
 
 
 Factory = Callable[[dict[str, Any], MethodOptions], Predictor]
@@ -40,7 +68,16 @@ def _lace(maps: dict[str, Any], opts: MethodOptions) -> Predictor:
     m = maps.get("lace")
     if m is None:
         raise LacedError("method 'lace' needs a LaCE map (--map)")
-    return LacePredictor(m, radius_m=opts.radius_m, sigma_obs_steps=opts.sigma_obs_steps)
+    return LacePredictor(
+        m,
+        radius_m=opts.radius_m,
+        sigma_obs_steps=opts.sigma_obs_steps,
+        beta_scale=opts.beta_scale,
+        speed_estimate=opts.speed_estimate,
+        stand_speed_m_s=opts.stand_speed_m_s,
+        speed_relax_s=opts.speed_relax_s,
+        turn_half_life_s=opts.turn_half_life_s,
+    )
 
 
 def parse_methods(text: str) -> list[str]:

@@ -41,7 +41,9 @@ class NearestCentre:
         spacing = np.sqrt(extent[0] * extent[1] / len(centres))
         cell = cell_m or max(spacing / 8.0, 1e-3)
         cell = max(cell, float(np.sqrt(extent[0] * extent[1] / MAX_CELLS)))
-        shape = np.maximum(np.ceil(extent / cell).astype(np.int64), 1)
+        # One spare cell on every side: points exactly at the reach are still on the grid.
+        lo = lo - cell
+        shape = np.maximum(np.ceil(extent / cell).astype(np.int64), 1) + 2
         gx = lo[0] + (np.arange(shape[0]) + 0.5) * cell
         gy = lo[1] + (np.arange(shape[1]) + 0.5) * cell
         grid = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
@@ -97,6 +99,7 @@ class NearestCentre:
         slow = np.flatnonzero(kind == FALLBACK)
         if slow.size:
             nearest[slow] = self._tree.query(xy[slow], k=1)[1]
-        d2 = (self._cx[nearest] - x) ** 2 + (self._cy[nearest] - y) ** 2
-        hit = (kind != OFF) & (d2 <= self.radius_m**2)
+        # The distance itself, not its square, is compared: the same rounding as the tree's.
+        dist = np.sqrt((self._cx[nearest] - x) ** 2 + (self._cy[nearest] - y) ** 2)
+        hit = (kind != OFF) & (dist <= self.radius_m)
         return nearest, hit

@@ -6,10 +6,12 @@ import numpy as np
 
 from laced.predictors.base import Prediction
 
-SELECT_MODES = ("most-likely", "per-horizon", "mean", "median", "mode")
-# The defaults of laced (see the README's ablation): the mean of 20 samples, whatever k of top-k.
-DEFAULT_SELECT = "mean"
+SELECT_MODES = ("most-likely", "per-horizon", "mean", "weighted", "median", "mode")
+# The defaults of laced (see the README's ablation): the score-weighted mean of 20 samples at a
+# temperature of 30 nats, whatever k of top-k.
+DEFAULT_SELECT = "weighted"
 DEFAULT_SELECT_SAMPLES = 20
+DEFAULT_TEMPERATURE = 30.0
 # Kernel width (m) of the end-point density of "mode" selection.
 MODE_BANDWIDTH_M = 1.0
 # Weiszfeld iterations of "median" selection. Convergence is slow where the median sits on
@@ -22,12 +24,16 @@ def best_index(pred: Prediction) -> np.ndarray:
     return np.argmax(pred.log_prob, axis=1)
 
 
-def select(pred: Prediction, mode: str = "most-likely", valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def select(
+    pred: Prediction, mode: str = "most-likely", valid: np.ndarray | None = None, temperature: float = DEFAULT_TEMPERATURE
+) -> tuple[np.ndarray, np.ndarray]:
     """One trajectory per person: positions (P, T, 2) and where it is defined (P, T) bool.
 
     most-likely: the sample with the highest score over the full horizon.
     per-horizon: for each horizon h, the sample with the best score up to h (the authors' code).
     mean: the mean of the samples at each horizon.
+    weighted: the mean with weights exp(score / temperature) (scores in nats): between "mean"
+      (temperature -> inf) and "most-likely" (-> 0); it discounts samples that left the map.
     median: the geometric median of the samples at each horizon (minimises the summed distance).
     mode: the sample whose end point has the most other end points nearby (Gaussian kernel of
       MODE_BANDWIDTH_M): the centre of the densest cluster of end points. Full protocol only.
@@ -36,6 +42,8 @@ def select(pred: Prediction, mode: str = "most-likely", valid: np.ndarray | None
     """
     if mode not in SELECT_MODES:
         raise ValueError(f"unknown selection {mode!r}; choose one of {', '.join(SELECT_MODES)}")
+    if not temperature > 0:
+        raise ValueError(f"temperature must be positive, got {temperature}")
     pos = pred.positions
     p, s, t, _ = pos.shape
     if valid is None:
@@ -59,6 +67,10 @@ def select(pred: Prediction, mode: str = "most-likely", valid: np.ndarray | None
     n = valid.sum(axis=1)  # (P, T)
     kept = np.where(valid[..., None], pos, 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
+        if mode == "weighted":
+            score = pred.log_prob
+            weight = np.exp((score - score.max(axis=1, keepdims=True)) / temperature)[:, :, None] * valid  # (P, S, T)
+            return (weight[..., None] * kept).sum(axis=1) / weight.sum(axis=1)[..., None], n > 0
         centre = kept.sum(axis=1) / n[..., None]
         if mode == "median":
             centre = _geometric_median(kept, valid.astype(float)[..., None], centre)

@@ -88,3 +88,26 @@ def test_import_mat_command(tmp_path):
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["info", str(out)])
     assert r.exit_code == 0 and "cannot be refined" in r.output
+
+
+def test_eval_presets_and_overrides(corridor_csvs, tmp_path):
+    train, test = corridor_csvs
+    out = tmp_path / "c.lace"
+    assert runner.invoke(app, ["build", str(train), "-o", str(out), "--clusters", "60"]).exit_code == 0
+    js = tmp_path / "paper.json"
+    r = runner.invoke(app, ["eval", str(test), "--map", str(out), "--seeds", "1", "--preset", "paper", "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    cfg = json.loads(js.read_text())["config"]
+    assert cfg["preset"] == "paper" and cfg["select"] == "most-likely" and cfg["select_samples"] is None
+    assert cfg["method_options"]["beta_scale"] == 1.0 and cfg["method_options"]["stand_speed_m_s"] == 0.0
+    js = tmp_path / "default.json"
+    r = runner.invoke(
+        app, ["eval", str(test), "--map", str(out), "--seeds", "1", "--turn-half-life", "0", "--beta-scale", "0.5",
+              "--select-samples", "8", "--json", str(js)],
+    )
+    assert r.exit_code == 0, r.output
+    cfg = json.loads(js.read_text())["config"]
+    assert cfg["select"] == "weighted" and cfg["select_samples"] == 8
+    assert cfg["method_options"]["turn_half_life_s"] is None and cfg["method_options"]["beta_scale"] == 0.5
+    r = runner.invoke(app, ["eval", str(test), "--map", str(out), "--preset", "fast"])
+    assert r.exit_code == 2 and "unknown preset" in r.output

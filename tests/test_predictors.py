@@ -106,3 +106,31 @@ def test_map_without_usable_clusters_predicts_off_map():
     hist = np.array([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]])
     pred = LacePredictor(model).predict(History(hist, 1.0), 3, 2, np.random.default_rng(0))
     assert not pred.on_map.any()
+
+
+def test_weighted_median_and_mode_selection_known_answers():
+    from laced.predictors import Prediction
+
+    # two samples, scores differing by T ln 3: weights 3 : 1
+    pos = np.zeros((1, 2, 1, 2))
+    pos[0, 1, 0, 0] = 4.0
+    t = 30.0
+    lp = np.array([[[0.0], [-t * np.log(3.0)]]])
+    pred = Prediction(pos, lp, np.ones_like(lp, dtype=bool))
+    np.testing.assert_allclose(select(pred, "weighted", temperature=t)[0][0, 0], [1.0, 0.0])
+    np.testing.assert_allclose(select(pred, "weighted", temperature=1e-3)[0], select(pred, "most-likely")[0])
+    np.testing.assert_allclose(select(pred, "weighted", temperature=1e9)[0], select(pred, "mean")[0])
+    with pytest.raises(ValueError, match="temperature"):
+        select(pred, "weighted", temperature=0.0)
+    # geometric median of five points on a line: the middle one, whatever the outlier
+    pos = np.zeros((1, 5, 1, 2))
+    pos[0, :, 0, 0] = [0.0, 1.0, 2.0, 3.0, 100.0]
+    pred = Prediction(pos, np.zeros((1, 5, 1)), np.ones((1, 5, 1), dtype=bool))
+    np.testing.assert_allclose(select(pred, "median")[0][0, 0], [2.0, 0.0], atol=1e-2)
+    # end-point mode: the sample in the middle of the tight group
+    pos = np.zeros((1, 4, 1, 2))
+    pos[0, :, 0] = [[0.1, 0.0], [0.0, 0.0], [0.0, 0.1], [10.0, 10.0]]
+    pred = Prediction(pos, np.zeros((1, 4, 1)), np.ones((1, 4, 1), dtype=bool))
+    np.testing.assert_allclose(select(pred, "mode")[0][0, 0], [0.0, 0.0])
+    with pytest.raises(ValueError, match="full protocol"):
+        select(pred, "mode", valid=np.zeros((1, 4, 1), dtype=bool))

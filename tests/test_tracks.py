@@ -1,6 +1,7 @@
 import numpy as np
+import pytest
 
-from laced.observations import Observations, observed_motion
+from laced.observations import Observations, observed_motion, observed_turn_rate
 from laced.tracks import Tracks, resample
 
 
@@ -56,3 +57,27 @@ def test_observed_motion_with_missing_leading_points_and_standing_person():
     speed, heading = observed_motion(hist, 0.5)
     np.testing.assert_allclose(speed, [3.0, 0.0])
     np.testing.assert_allclose(heading, [np.pi / 2, 0.0])
+
+
+def test_velocity_speed_estimate_ignores_jitter_and_matches_a_straight_walk():
+    jitter = np.array([[[0, 0], [0.3, 0], [0, 0], [0.3, 0]]], dtype=float)  # 0.3 m/s back and forth
+    straight = np.array([[[0, 0], [1, 1], [2, 2], [3, 3]]], dtype=float)
+    w = np.exp(-0.5 * (np.array([3.0, 2.0, 1.0]) / 1.5) ** 2)
+    s_speeds, _ = observed_motion(jitter, 1.0, 1.5, "speeds")
+    s_velocity, _ = observed_motion(jitter, 1.0, 1.5, "velocity")
+    np.testing.assert_allclose(s_speeds, 0.3)
+    np.testing.assert_allclose(s_velocity, 0.3 * (w[0] - w[1] + w[2]) / w.sum())
+    np.testing.assert_allclose(observed_motion(straight, 1.0, 1.5, "velocity")[0], np.sqrt(2))
+    np.testing.assert_allclose(observed_motion(straight, 1.0, 1.5, "speeds")[0], np.sqrt(2))
+    with pytest.raises(ValueError, match="speed estimate"):
+        observed_motion(straight, 1.0, 1.5, "fast")
+
+
+def test_turn_rate_of_a_walker_on_a_circle():
+    omega, r, dt = 0.2, 5.0, 0.5  # rad/s, m, s
+    a = omega * dt * np.arange(4)
+    circle = np.stack([r * np.cos(a), r * np.sin(a)], axis=-1)[None]
+    np.testing.assert_allclose(observed_turn_rate(circle, dt), omega, rtol=1e-9)
+    np.testing.assert_allclose(observed_turn_rate(circle[:, ::-1], dt), -omega, rtol=1e-9)
+    # steps slower than the floor carry no direction: no turn
+    assert observed_turn_rate(circle * 0.01, dt)[0] == 0.0

@@ -11,7 +11,15 @@ from laced.nearest import NearestCentre
 from laced.observations import SPEED_ESTIMATES, observed_motion, observed_turn_rate
 from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request
 
-# The settings of the paper's method (Section III-D), where the defaults of LacePredictor differ.
+# laced's defaults beyond the paper, chosen on a validation split of the map hours (README,
+# "Beyond the paper"), and the paper's own settings (Section III-D) for the same parameters.
+DEFAULT_SETTINGS = {
+    "beta_scale": 0.3,
+    "speed_estimate": "velocity",
+    "stand_speed_m_s": 0.5,
+    "speed_relax_s": None,
+    "turn_half_life_s": 0.6,
+}
 PAPER_SETTINGS = {
     "beta_scale": 1.0,
     "speed_estimate": "speeds",
@@ -40,8 +48,8 @@ class LacePredictor:
       speed_relax_s: a speed model; with a time constant tau (s), each step moves a walker's
         speed towards the drawn cell's speed by the fraction 1 - exp(-dt / tau). None (default,
         the paper): the speed stays the observed speed.
-      turn_half_life_s: the observed turn rate carries on, fading with this half-life (s). None
-        (default, the paper): no turn carried over.
+      turn_half_life_s: the observed turn rate carries on, fading with this half-life (s;
+        default 0.6). None (the paper): no turn carried over.
     The map is only read, so it stays refinable with partial_fit; tables follow its version.
     """
 
@@ -55,11 +63,11 @@ class LacePredictor:
         sigma_obs_steps: float = 1.5,
         off_map_log_prob: float = OFF_MAP_LOG_PROB,
         beta_base: float = 10.0,
-        beta_scale: float = 0.3,
-        speed_estimate: str = "velocity",
-        stand_speed_m_s: float = 0.5,
-        speed_relax_s: float | None = None,
-        turn_half_life_s: float | None = None,
+        beta_scale: float = DEFAULT_SETTINGS["beta_scale"],
+        speed_estimate: str = DEFAULT_SETTINGS["speed_estimate"],
+        stand_speed_m_s: float = DEFAULT_SETTINGS["stand_speed_m_s"],
+        speed_relax_s: float | None = DEFAULT_SETTINGS["speed_relax_s"],
+        turn_half_life_s: float | None = DEFAULT_SETTINGS["turn_half_life_s"],
     ) -> None:
         self.lace_map = lace_map
         self.radius_m = radius_m
