@@ -43,7 +43,7 @@ def eval_table(result: dict[str, Any]) -> Group:
     paper = cfg["protocol"] == "paper"
     title = (
         f"{result['windows']:,} windows, {result['persons']:,} persons · protocol {cfg['protocol']} · "
-        f"{cfg['select']} of {k} · seeds {','.join(map(str, cfg['seeds']))}"
+        f"{cfg['select']} of {max(k, cfg.get('select_samples') or 0)} · seeds {','.join(map(str, cfg['seeds']))}"
     )
     main = Table(
         title=f"{title}\nat {hz[last]:g} s, metres, mean±std over seeds; top-k: best of k = {k}",

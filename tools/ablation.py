@@ -183,7 +183,9 @@ def validation(args) -> dict:
 
 
 def compare(lace_map: LaceMap, windows, horizon: int, seeds: int, label: str) -> list[dict]:
-    """CVM, the paper preset and the defaults on the same windows, with paired differences to CVM."""
+    """CVM, the paper preset and the defaults on the same windows, with paired differences to CVM;
+    "worst" is the largest ADE(h) / CVM over the horizons from 1 s."""
+    from_1s = np.arange(1, horizon + 1) * windows.dt_s >= 1.0 - 1e-9
     cvm = window_errors(lace_map, windows, DEFAULT, horizon, 1, "cvm")
     out = [{"method": "CVM", "ade": cvm["ade"].mean(), "fde": cvm["fde"].mean(), "curve": cvm["curve"].tolist()}]
     for name, opts in [("LaCE-LHMP, paper preset (most likely of 5)", PAPER), ("LaCE-LHMP, laced defaults", DEFAULT)]:
@@ -195,12 +197,12 @@ def compare(lace_map: LaceMap, windows, horizon: int, seeds: int, label: str) ->
             "method": name, "ade": r["ade"].mean(), "fde": r["fde"].mean(),
             "topk_ade": r["topk_ade"], "topk_fde": r["topk_fde"],
             "d_ade": d_ade.mean(), "d_ade_se": se(d_ade), "d_fde": d_fde.mean(), "d_fde_se": se(d_fde),
-            "worst_horizon_ratio": float(np.max(r["curve"] / cvm["curve"])),
+            "worst_horizon_ratio": float(np.max((r["curve"] / cvm["curve"])[from_1s])),
             "ade_1_step_ratio": float(r["curve"][0] / cvm["curve"][0]),
             "curve": r["curve"].tolist(),
         })
     print(f"\n{label}: {len(windows)} windows of {windows.n_persons} persons\n")
-    print("| method | ADE@H | FDE@H | top-5 ADE / FDE@H | ADE / FDE vs CVM | ΔADE vs CVM | ΔFDE vs CVM | worst ADE(h) / CVM | ADE(1 step) / CVM |")
+    print("| method | ADE@H | FDE@H | top-5 ADE / FDE@H | ADE / FDE vs CVM | ΔADE vs CVM | ΔFDE vs CVM | worst ADE(h >= 1 s) / CVM | ADE(1 step) / CVM |")
     print("|---|---|---|---|---|---|---|---|---|")
     c = out[0]
     print(f"| CVM | {c['ade']:.3f} | {c['fde']:.3f} | - | 1 / 1 | - | - | 1 | 1 |")

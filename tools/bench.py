@@ -5,7 +5,9 @@
 Data: every atc-1024 file, middle area (-25,0,-10,15), when ../shared is present; otherwise the
 bundled sample (said in the output as "data"). Targets on the 2-core development machine:
 build_s <= 5 (K = 500, about 137k observations, clustering included), load_s <= 0.05,
-predict_1000x5x20_s <= 0.05, partial_fit_obs_per_s >= 200k (batches of 1000).
+predict_1000x5x20_s <= 0.05, partial_fit_obs_per_s >= 200k (batches of 1000). Also measured:
+predict_select_1000x20x20_s (the default single output: 20 samples and their weighted mean) and
+predict_paper_1000x5x20_s (the paper's settings: every person simulated, none standing).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from laced.build import observations_from_files
 from laced.geometry import Bounds
 from laced.lace_map import LaceMap
 from laced.predictors import History, LacePredictor
+from laced.predictors.lace import PAPER_SETTINGS
+from laced.selection import DEFAULT_SELECT, DEFAULT_SELECT_SAMPLES, select
 from laced.resources import sample_tracks
 from laced.tracks import resample
 from laced.datasets import load_tracks
@@ -75,6 +79,14 @@ def main() -> None:
     predictor.predict(history, 20, 5, rng)  # build the sampling tables outside the timing
     predict_s, _ = timed(lambda: predictor.predict(history, 20, 5, rng), args.repeat)
     figures.update(predict_1000x5x20_s=round(predict_s, 4), predict_persons=1000, predict_samples=5, predict_steps=20)
+    # The default single output: the weighted mean of DEFAULT_SELECT_SAMPLES samples, selection included.
+    m_sel = DEFAULT_SELECT_SAMPLES
+    select_s, _ = timed(lambda: select(predictor.predict(history, 20, m_sel, rng), DEFAULT_SELECT), args.repeat)
+    figures[f"predict_select_1000x{m_sel}x20_s"] = round(select_s, 4)
+    paper = LacePredictor(model, **PAPER_SETTINGS)
+    paper.predict(history, 20, 5, rng)
+    paper_s, _ = timed(lambda: paper.predict(history, 20, 5, rng), args.repeat)
+    figures["predict_paper_1000x5x20_s"] = round(paper_s, 4)
 
     centres = model.cluster_centers_
     refine = LaceMap(centers=centres, bounds=tuple(MIDDLE)).fit(obs[:1000])
