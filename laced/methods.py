@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from laced.errors import LacedError
-from laced.predictors import CvmPredictor, LacePredictor, Predictor
+from laced.predictors import CliffPredictor, CvmPredictor, LacePredictor, Predictor
 from laced.predictors.lace import DEFAULT_SETTINGS, PAPER_SETTINGS
 from laced.selection import DEFAULT_SELECT, DEFAULT_SELECT_SAMPLES, DEFAULT_TEMPERATURE
 
@@ -78,6 +78,15 @@ def _lace(maps: dict[str, Any], opts: MethodOptions) -> Predictor:
         speed_relax_s=opts.speed_relax_s,
         turn_half_life_s=opts.turn_half_life_s,
     )
+
+
+# ---- CLiFF-LHMP (issue 5)
+@register("cliff")
+def _cliff(maps: dict[str, Any], opts: MethodOptions) -> Predictor:
+    m = maps.get("cliff")
+    if m is None:
+        raise LacedError("method 'cliff' needs a CLiFF map (--cliff-map, or --map with a cliff map file)")
+    return CliffPredictor(m, radius_m=opts.radius_m, sigma_obs_steps=opts.sigma_obs_steps)
 
 
 def parse_methods(text: str) -> list[str]:

@@ -8,6 +8,8 @@ build_s <= 5 (K = 500, about 137k observations, clustering included), load_s <= 
 predict_1000x5x20_s <= 0.05, partial_fit_obs_per_s >= 200k (batches of 1000). Also measured:
 predict_select_1000x20x20_s (the default single output: 20 samples and their weighted mean) and
 predict_paper_1000x5x20_s (the paper's settings: every person simulated, none standing).
+CLiFF-map (issue 5): cliff_build_s, the 1 m grid of the same area and observations (mean shift
+and EM included; target: seconds), and cliff_predict_1000x5x20_s.
 """
 
 from __future__ import annotations
@@ -100,10 +102,28 @@ def main() -> None:
         partial_fit_batch=1000,
         partial_fit_observations=sum(len(b) for b in batches),
     )
+    figures.update(cliff_figures(obs, history, rng, args.repeat))
     text = json.dumps(figures, indent=1)
     print(text)
     if args.json:
         args.json.write_text(text + "\n")
+
+
+# ---- CLiFF-map (issue 5)
+def cliff_figures(obs, history, rng, repeat: int) -> dict[str, object]:
+    from laced.cliff_map import CliffMap
+    from laced.predictors import CliffPredictor
+
+    build_s, model = timed(lambda: CliffMap(bounds=tuple(MIDDLE)).fit(obs), max(1, repeat // 2))
+    predictor = CliffPredictor(model)
+    predictor.predict(history, 20, 5, rng)  # build the lookup tables outside the timing
+    predict_s, _ = timed(lambda: predictor.predict(history, 20, 5, rng), repeat)
+    return {
+        "cliff_build_s": round(build_s, 3),
+        "cliff_locations": model.n_locations_,
+        "cliff_components": int(len(model.weights_)),
+        "cliff_predict_1000x5x20_s": round(predict_s, 4),
+    }
 
 
 if __name__ == "__main__":
