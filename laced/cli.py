@@ -189,6 +189,31 @@ def schemas(
         console.print(f"wrote {path}")
 
 
+# --- deployment: laced router -------------------------------------------------------------
+
+
+@app.command()
+@user_errors
+def router(
+    listen: Annotated[Optional[list[str]], typer.Option("--listen", help="Endpoint to listen on (repeatable); default tcp/127.0.0.1:7447, loopback only.")] = None,
+    connect: Annotated[Optional[list[str]], typer.Option("--connect", help="Endpoint of another router to connect to (repeatable).")] = None,
+    config: Annotated[Optional[Path], typer.Option("--config", help="Zenoh config file (JSON5); --listen/--connect replace its endpoints.")] = None,
+    multicast_scouting: Annotated[Optional[bool], typer.Option("--multicast-scouting/--no-multicast-scouting", help="UDP multicast scouting (default: the config file's setting, else off).")] = None,
+) -> None:
+    """Run a Zenoh router (for hosts without zenohd) until SIGTERM or Ctrl-C."""
+    import logging
+
+    from laced.notify import Notifier
+    from laced.router import router_config, serve
+    from laced.shutdown import stop_on_signals
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    cfg = router_config(listen or (), connect or (), config, multicast_scouting)
+
+    with stop_on_signals() as stop, Notifier.from_env() as notifier:
+        serve(cfg, stop, notifier)
+
+
 def main() -> None:
     app(prog_name="laced")
 
