@@ -103,11 +103,14 @@ class NotifyListener:
 
 
 @contextmanager
-def router_process(*args: str, ready_timeout_s: float = 30.0):
-    """`laced router ARGS` as a subprocess and its notify socket, once it has sent READY=1."""
+def router_process(*args: str, ready_timeout_s: float = 30.0, wrapper: tuple[str, ...] = ()):
+    """`laced router ARGS` as a subprocess and its notify socket, once it has sent READY=1.
+
+    ``wrapper`` is a command line the router runs under (it must exec the router in place).
+    """
     notify = NotifyListener()
     env = {**os.environ, "NOTIFY_SOCKET": notify.name}
-    proc = subprocess.Popen(laced_command("router", *args), env=env, stdout=subprocess.PIPE,
+    proc = subprocess.Popen([*wrapper, *laced_command("router", *args)], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         try:

@@ -1,0 +1,73 @@
+"""laced under the system call sandbox of its units (tools/sandbox_run.py), where systemd is not
+PID 1: the filters, address families and W^X rules of deploy/*.service must not break Zenoh,
+numpy/OpenBLAS or the notify socket."""
+
+import os
+import platform
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.netutil import client_config, exchange, free_port, laced_command, opened, require_tool, router_process
+
+ROOT = Path(__file__).resolve().parent.parent
+SANDBOX = ROOT / "tools" / "sandbox_run.py"
+
+pytestmark = [
+    pytest.mark.skipif(platform.machine() != "x86_64", reason="tools/sandbox_run.py knows x86_64 only"),
+    pytest.mark.skipif(not any(os.path.exists(h) for h in ("/usr/include/x86_64-linux-gnu/asm/unistd_64.h",
+                                                           "/usr/include/asm/unistd_64.h")),
+                       reason="no kernel headers with the syscall table (linux-libc-dev)"),
+]
+
+
+def sandboxed(unit: str) -> tuple[str, ...]:
+    require_tool("systemd-analyze")
+    return (sys.executable, str(SANDBOX), str(ROOT / "deploy" / unit), "--")
+
+
+def test_the_sandbox_is_really_in_force():
+    code = """
+import mmap, os, socket
+try:
+    socket.socket(socket.AF_NETLINK, socket.SOCK_RAW)
+except OSError as e:
+    print("netlink", e.errno)
+try:
+    mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
+except OSError as e:
+    print("wx", e.errno)
+try:
+    os.sched_setaffinity(0, {0})
+except OSError as e:
+    print("affinity", e.errno)
+socket.socket(socket.AF_INET6).close()
+print("ok")
+"""
+    r = subprocess.run([*sandboxed("laced.service"), sys.executable, "-c", code],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    # netlink: EAFNOSUPPORT; W+X memory and @resources calls: EPERM (SystemCallErrorNumber)
+    assert r.stdout.split() == ["netlink", "97", "wx", "1", "affinity", "1", "ok"]
+
+
+def test_the_router_routes_under_its_units_sandbox():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with router_process("--listen", endpoint, wrapper=sandboxed("laced-router.service")) as (proc, notify):
+        with opened(client_config(endpoint)) as a, opened(client_config(endpoint)) as b:
+            assert exchange(a, b, "laced/test/sandboxed")
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=5)
+        assert proc.returncode == 0, err
+
+
+def test_prediction_runs_under_the_daemons_sandbox():
+    # numpy, OpenBLAS, scikit-learn and the bundled map, as the daemon will load them
+    r = subprocess.run([*sandboxed("laced.service"), *laced_command("eval", "--seeds", "1", "--samples", "2",
+                                                                    "--horizon", "5")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "LaCE-LHMP" in r.stdout
