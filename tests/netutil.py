@@ -42,13 +42,15 @@ def opened(cfg: zenoh.Config):
         session.close()
 
 
-def exchange(subscriber: zenoh.Session, publisher: zenoh.Session, key: str, timeout_s: float = 10.0) -> str | None:
-    """Put on ``key`` from one session until the other's subscriber gets it; its payload, or None.
+def exchange(subscriber: zenoh.Session, publisher: zenoh.Session, key: str, timeout_s: float = 10.0,
+             subscribe_to: str | None = None) -> str | None:
+    """Put on ``key`` from one session until the other's subscriber (to ``subscribe_to``, default
+    ``key``) gets it; its payload, or None.
 
     Puts repeat because the subscription needs a moment to reach the publisher's side.
     """
     got: queue.Queue[str] = queue.Queue()
-    sub = subscriber.declare_subscriber(key, lambda sample: got.put(sample.payload.to_string()))
+    sub = subscriber.declare_subscriber(subscribe_to or key, lambda sample: got.put(sample.payload.to_string()))
     try:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:

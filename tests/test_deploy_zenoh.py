@@ -62,16 +62,24 @@ def test_client_example_talks_through_laced_router(tmp_path):
 
 
 @pytest.fixture
-def tls_router(tmp_path):
-    """laced router --config router-tls-auth.json5 on a loopback tls port, with real cert files."""
+def tls_files(tmp_path):
+    """The example's certificate, key and password files under tmp_path; the router config file."""
     tls = write_tls_files(tmp_path / "tls")
     assert tls["ca"] == tmp_path / "tls" / "ca.pem"  # the example's file names
-    (tmp_path / "users.txt").write_text("laced:right-password\nconsumer:another-one\n")
+    # edge-router: the credentials router-tls-auth.json5 itself presents to an upstream router
+    (tmp_path / "users.txt").write_text(
+        "laced:right-password\nconsumer:another-one\nedge-router:change-me-router-password\n")
     router_file = tmp_path / "router.json5"
     router_file.write_text((DEPLOY / "router-tls-auth.json5").read_text().replace(ETC, f"{tmp_path}/"))
+    return router_file
+
+
+@pytest.fixture
+def tls_router(tls_files):
+    """laced router --config router-tls-auth.json5 on a loopback tls port, with real cert files."""
     endpoint = f"tls/127.0.0.1:{free_port()}"
     # --listen replaces the example's tls/0.0.0.0: the tests listen on loopback only.
-    with router_process("--config", str(router_file), "--listen", endpoint):
+    with router_process("--config", str(tls_files), "--listen", endpoint):
         yield endpoint
 
 
@@ -104,3 +112,14 @@ def test_tls_router_refuses_plain_tcp(tmp_path, tls_router):
     cfg = load("client.json5", tmp_path, connect=[f"tcp/127.0.0.1:{port}"])
     with pytest.raises(zenoh.ZError):
         zenoh.open(cfg)
+
+
+def test_scale_out_an_edge_router_behind_an_upstream_router(tmp_path, tls_files, tls_router):
+    # deploy/README.md's layout: the site's daemon publishes at its edge router, which connects
+    # (TLS, its own user/password) to an upstream router where consumers subscribe to every site.
+    edge = f"tls/127.0.0.1:{free_port()}"
+    with router_process("--config", str(tls_files), "--listen", edge, "--connect", tls_router):
+        with opened(tls_client(tmp_path, tls_router, "another-one", "consumer")) as consumer, \
+                opened(tls_client(tmp_path, edge)) as daemon:
+            assert exchange(consumer, daemon, "laced/hall-a/predictions/cam1",
+                            subscribe_to="laced/*/predictions/**") == "hello laced/hall-a/predictions/cam1"
