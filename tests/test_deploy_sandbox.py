@@ -71,3 +71,20 @@ def test_prediction_runs_under_the_daemons_sandbox():
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "LaCE-LHMP" in r.stdout
+
+
+def test_prediction_and_process_figures_work_with_procfs_reduced_to_processes():
+    # ProtectProc=invisible + ProcSubset=pid: /proc shows this process only, no meminfo, stat or
+    # cpuinfo. Emulated with a private mount and pid namespace (created here, gone at exit).
+    unshare = require_tool("unshare")
+    script = ('mount -t proc -o subset=pid,hidepid=invisible proc /proc || exit 99; '
+              'test ! -e /proc/meminfo || exit 98; "$@" && exec "$PY" -c "$CHECK"')
+    check = "import psutil; p = psutil.Process(); print('rss', p.memory_info().rss > 0, p.cpu_times().user >= 0)"
+    env = {**os.environ, "PY": sys.executable, "CHECK": check}
+    r = subprocess.run([unshare, "--mount", "--pid", "--fork", "sh", "-c", script, "sh",
+                        *laced_command("eval", "--seeds", "1", "--samples", "2", "--horizon", "5")],
+                       capture_output=True, text=True, timeout=300, env=env)
+    if (r.returncode == 1 and "unshare" in r.stderr) or r.returncode == 99:
+        pytest.skip(f"cannot make a mount and pid namespace here: {r.stderr.strip()}")
+    assert r.returncode == 0, r.stderr
+    assert "LaCE-LHMP" in r.stdout and "rss True True" in r.stdout
