@@ -105,13 +105,15 @@ class NotifyListener:
 
 
 @contextmanager
-def router_process(*args: str, ready_timeout_s: float = 30.0, wrapper: tuple[str, ...] = ()):
+def router_process(*args: str, ready_timeout_s: float = 30.0, wrapper: tuple[str, ...] = (),
+                   env: dict[str, str] | None = None):
     """`laced router ARGS` as a subprocess and its notify socket, once it has sent READY=1.
 
-    ``wrapper`` is a command line the router runs under (it must exec the router in place).
+    ``wrapper`` is a command line the router runs under (it must exec the router in place);
+    ``env`` adds to its environment.
     """
     notify = NotifyListener()
-    env = {**os.environ, "NOTIFY_SOCKET": notify.name}
+    env = {**os.environ, **(env or {}), "NOTIFY_SOCKET": notify.name}
     proc = subprocess.Popen([*wrapper, *laced_command("router", *args)], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:

@@ -65,6 +65,21 @@ def test_two_clients_exchange_through_the_router_and_it_stops_on_a_signal(sig):
         assert "router closed" in err and "Traceback" not in err
 
 
+def test_the_router_reports_its_connections_and_pings_the_watchdog():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # WATCHDOG_USEC=0.2 s: a ping (and a status line) every 0.1 s
+    with router_process("--listen", endpoint, env={"WATCHDOG_USEC": "200000"}) as (proc, notify):
+        with opened(client_config(endpoint)), opened(client_config(endpoint)):
+            notify.wait_for("WATCHDOG", 5)
+            status = notify.wait_for("STATUS", 5)["STATUS"]
+            while "2 clients" not in status:  # the second client may still be joining
+                status = notify.wait_for("STATUS", 5)["STATUS"]
+            assert status == "routing: 2 clients, 0 peers, 0 routers"
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=5)
+        assert proc.returncode == 0
+
+
 def test_an_endpoint_in_use_is_a_one_line_error_and_exit_2():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with router_process("--listen", endpoint):
