@@ -9,6 +9,7 @@ Two protocols:
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -18,7 +19,7 @@ import numpy as np
 from laced.geometry import Bounds
 from laced.metrics import ade_fde, displacement, topk_ade_fde
 from laced.predictors.base import History, Prediction, Predictor
-from laced.selection import SELECT_MODES, select
+from laced.selection import DEFAULT_SELECT, DEFAULT_SELECT_SAMPLES, DEFAULT_TEMPERATURE, SELECT_MODES, select
 from laced.tracks import Segments
 from laced.windows import Windows, cut_windows, paper_track_filter
 
@@ -32,15 +33,28 @@ class EvalConfig:
     horizon_steps: int = 20
     n_samples: int = 5
     seeds: tuple[int, ...] = (0, 1, 2)
-    select: str = "most-likely"
+    select: str = DEFAULT_SELECT
     protocol: str = "full"
     batch_size: int = 2000
+    # Samples drawn for the single output; top-k always uses the first n_samples of them. None
+    # or fewer than n_samples: n_samples.
+    select_samples: int | None = DEFAULT_SELECT_SAMPLES
+    # Of the "weighted" selection, in nats.
+    select_temperature: float = DEFAULT_TEMPERATURE
+
+    @property
+    def drawn_samples(self) -> int:
+        return max(self.n_samples, self.select_samples or 0)
 
     def __post_init__(self) -> None:
         if self.select not in SELECT_MODES:
             raise ValueError(f"unknown selection {self.select!r}; choose one of {', '.join(SELECT_MODES)}")
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"unknown protocol {self.protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+        if self.select_samples is not None and self.select_samples < 1:
+            raise ValueError(f"select_samples must be >= 1 or None, got {self.select_samples}")
+        if not self.select_temperature > 0:
+            raise ValueError(f"select_temperature must be positive, got {self.select_temperature}")
         if self.n_samples < 1 or not self.seeds or self.obs_steps < 1 or self.horizon_steps < 1:
             raise ValueError(f"invalid evaluation settings {self}")
 
@@ -85,7 +99,9 @@ class EvalResult:
     def horizons_s(self) -> list[float]:
         return [float(h * self.windows.dt_s) for h in range(1, self.config.horizon_steps + 1)]
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self, per_window: bool = False) -> dict[str, Any]:
+        """Summary curves per method; with ``per_window`` also each window's current position
+        and its displacement errors at every horizon (mean over seeds), for maps of errors."""
         methods = {}
         for name, r in self.methods.items():
             entry = r.summary()
@@ -96,13 +112,27 @@ class EvalResult:
         cfg["seeds"] = list(self.config.seeds)
         cfg["dt_s"] = self.windows.dt_s
         cfg.update(self.extra_config)
-        return {
+        out = {
             "windows": len(self.windows),
             "persons": self.windows.n_persons,
             "horizons_s": self.horizons_s,
             "methods": methods,
             "config": cfg,
         }
+        if per_window:
+            out["per_window"] = self.per_window()
+        return out
+
+    def per_window(self) -> dict[str, Any]:
+        """Current position (W, 2) and, per method, errors (W, T) of the chosen output averaged
+        over seeds (None where no seed predicted that step), rounded to millimetres."""
+        errors = {}
+        for name, r in self.methods.items():
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: not predicted
+                mean = np.nanmean(r.errors, axis=0)
+            errors[name] = [_floats(row, 3) for row in mean]
+        return {"xy": np.round(self.windows.current, 3).tolist(), "errors": errors}
 
 
 def prepare_windows(seg: Segments, cfg: EvalConfig, bounds: Bounds | None) -> Windows:
@@ -141,24 +171,26 @@ def evaluate(
 
 
 def _score_batch(predictor: Predictor, w: Windows, cfg: EvalConfig, rng: np.random.Generator) -> dict:
-    pred = predictor.predict(History(w.history, w.dt_s), cfg.horizon_steps, cfg.n_samples, rng)
+    pred = predictor.predict(History(w.history, w.dt_s), cfg.horizon_steps, cfg.drawn_samples, rng)
     return score_prediction(pred, w.future, cfg, stochastic=not predictor.deterministic)
 
 
 def score_prediction(pred: Prediction, future: np.ndarray, cfg: EvalConfig, stochastic: bool) -> dict:
-    """Errors of one batch of predictions against the true future (W, T, 2); combine batches
-    with `method_result`. Shared by `evaluate` and `laced replay`."""
+    """Errors of one batch of predictions (cfg.drawn_samples each) against the true future
+    (W, T, 2); combine batches with `method_result`. Shared by `evaluate` and `laced replay`."""
     valid = None
     if cfg.protocol == "paper" and stochastic:
         valid = np.cumprod(pred.on_map, axis=2).astype(bool)
-    chosen, chosen_valid = select(pred, cfg.select, valid)
+    chosen, chosen_valid = select(pred, cfg.select, valid, cfg.select_temperature)
     err = displacement(chosen, future)
-    err_s = displacement(pred.positions, future)
+    # Top-k on exactly k samples: the first k of the draw (samples are exchangeable).
+    k = cfg.n_samples
+    err_s = displacement(pred.positions[:, :k], future)
     return {
         "err": np.where(chosen_valid, err, np.nan),
         "valid": chosen_valid,
         "err_s": err_s,
-        "valid_s": valid,
+        "valid_s": None if valid is None else valid[:, :k],
     }
 
 
@@ -194,5 +226,5 @@ def _combine(per_seed: list[dict], n_seeds: int, stochastic: bool) -> MethodResu
     )
 
 
-def _floats(a: np.ndarray) -> list[float | None]:
-    return [None if not np.isfinite(v) else round(float(v), 6) for v in a]
+def _floats(a: np.ndarray, digits: int = 6) -> list[float | None]:
+    return [None if not np.isfinite(v) else round(float(v), digits) for v in a]

@@ -24,6 +24,11 @@ def default_map() -> Path:
     return data_path("default.lace")
 
 
+def default_cliff_map() -> Path:
+    """The default CLiFF-map, built from the bundled sample's train split (tools/make_sample.py)."""
+    return data_path("default.cliff")
+
+
 def sample_log() -> Path:
     """Bundled TrackFrame MCAP log: the first hour of the sample's test split at 5 Hz
     (tools/csv_to_mcap.py laced/data/atc-sample_test.csv.gz --rate 5 --duration 3600)."""
