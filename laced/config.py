@@ -51,7 +51,8 @@ class Limits(Section):
 
 
 class PredictSettings(Section):
-    method: Annotated[str, _f("prediction method from the registry (laced.methods): lace, cvm, ...")] = "lace"
+    method: Annotated[str, _f("prediction method from the registry (laced.methods): lace, cvm, cliff, ...")] = "lace"
+    preset: Annotated[str, _f("method settings preset (laced.methods.PRESETS): default or paper")] = "default"
     horizon_s: Annotated[float, _f("prediction horizon (s); rounded to steps of the map's dt", gt=0)] = 20.0
     obs_steps: Annotated[int, _f("observed velocities O_p before the current position", ge=1, le=50)] = 3
     samples: Annotated[int, _f("sampled trajectories per person", ge=1, le=100)] = 5

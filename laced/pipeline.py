@@ -19,7 +19,7 @@ from laced.config import Config
 from laced.errors import LacedError
 from laced.lace_map import LaceMap
 from laced.messages import MapEvent, PersonPrediction, PredictionFrame, TrackFrame, Trajectory
-from laced.methods import MethodOptions, make_predictors
+from laced.methods import make_predictors, preset
 from laced.observations import Observations
 from laced.predictors.base import History, Prediction
 from laced.refine import OnlineRefiner, RefineSettings
@@ -69,7 +69,8 @@ class Pipeline:
         self.dt_s = common_dt(maps)
         self.horizon_steps = max(1, int(round(p.horizon_s / self.dt_s)))
         self.method = p.method
-        self.predictor = make_predictors([p.method], maps, MethodOptions(radius_m=p.radius_m))[p.method]
+        self.options = preset(p.preset, radius_m=p.radius_m)
+        self.predictor = make_predictors([p.method], maps, self.options)[p.method]
         self.lace_map: LaceMap | None = maps.get("lace")
         lim = config.limits
         # Enough raw samples per person to cover O * dt at the highest accepted frame rate.

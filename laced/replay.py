@@ -23,7 +23,7 @@ from laced import mapfile
 from laced.config import Config, with_overrides
 from laced.errors import DataError
 from laced.evaluation import EvalConfig, EvalResult, evaluate, method_result, score_prediction
-from laced.methods import MethodOptions, make_predictors
+from laced.methods import make_predictors
 from laced.keys import Keys
 from laced.mcaplog import (
     MAP_ATTACHMENT, LogContents, LoggedFrame, frames_to_tracks, read_track_frames, recorded_settings,
@@ -153,7 +153,7 @@ def replay(
     steps, dt = pipeline.horizon_steps, pipeline.dt_s
     cfg = EvalConfig(
         obs_steps=config.predict.obs_steps, horizon_steps=steps, n_samples=config.predict.samples,
-        seeds=(config.predict.seed,), select="most-likely", protocol="full",
+        seeds=(config.predict.seed,), select="most-likely", protocol="full", select_samples=None,
     )
     stochastic = not pipeline.predictor.deterministic
     parts, hist, fut, person, t_now = [], [], [], [], []
@@ -194,7 +194,7 @@ def replay(
     methods = {}
     if baseline and pipeline.method != "cvm":
         # CVM on the very same histories: the reference row of the table, as in laced eval.
-        cvm = make_predictors(["cvm"], maps, MethodOptions(radius_m=config.predict.radius_m))
+        cvm = make_predictors(["cvm"], maps, pipeline.options)
         methods.update(evaluate(cvm, windows, cfg).methods)
     methods[pipeline.method] = method_result(parts, stochastic)
     result = EvalResult(windows=windows, config=cfg, methods=methods)

@@ -3,7 +3,7 @@
 Threads: Zenoh's callbacks only check a sample's size and put it into one bounded inbox (a full
 inbox drops the frame and counts it); one worker thread owns the maps and the pipeline (decode,
 admit, ingest, predict, publish, refine, snapshot, answer queries); the recorder writes MCAP on
-its own thread. Shutdown (SIGTERM, SIGINT; a second SIGINT forces exit) runs in reverse order:
+its own thread. Shutdown (SIGTERM, SIGINT; a second one exits at once) runs in reverse order:
 stop intake, let the worker finish its frame, apply the queued learning batch, write the final
 snapshot, finish the MCAP file, close the Zenoh session.
 """
@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import gc
 import logging
-import os
 import queue
-import signal
 import sys
 import threading
 import time
@@ -36,11 +34,14 @@ from laced.mcaplog import (
 from laced.messages import LatencyStats, MapSummary, SnapshotEvent, Status, TrackFrame
 from laced.pipeline import FrameOutput, Pipeline
 from laced.recorder import Recorder
+from laced.shutdown import stop_on_signals
 
 log = logging.getLogger(__name__)
 
 SNAPSHOT_GLOB = "snapshot-*.lace"
 GIL_SWITCH_S = 0.0005
+# A prediction frame allocates thousands of small lists; collect young objects less often.
+GC_YOUNG_THRESHOLD = 20_000
 STOP_TIMEOUT_S = 1.5  # of the 2 s a service manager waits after SIGTERM
 _QUERY_SLOTS = 64  # inbox room kept for queries beyond limits.queue_frames
 
@@ -177,29 +178,19 @@ class Service:
         # over them would stall a frame by tens of milliseconds. Threads hand over the GIL more
         # often than the 5 ms default so the recorder never holds up a frame for long.
         gc.freeze()
+        gc.set_threshold(GC_YOUNG_THRESHOLD, *gc.get_threshold()[1:])
         sys.setswitchinterval(GIL_SWITCH_S)
         return self
 
     def run(self) -> None:
-        """Serve until SIGTERM/SIGINT (or request_stop), then stop. Main thread only."""
-        presses = []
-
-        def on_signal(signum, _frame):
-            presses.append(signum)
-            if len(presses) > 1 and signum == signal.SIGINT:
-                log.error("second interrupt: exiting now")
-                os._exit(130)
-            log.info("%s: shutting down", signal.Signals(signum).name)
-            self._stop.set()
-
-        old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
-        try:
-            while not self._stop.wait(0.2):
-                pass
-        finally:
-            self.stop()
-            for sig, handler in old.items():
-                signal.signal(sig, handler)
+        """Serve until SIGTERM/SIGINT (a second one exits at once) or request_stop, then stop.
+        Main thread only."""
+        with stop_on_signals() as signalled:
+            try:
+                while not (signalled.wait(0.2) or self._stop.is_set()):
+                    pass
+            finally:
+                self.stop()
 
     def request_stop(self) -> None:
         self._stop.set()

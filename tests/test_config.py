@@ -68,3 +68,12 @@ def test_zenoh_config_defaults_to_a_loopback_peer_without_multicast():
     c = zenoh_config(load_config(None, {"zenoh.mode": "client", "zenoh.connect": ["tcp/127.0.0.1:9"]}).zenoh)
     assert get(c, "mode") == "client" and get(c, "connect/endpoints") == ["tcp/127.0.0.1:9"]
     assert get(c, "listen/endpoints") == []
+
+
+def test_deploy_example_config_lists_every_setting_at_its_default():
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "deploy" / "laced.toml"
+    assert load_config(example) == Config()
+    body = example.read_text().split("\n\n", 1)[1]
+    assert body == to_toml(Config()), "regenerate deploy/laced.toml with laced config show"
