@@ -63,7 +63,7 @@ def evaluate_tracks(
 
 def _windows(track_paths, maps, cfg: EvalConfig, bounds: Bounds | None, max_gap_s: float) -> Windows:
     """The evaluation windows of the protocol, on the maps' time step."""
-    dt_s = _common_dt(maps)
+    dt_s = common_dt(maps)
     seg = resample(load_tracks(track_paths), dt_s, max_gap_s)
     windows = prepare_windows(seg, cfg, bounds)
     if len(windows) == 0:
@@ -125,7 +125,8 @@ def example_predictions(
     return w, preds
 
 
-def _common_dt(maps: dict[str, Any]) -> float:
+def common_dt(maps: dict[str, Any]) -> float:
+    """The time step shared by the maps (1 s without any); different steps are an error."""
     dts = {float(m.dt_s) for m in maps.values() if getattr(m, "dt_s", None)}
     if len(dts) > 1:
         raise LacedError(f"maps have different time steps {sorted(dts)}; build them at one dt")

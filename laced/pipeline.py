@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from laced.buffers import TrackBuffers
+from laced.commands import common_dt
 from laced.config import Config
 from laced.errors import LacedError
 from laced.lace_map import LaceMap
@@ -46,13 +47,6 @@ class FrameOutput:
     observations: Observations
     rejected: Counter = field(default_factory=Counter)
     encoded: bytes | None = None  # the JSON the daemon published, reused by the recorder
-
-
-def common_dt(maps: dict[str, Any]) -> float:
-    dts = {float(m.dt_s) for m in maps.values() if getattr(m, "dt_s", None)}
-    if len(dts) > 1:
-        raise LacedError(f"maps have different time steps {sorted(dts)}; build them at one dt")
-    return dts.pop() if dts else 1.0
 
 
 class Pipeline:

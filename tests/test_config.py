@@ -77,3 +77,15 @@ def test_deploy_example_config_lists_every_setting_at_its_default():
     assert load_config(example) == Config()
     body = example.read_text().split("\n\n", 1)[1]
     assert body == to_toml(Config()), "regenerate deploy/laced.toml with laced config show"
+
+
+def test_zenoh_config_file_with_flags_on_top():
+    from pathlib import Path
+
+    peer = Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "peer-loopback.json5"
+    cfg = load_config(None, {"zenoh.config_file": str(peer), "zenoh.listen": ["tcp/127.0.0.1:7999"]})
+    z = zenoh_config(cfg.zenoh)
+    assert json.loads(z.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+    assert json.loads(z.get_json("scouting/multicast/enabled")) is False
+    with pytest.raises(LacedError, match="not a usable zenoh config"):
+        zenoh_config(load_config(None, {"zenoh.config_file": str(peer.parent / "missing.json5")}).zenoh)

@@ -108,7 +108,12 @@ class LacePredictor:
             with np.errstate(divide="ignore"):
                 self._log_lam = np.log(lam)
             self._beta = self.beta_scale * self.beta_base ** m.kl_[usable]
-            self._nearest = NearestCentre(m.cluster_centers_[usable].reshape(-1, 2), self.radius_m)
+            # Refinement changes the tables at every batch but the centres only when clusters
+            # are added or first get data: keep the (costly) lookup grid while they stay.
+            centres_key = (id(m), self.radius_m, len(m.cluster_centers_), usable.tobytes())
+            if getattr(self, "_nearest_key", None) != centres_key:
+                self._nearest = NearestCentre(m.cluster_centers_[usable].reshape(-1, 2), self.radius_m)
+                self._nearest_key = centres_key
             self._n_states = m.grid.n_states
             self._label_dtype = np.int16 if len(usable) < 2**15 else np.int64
             self._grid = m.grid
