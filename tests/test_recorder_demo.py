@@ -1,0 +1,51 @@
+import time
+
+import msgspec
+from typer.testing import CliRunner
+
+from laced.cli import app
+from laced.config import RecordSettings
+from laced.framing import write_track_log
+from laced.mcaplog import LogContents, read_log, read_track_frames
+from laced.messages import PersonObservation, TrackFrame
+from laced.recorder import Recorder
+from laced.resources import sample_log
+
+runner = CliRunner()
+
+
+def test_recorder_rotates_by_size_and_every_file_reads_back(tmp_path):
+    settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.05)
+    rec = Recorder(settings, "test", {"config": "{}"}, start_map=b"map bytes").start()
+    frames = [TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id=str(j), x_m=j * 1.5 + i, y_m=-j * 0.7) for j in range(40)])
+              for i in range(400)]
+    for i, f in enumerate(frames):
+        rec.put("laced/default/tracks/cam", "laced.TrackFrame", f, sequence=i, metadata={"source": "cam"})
+        if i % 50 == 0:
+            time.sleep(0.1)  # let the writer flush and rotate
+    rec.close(5.0)
+    assert rec.dropped == 0 and rec.written == len(frames)
+    assert len(rec.files) >= 2
+    got = []
+    for i, path in enumerate(rec.files):
+        contents = LogContents({}, {})
+        got += [lf.frame for lf in read_track_frames(path, contents)]
+        assert not contents.truncated and contents.metadata["laced"]["file_index"] == str(i)
+        assert ("map.lace" in contents.attachments) == (i == 0)
+    assert got == frames
+
+
+def test_demo_runs_the_daemon_on_a_log_and_leaves_a_replayable_recording(tmp_path):
+    frames = [lf.frame for lf in read_track_frames(sample_log())][2000:2600]
+    small = tmp_path / "small.mcap"
+    write_track_log(frames, small)
+    out = tmp_path / "demo"
+    r = runner.invoke(app, ["demo", "--log", str(small), "--speed", "100", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "recorded " in r.output and "laced replay" in r.output and "0 dropped" in r.output
+    (rec,) = sorted((out / "recordings").glob("*.mcap"))
+    recorded = [lf.frame for lf in read_track_frames(rec)]
+    assert recorded == frames  # every frame went over Zenoh, through the daemon and into the log
+    kinds = {m.schema for m in read_log(rec)}
+    assert {"laced.TrackFrame", "laced.PredictionFrame", "foxglove.SceneUpdate"} <= kinds
+    assert list((out / "state").glob("snapshot-*.lace"))
