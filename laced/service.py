@@ -169,8 +169,8 @@ class Service:
             self.stop()
             raise
         log.info(
-            "serving %s on %s: tracks %s -> predictions %s (learning %s, method %s)",
-            self.instance, cfg.zenoh.listen or cfg.zenoh.connect or "zenoh defaults", k.tracks_all,
+            "serving %s (zenoh %s): tracks %s -> predictions %s (learning %s, method %s)",
+            self.instance, transport.endpoints(cfg.zenoh), k.tracks_all,
             k.predictions_all, "on" if self.pipeline.learning else "off", self.pipeline.method,
         )
         self._next_snapshot = time.monotonic() + cfg.snapshot.interval_s

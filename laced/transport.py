@@ -13,6 +13,7 @@ import zenoh
 
 from laced.config import DEFAULT_LISTEN, ZenohSettings
 from laced.errors import LacedError
+from laced.router import zenoh_message
 
 JSON = "application/json"
 MSGPACK = "application/msgpack"
@@ -28,7 +29,7 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
         try:
             cfg = zenoh.Config.from_file(z.config_file)
         except Exception as exc:  # zenoh raises its own error type for any bad file
-            raise LacedError(f"{z.config_file}: not a usable zenoh config ({exc})") from None
+            raise LacedError(f"{z.config_file}: not a usable zenoh config ({zenoh_message(exc)})") from None
     else:
         cfg = zenoh.Config()
     mode = z.mode or (None if z.config_file else "peer")
@@ -45,7 +46,7 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
         if not z.config_file or not z.multicast_scouting:
             cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
     except Exception as exc:
-        raise LacedError(f"zenoh settings rejected: {exc}") from None
+        raise LacedError(f"zenoh settings rejected: {zenoh_message(exc)}") from None
     return cfg
 
 
@@ -59,8 +60,17 @@ def open_session(z: ZenohSettings, default_listen: bool = True, retry_s: float =
             return zenoh.open(zenoh_config(z, default_listen))
         except zenoh.ZError as exc:
             if time.monotonic() >= deadline or (alive is not None and not alive()):
-                raise LacedError(f"cannot open the zenoh session ({exc}); is the endpoint in use, or not up?") from None
+                raise LacedError(
+                    f"cannot open the zenoh session ({zenoh_message(exc)}); is the endpoint in use, or not up?"
+                ) from None
             time.sleep(0.1)
+
+
+def endpoints(z: ZenohSettings) -> str:
+    """Where a session with these settings listens and connects, for the log."""
+    cfg = zenoh_config(z)
+    listen, connect = (json.loads(cfg.get_json(k)) for k in ("listen/endpoints", "connect/endpoints"))
+    return f"listen {listen or 'nowhere'}, connect {connect or 'nowhere'}"
 
 
 def client_settings(endpoint: str) -> ZenohSettings:
