@@ -65,9 +65,20 @@ class VelocityGrid:
         """Unnormalised measurement model M_i(J), float64 (N, n_states).
 
         M_i(J) = exp(-(wrap(w_i - w_J)^2 / (2 s_w^2) + (v_i - v_J)^2 / (2 s_v^2))). It factorises
-        into a speed and a direction term, so it is built as an outer product. Speeds beyond the
-        grid are clipped to its edge, as in the raw histogram, which also keeps M away from
-        underflow for tracking glitches.
+        into a speed and a direction term (`measurement_factors`), so it is built as an outer
+        product.
+        """
+        mv, mw = self.measurement_factors(speed, direction, sigma_direction_rad, sigma_speed_m_s)
+        return np.einsum("ns,nd->nsd", mv, mw).reshape(len(mv), self.n_states)
+
+    def measurement_factors(
+        self, speed: np.ndarray, direction: np.ndarray, sigma_direction_rad: float, sigma_speed_m_s: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The speed and direction factors of the measurement model, float64 (N, n_speed) and
+        (N, n_direction): M_i(s * n_direction + d) = speed[i, s] * direction[i, d].
+
+        Speeds beyond the grid are clipped to its edge, as in the raw histogram, which also
+        keeps M away from underflow for tracking glitches.
         """
         v = np.clip(np.asarray(speed, dtype=float), 0.0, self.max_speed_m_s)
         dv = v[:, None] - self.speed_centres[None, :]
@@ -78,4 +89,4 @@ class VelocityGrid:
         dw[dw >= np.pi] -= TWO_PI
         dw[dw < -np.pi] += TWO_PI
         mw = np.exp(-0.5 * (dw / sigma_direction_rad) ** 2)
-        return np.einsum("ns,nd->nsd", mv, mw).reshape(len(v), self.n_states)
+        return mv, mw

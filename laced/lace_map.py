@@ -208,10 +208,11 @@ class LaceMap:
             np.add.at(self._counts, (labels, cells), 1.0)
             sigma_w = np.deg2rad(self.sigma_direction_deg)
             prior = 1.0 / grid.n_states
+            mv, mw = grid.measurement_factors(speed, direction, sigma_w, self.sigma_speed_m_s)
+            work = self._workspace(min(self.chunk_size, len(labels)))
             for lo in range(0, len(labels), self.chunk_size):
                 hi = lo + self.chunk_size
-                m = grid.measurement(speed[lo:hi], direction[lo:hi], sigma_w, self.sigma_speed_m_s)
-                laminar.accumulate(labels[lo:hi], m, self._cum, self._post, prior)
+                laminar.accumulate(labels[lo:hi], mv[lo:hi], mw[lo:hi], work, self._cum, self._post, prior)
             touched = np.unique(labels)
             self.n_seen_ += len(X)
             tmin, tmax = float(X.t.min()), float(X.t.max())
@@ -221,6 +222,15 @@ class LaceMap:
             touched = np.zeros(0, dtype=np.int64)
         self._derive(None if decayed else touched)
         self.version_ += 1
+
+    def _workspace(self, rows: int) -> laminar.Workspace:
+        """Scratch arrays of the filter, kept between calls so that a stream of partial_fit
+        batches does not pay page faults for fresh ones every time."""
+        shape = (self.n_speed_bins, self.n_direction_bins)
+        work = getattr(self, "_work", None)
+        if work is None or not work.fits(rows, *shape):
+            work = self._work = laminar.Workspace(max(rows, getattr(work, "rows", 0)), *shape)
+        return work
 
     def _derive(self, rows: np.ndarray | None = None) -> None:
         """Mark derived tables (histograms, laminar components, KL) stale, for all clusters or

@@ -12,59 +12,137 @@ import numpy as np
 from scipy import sparse
 
 
-def accumulate(labels: np.ndarray, m: np.ndarray, cum: np.ndarray, post: np.ndarray, prior: float) -> None:
+
+def block_shape(n: int) -> tuple[int, int]:
+    """(rows per block, blocks) of the slot layout of a chunk of n rows: about sqrt(n) each,
+    so that both Python-level loops of the cumulative sum stay short."""
+    b = max(1, int(np.ceil(np.sqrt(n))))
+    return b, -(-n // b)
+
+
+class Workspace:
+    """Scratch arrays of `accumulate` for chunks of up to ``rows`` observations, reused from
+    chunk to chunk and from call to call.
+
+    Fresh large temporaries are far from free: each 4 kB page of a new allocation faults on
+    first touch, and on the development VMs that cost more than the arithmetic done on it.
+    """
+
+    def __init__(self, rows: int, n_speed: int, n_direction: int) -> None:
+        b, nb = block_shape(rows)
+        padded = max(b * nb, rows + b)  # a smaller chunk may pad up to one block more
+        n_states = n_speed * n_direction
+        self.rows = rows
+        self.shape = (n_speed, n_direction)
+        self.m = np.empty((padded, n_states))  # measurement model M_i
+        self.c = np.empty((padded, n_states))  # C_i, then C_i M_i
+        self.blocks = np.empty((padded, n_states))
+        self.speed = np.empty((padded, n_speed))  # factors of m, in slot order
+        self.direction = np.empty((padded, n_direction))
+        # Per-run rows: C before each run, the first row of each run, and a spare.
+        self.carry = np.empty((rows, n_states))
+        self.first = np.empty((rows, n_states))
+        self.spare = np.empty((rows, n_states))
+
+    def fits(self, rows: int, n_speed: int, n_direction: int) -> bool:
+        return rows <= self.rows and (n_speed, n_direction) == self.shape
+
+
+def accumulate(
+    labels: np.ndarray,
+    m_speed: np.ndarray,
+    m_direction: np.ndarray,
+    work: Workspace,
+    cum: np.ndarray,
+    post: np.ndarray,
+    prior: float,
+) -> None:
     """Run the filter over one chunk of observations, updating the running sums in place.
 
-    No validation (hot path). labels: int64 (n,), sorted so that each cluster's rows are
-    contiguous and in time order; m: float64 (n, N_S) measurement model of those rows (its
-    values are restored before returning); cum: float64 (K, N_S) running sum of M per cluster
+    No validation (hot path). labels: int64 (n,), n <= work.rows, sorted so that each
+    cluster's rows are contiguous and in time order; m_speed, m_direction: float64
+    (n, n_speed) and (n, n_direction), the factors of the measurement model of those rows
+    (VelocityGrid.measurement_factors); cum: float64 (K, N_S) running sum of M per cluster
     (without the prior); post: float64 (K, N_S) running sum of posteriors p per cluster;
     prior: 1 / N_S.
     """
     n = len(labels)
     if n == 0:
         return
+    b, nb = block_shape(n)
+    padded = b * nb
+    n_states = work.m.shape[1]
+    ns, nd = work.shape
+    # Slot layout: row j = blk * b + i of the chunk is stored at slot i * nb + blk, so that
+    # each step of the cumulative sum below adds one contiguous slab (the i-th rows of all
+    # blocks); the same adds on strided rows run about three times slower. Every other step
+    # works row by row and only needs to know where each row is.
+    rows = np.arange(n)
+    slot = (rows % b) * nb + rows // b
+    pad = np.arange(n, padded)
+    speed = work.speed[:padded]
+    direction = work.direction[:padded]
+    speed[slot] = m_speed
+    speed[(pad % b) * nb + pad // b] = 0.0  # padding to whole blocks: M = 0 adds nothing to any sum
+    direction[slot] = m_direction
+    direction[(pad % b) * nb + pad // b] = 0.0
+    m = work.m[:padded]
+    np.einsum("js,jd->jsd", speed, direction, out=m.reshape(padded, ns, nd))
+
     run_start = np.flatnonzero(np.concatenate([[True], labels[1:] != labels[:-1]]))
     run_label = labels[run_start]
     n_runs = len(run_start)
-    indptr = np.append(run_start, n)
-    rows = np.arange(n)
+    start_slot = slot[run_start]
     # Row r of `runs` sums the rows of run r: one pass over m, as a sparse product.
-    runs = sparse.csr_matrix((np.ones(n), rows, indptr), shape=(n_runs, n))
+    runs = sparse.csr_matrix((np.ones(n), slot, np.append(run_start, n)), shape=(n_runs, padded))
     run_total = runs @ m
-    carry = cum[run_label] + prior  # C before each run's first observation
+    carry = np.take(cum, run_label, axis=0, out=work.carry[:n_runs], mode="clip")
+    carry += prior  # C before each run's first observation
 
     # One cumulative sum over the whole chunk gives every C_i, if the first row of each run
-    # also cancels what the previous run left in the sum and adds its own carry-in.
-    left = np.zeros_like(carry)
-    left[1:] = carry[:-1] + run_total[:-1]
-    first = m[run_start].copy()
-    m[run_start] += carry - left
-    c = cumsum_rows(m)
-    m[run_start] = first
+    # also cancels what the previous run left in the sum (its carry plus its total) and adds
+    # its own carry-in.
+    first = np.take(m, start_slot, axis=0, out=work.first[:n_runs], mode="clip")
+    reset = work.spare[:n_runs]
+    reset[0] = 0.0
+    np.add(carry[:-1], run_total[:-1], out=reset[1:])
+    np.subtract(carry, reset, out=reset)
+    reset += first
+    m[start_slot] = reset
+    c = work.c[:padded]
+    _cumsum_slots(m.reshape(b, nb, n_states), c.reshape(b, nb, n_states), work.blocks[:nb])
+    m[start_slot] = first
 
     c *= m
-    weights = 1.0 / c.sum(axis=1)
-    # Normalising each row and summing it into its cluster in one sparse product.
-    post[run_label] += sparse.csr_matrix((weights, rows, indptr), shape=(n_runs, n)) @ c
-    cum[run_label] += run_total
+    total = c.sum(axis=1)
+    # Normalising each row and summing it into its cluster in one sparse product (the same
+    # pattern as `runs`, weighted).
+    runs.data = 1.0 / total[slot]
+    gain = runs @ c
+    # Gather, add, scatter through reused buffers: `post[run_label] += gain` would allocate.
+    # Labels are unique within a chunk (one run per cluster), so the scatter loses nothing.
+    rows_of = np.take(post, run_label, axis=0, out=work.spare[:n_runs], mode="clip")
+    rows_of += gain
+    post[run_label] = rows_of
+    rows_of = np.take(cum, run_label, axis=0, out=work.spare[:n_runs], mode="clip")
+    rows_of += run_total
+    cum[run_label] = rows_of
 
 
-CUMSUM_BLOCK = 8
+def _cumsum_slots(m: np.ndarray, out: np.ndarray, before: np.ndarray) -> None:
+    """np.cumsum over the rows of a chunk in slot layout: m and out float64 (b, nb, N_S), where
+    [i, blk] is row blk * b + i; before: scratch (nb, N_S).
 
-
-def cumsum_rows(a: np.ndarray) -> np.ndarray:
-    """np.cumsum(a, axis=0) for float64 (n, k), about three times faster.
-
-    numpy's accumulate runs a scalar loop; here each block of rows is summed by a small
-    lower-triangular matrix product (vectorised BLAS) and the block totals are carried forward.
+    numpy's cumsum along rows is a scalar loop, several times slower than vectorised adds of
+    whole rows. So each block starts from the sum of all blocks before it, and then the b rows
+    of every block are added in turn, each step one add across all blocks. Both loops are
+    about sqrt(chunk rows) long (`block_shape`).
     """
-    n = a.shape[0]
-    b = CUMSUM_BLOCK
-    nb = -(-n // b)
-    if nb * b != n:
-        a = np.concatenate([a, np.zeros((nb * b - n, a.shape[1]))])
-    y = np.matmul(np.tril(np.ones((b, b))), a.reshape(nb, b, -1))
-    if nb > 1:
-        y[1:] += np.cumsum(y[:-1, -1, :], axis=0)[:, None, :]
-    return y.reshape(nb * b, -1)[:n]
+    b, nb, _ = m.shape
+    np.sum(m, axis=0, out=before)  # block totals
+    for k in range(1, nb):
+        before[k] += before[k - 1]
+    out[0, 0] = m[0, 0]
+    np.add(m[0, 1:], before[:-1], out=out[0, 1:])
+    for i in range(1, b):
+        np.add(out[i - 1], m[i], out=out[i])
