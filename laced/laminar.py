@@ -11,6 +11,11 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 
+try:  # the kernel behind `csr_matrix @ dense`, which adds into a given output array
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # only if scipy moves it; the public product is used then
+    _csr_matvecs = None
+
 
 
 def block_shape(n: int) -> tuple[int, int]:
@@ -39,8 +44,9 @@ class Workspace:
         self.blocks = np.empty((padded, n_states))
         self.speed = np.empty((padded, n_speed))  # factors of m, in slot order
         self.direction = np.empty((padded, n_direction))
-        # Per-run rows: C before each run, the first row of each run, and a spare.
+        # Per-run rows: C before each run, cum after it, the first row of each run, a spare.
         self.carry = np.empty((rows, n_states))
+        self.new_cum = np.empty((rows, n_states))
         self.first = np.empty((rows, n_states))
         self.spare = np.empty((rows, n_states))
 
@@ -93,19 +99,23 @@ def accumulate(
     run_label = labels[run_start]
     n_runs = len(run_start)
     start_slot = slot[run_start]
-    # Row r of `runs` sums the rows of run r: one pass over m, as a sparse product.
-    runs = sparse.csr_matrix((np.ones(n), slot, np.append(run_start, n)), shape=(n_runs, padded))
-    run_total = runs @ m
+    # Run r is the rows indptr[r]:indptr[r + 1]: segment sums over runs are sparse products
+    # with this (n_runs, padded) pattern, weighted by `ones` or by the normalisers.
+    indptr = np.append(run_start, n)
+    ones = np.ones(n)
     carry = np.take(cum, run_label, axis=0, out=work.carry[:n_runs], mode="clip")
+    new_cum = work.new_cum[:n_runs]
+    new_cum[:] = carry
+    add_segment_sums(indptr, slot, ones, m, new_cum)  # each cluster's cum after this chunk
     carry += prior  # C before each run's first observation
 
     # One cumulative sum over the whole chunk gives every C_i, if the first row of each run
-    # also cancels what the previous run left in the sum (its carry plus its total) and adds
+    # also cancels what the previous run left in the sum (its C after its last row) and adds
     # its own carry-in.
     first = np.take(m, start_slot, axis=0, out=work.first[:n_runs], mode="clip")
     reset = work.spare[:n_runs]
     reset[0] = 0.0
-    np.add(carry[:-1], run_total[:-1], out=reset[1:])
+    np.add(new_cum[:-1], prior, out=reset[1:])
     np.subtract(carry, reset, out=reset)
     reset += first
     m[start_slot] = reset
@@ -115,18 +125,32 @@ def accumulate(
 
     c *= m
     total = c.sum(axis=1)
-    # Normalising each row and summing it into its cluster in one sparse product (the same
-    # pattern as `runs`, weighted).
-    runs.data = 1.0 / total[slot]
-    gain = runs @ c
-    # Gather, add, scatter through reused buffers: `post[run_label] += gain` would allocate.
-    # Labels are unique within a chunk (one run per cluster), so the scatter loses nothing.
-    rows_of = np.take(post, run_label, axis=0, out=work.spare[:n_runs], mode="clip")
-    rows_of += gain
-    post[run_label] = rows_of
-    rows_of = np.take(cum, run_label, axis=0, out=work.spare[:n_runs], mode="clip")
-    rows_of += run_total
-    cum[run_label] = rows_of
+    # Normalising each row and summing it into its cluster's posterior sum in one sparse
+    # product. Labels are unique within a chunk (one run per cluster), so the scatters lose
+    # nothing.
+    new_post = np.take(post, run_label, axis=0, out=work.spare[:n_runs], mode="clip")
+    add_segment_sums(indptr, slot, 1.0 / total[slot], c, new_post)
+    post[run_label] = new_post
+    cum[run_label] = new_cum
+
+
+def add_segment_sums(indptr: np.ndarray, rows: np.ndarray, weights: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """out[r] += sum_k weights[k] * x[rows[k]] over k in indptr[r]:indptr[r + 1]: the product
+    of a CSR matrix (len(out), len(x)) with x. Shapes: indptr int (len(out) + 1,); rows int
+    and weights float64 (indptr[-1],); x and out C-contiguous float64 (., n).
+
+    ``csr_matrix @ x`` would build the matrix (tens of microseconds of checks) and return a
+    fresh np.zeros array, whose pages fault on first touch; together that cost more than the
+    product itself in a stream of small batches. Its kernel adds into the array it is given.
+    """
+    if _csr_matvecs is None:
+        out += sparse.csr_matrix((weights, rows, indptr), shape=(len(out), len(x))) @ x
+        return
+    if not (x.flags.c_contiguous and out.flags.c_contiguous):
+        raise ValueError("add_segment_sums needs C-contiguous arrays")
+    indptr = indptr.astype(np.int64, copy=False)
+    rows = rows.astype(np.int64, copy=False)
+    _csr_matvecs(len(out), len(x), x.shape[1], indptr, rows, weights, x.ravel(), out.ravel())
 
 
 def _cumsum_slots(m: np.ndarray, out: np.ndarray, before: np.ndarray) -> None:
