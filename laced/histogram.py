@@ -80,13 +80,22 @@ class VelocityGrid:
         Speeds beyond the grid are clipped to its edge, as in the raw histogram, which also
         keeps M away from underflow for tracking glitches.
         """
+        # In place: these run on every partial_fit chunk, and each temporary costs a pass.
         v = np.clip(np.asarray(speed, dtype=float), 0.0, self.max_speed_m_s)
-        dv = v[:, None] - self.speed_centres[None, :]
-        mv = np.exp(-0.5 * (dv / sigma_speed_m_s) ** 2)
-        # Directions and centres both lie in [0, 2 pi): one correction wraps the difference,
-        # several times cheaper than a modulo on this hot path.
-        dw = (np.asarray(direction, dtype=float) % TWO_PI)[:, None] - self.direction_centres[None, :]
-        dw[dw >= np.pi] -= TWO_PI
-        dw[dw < -np.pi] += TWO_PI
-        mw = np.exp(-0.5 * (dw / sigma_direction_rad) ** 2)
+        mv = np.subtract(v[:, None], self.speed_centres[None, :])
+        _gaussian(mv, sigma_speed_m_s)
+        mw = np.subtract((np.asarray(direction, dtype=float) % TWO_PI)[:, None], self.direction_centres[None, :])
+        # Directions and centres both lie in [0, 2 pi), so |wrap(difference)| is
+        # min(|d|, 2 pi - |d|): the same floats as wrapping, without a modulo or masks.
+        np.abs(mw, out=mw)
+        np.minimum(mw, TWO_PI - mw, out=mw)
+        _gaussian(mw, sigma_direction_rad)
         return mv, mw
+
+
+def _gaussian(d: np.ndarray, sigma: float) -> None:
+    """d <- exp(-(d / sigma)^2 / 2), in place."""
+    np.divide(d, sigma, out=d)
+    np.square(d, out=d)
+    np.multiply(d, -0.5, out=d)
+    np.exp(d, out=d)

@@ -13,6 +13,7 @@ from laced import laminar, mapfile
 from laced.errors import NotFittedError
 from laced.geometry import Bounds
 from laced.histogram import VelocityGrid
+from laced.nearest import NearestCentre
 from laced.observations import Observations
 
 # Added to Gamma_L in KL(Gamma_R || Gamma_L); Gamma_L is positive everywhere in exact arithmetic,
@@ -175,6 +176,7 @@ class LaceMap:
         hi = np.maximum([self.bounds_.xmax, self.bounds_.ymax], centers.max(axis=0) + margin_m)
         self.bounds_ = Bounds(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
         self._tree = None
+        self._lookup = None
         self._derive()
         self.version_ += 1
         return self
@@ -193,6 +195,7 @@ class LaceMap:
         self.t_min_ = float("nan")
         self.t_max_ = float("nan")
         self._tree = None
+        self._lookup = None
 
     def _accumulate(self, X: Observations, decayed: bool = True) -> None:
         """Feed observations through the filter; re-derive only the clusters that changed
@@ -208,11 +211,11 @@ class LaceMap:
             np.add.at(self._counts, (labels, cells), 1.0)
             sigma_w = np.deg2rad(self.sigma_direction_deg)
             prior = 1.0 / grid.n_states
-            mv, mw = grid.measurement_factors(speed, direction, sigma_w, self.sigma_speed_m_s)
             work = self._workspace(min(self.chunk_size, len(labels)))
             for lo in range(0, len(labels), self.chunk_size):
                 hi = lo + self.chunk_size
-                laminar.accumulate(labels[lo:hi], mv[lo:hi], mw[lo:hi], work, self._cum, self._post, prior)
+                mv, mw = grid.measurement_factors(speed[lo:hi], direction[lo:hi], sigma_w, self.sigma_speed_m_s)
+                laminar.accumulate(labels[lo:hi], mv, mw, work, self._cum, self._post, prior)
             touched = np.unique(labels)
             self.n_seen_ += len(X)
             tmin, tmax = float(X.t.min()), float(X.t.max())
@@ -297,8 +300,19 @@ class LaceMap:
     def assign(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest cluster of each position (N, 2): labels int64 (N,), distances (N,) in metres."""
         self._require_fitted()
-        dist, idx = self.tree.query(np.asarray(xy, dtype=float).reshape(-1, 2), k=1)
-        return idx.astype(np.int64), dist
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        # A grid lookup answers most points several times faster than the tree (the same
+        # answer up to ties between equidistant centres); points beyond its reach ask the tree.
+        if getattr(self, "_lookup", None) is None:
+            b = self.bounds_
+            spacing = np.sqrt((b.xmax - b.xmin) * (b.ymax - b.ymin) / len(self.cluster_centers_))
+            self._lookup = NearestCentre(self.cluster_centers_, spacing)
+        labels, hit = self._lookup.query(xy)
+        miss = np.flatnonzero(~hit)
+        if miss.size:
+            labels[miss] = self.tree.query(xy[miss], k=1)[1]
+        d = self.cluster_centers_[labels] - xy
+        return labels, np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
 
     @property
     def usable_(self) -> np.ndarray:
