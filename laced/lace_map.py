@@ -35,7 +35,8 @@ class LaceMap:
       half_life_s: optional forgetting, in seconds of data time: before each partial_fit the old
         sums are scaled by 0.5 ** (elapsed / half_life_s). None keeps everything.
       random_state: seed of K-means.
-      chunk_size: observations per vectorised filter step (memory: chunk_size * states * 8 B * ~4).
+      chunk_size: observations per vectorised filter step (memory: chunk_size * states * 8 B * ~6,
+        kept between calls).
 
     Learned attributes: cluster_centers_ (K, 2), bounds_, raw_ and laminar_ (K, n_speed,
     n_direction), kl_ (K,), n_obs_ (K,), n_seen_, t_min_, t_max_, sources_, version_.

@@ -17,7 +17,6 @@ except ImportError:  # only if scipy moves it; the public product is used then
     _csr_matvecs = None
 
 
-
 def block_shape(n: int) -> tuple[int, int]:
     """(rows per block, blocks) of the slot layout of a chunk of n rows: about sqrt(n) each,
     so that both Python-level loops of the cumulative sum stay short."""
@@ -34,15 +33,16 @@ class Workspace:
     """
 
     def __init__(self, rows: int, n_speed: int, n_direction: int) -> None:
-        b, nb = block_shape(rows)
-        padded = max(b * nb, rows + b)  # a smaller chunk may pad up to one block more
+        # Any chunk of n <= rows pads to fewer than n + b rows in at most b blocks.
+        b, _ = block_shape(rows)
+        padded = rows + b
         n_states = n_speed * n_direction
         self.rows = rows
         self.shape = (n_speed, n_direction)
-        self.m = np.empty((padded, n_states))  # measurement model M_i
+        self.m = np.empty((padded, n_states))  # measurement model M_i, in slot order
         self.c = np.empty((padded, n_states))  # C_i, then C_i M_i
-        self.blocks = np.empty((padded, n_states))
-        self.speed = np.empty((padded, n_speed))  # factors of m, in slot order
+        self.blocks = np.empty((b, n_states))
+        self.speed = np.empty((padded, n_speed))  # factors of m
         self.direction = np.empty((padded, n_direction))
         # Per-run rows: C before each run, cum after it, the first row of each run, a spare.
         self.carry = np.empty((rows, n_states))
