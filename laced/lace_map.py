@@ -13,6 +13,7 @@ from laced import laminar, mapfile
 from laced.errors import NotFittedError
 from laced.geometry import Bounds
 from laced.histogram import VelocityGrid
+from laced.nearest import NearestCentre
 from laced.observations import Observations
 
 # Added to Gamma_L in KL(Gamma_R || Gamma_L); Gamma_L is positive everywhere in exact arithmetic,
@@ -34,7 +35,8 @@ class LaceMap:
       half_life_s: optional forgetting, in seconds of data time: before each partial_fit the old
         sums are scaled by 0.5 ** (elapsed / half_life_s). None keeps everything.
       random_state: seed of K-means.
-      chunk_size: observations per vectorised filter step (memory: chunk_size * states * 8 B * ~4).
+      chunk_size: observations per vectorised filter step (memory: chunk_size * states * 8 B * ~6,
+        kept between calls).
 
     Learned attributes: cluster_centers_ (K, 2), bounds_, raw_ and laminar_ (K, n_speed,
     n_direction), kl_ (K,), n_obs_ (K,), n_seen_, t_min_, t_max_, sources_, version_.
@@ -175,6 +177,7 @@ class LaceMap:
         hi = np.maximum([self.bounds_.xmax, self.bounds_.ymax], centers.max(axis=0) + margin_m)
         self.bounds_ = Bounds(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
         self._tree = None
+        self._lookup = None
         self._derive()
         self.version_ += 1
         return self
@@ -193,6 +196,7 @@ class LaceMap:
         self.t_min_ = float("nan")
         self.t_max_ = float("nan")
         self._tree = None
+        self._lookup = None
 
     def _accumulate(self, X: Observations, decayed: bool = True) -> None:
         """Feed observations through the filter; re-derive only the clusters that changed
@@ -208,10 +212,11 @@ class LaceMap:
             np.add.at(self._counts, (labels, cells), 1.0)
             sigma_w = np.deg2rad(self.sigma_direction_deg)
             prior = 1.0 / grid.n_states
+            work = self._workspace(min(self.chunk_size, len(labels)))
             for lo in range(0, len(labels), self.chunk_size):
                 hi = lo + self.chunk_size
-                m = grid.measurement(speed[lo:hi], direction[lo:hi], sigma_w, self.sigma_speed_m_s)
-                laminar.accumulate(labels[lo:hi], m, self._cum, self._post, prior)
+                mv, mw = grid.measurement_factors(speed[lo:hi], direction[lo:hi], sigma_w, self.sigma_speed_m_s)
+                laminar.accumulate(labels[lo:hi], mv, mw, work, self._cum, self._post, prior)
             touched = np.unique(labels)
             self.n_seen_ += len(X)
             tmin, tmax = float(X.t.min()), float(X.t.max())
@@ -221,6 +226,15 @@ class LaceMap:
             touched = np.zeros(0, dtype=np.int64)
         self._derive(None if decayed else touched)
         self.version_ += 1
+
+    def _workspace(self, rows: int) -> laminar.Workspace:
+        """Scratch arrays of the filter, kept between calls so that a stream of partial_fit
+        batches does not pay page faults for fresh ones every time."""
+        shape = (self.n_speed_bins, self.n_direction_bins)
+        work = getattr(self, "_work", None)
+        if work is None or not work.fits(rows, *shape):
+            work = self._work = laminar.Workspace(max(rows, getattr(work, "rows", 0)), *shape)
+        return work
 
     def _derive(self, rows: np.ndarray | None = None) -> None:
         """Mark derived tables (histograms, laminar components, KL) stale, for all clusters or
@@ -287,8 +301,19 @@ class LaceMap:
     def assign(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest cluster of each position (N, 2): labels int64 (N,), distances (N,) in metres."""
         self._require_fitted()
-        dist, idx = self.tree.query(np.asarray(xy, dtype=float).reshape(-1, 2), k=1)
-        return idx.astype(np.int64), dist
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        # A grid lookup answers most points several times faster than the tree (the same
+        # answer up to ties between equidistant centres); points beyond its reach ask the tree.
+        if getattr(self, "_lookup", None) is None:
+            b = self.bounds_
+            spacing = np.sqrt((b.xmax - b.xmin) * (b.ymax - b.ymin) / len(self.cluster_centers_))
+            self._lookup = NearestCentre(self.cluster_centers_, spacing)
+        labels, hit = self._lookup.query(xy)
+        miss = np.flatnonzero(~hit)
+        if miss.size:
+            labels[miss] = self.tree.query(xy[miss], k=1)[1]
+        d = self.cluster_centers_[labels] - xy
+        return labels, np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
 
     @property
     def usable_(self) -> np.ndarray:
