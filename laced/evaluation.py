@@ -18,7 +18,7 @@ import numpy as np
 
 from laced.geometry import Bounds
 from laced.metrics import ade_fde, displacement, topk_ade_fde
-from laced.predictors.base import History, Predictor
+from laced.predictors.base import History, Prediction, Predictor
 from laced.selection import DEFAULT_SELECT, DEFAULT_SELECT_SAMPLES, DEFAULT_TEMPERATURE, SELECT_MODES, select
 from laced.tracks import Segments
 from laced.windows import Windows, cut_windows, paper_track_filter
@@ -172,20 +172,31 @@ def evaluate(
 
 def _score_batch(predictor: Predictor, w: Windows, cfg: EvalConfig, rng: np.random.Generator) -> dict:
     pred = predictor.predict(History(w.history, w.dt_s), cfg.horizon_steps, cfg.drawn_samples, rng)
+    return score_prediction(pred, w.future, cfg, stochastic=not predictor.deterministic)
+
+
+def score_prediction(pred: Prediction, future: np.ndarray, cfg: EvalConfig, stochastic: bool) -> dict:
+    """Errors of one batch of predictions (cfg.drawn_samples each) against the true future
+    (W, T, 2); combine batches with `method_result`. Shared by `evaluate` and `laced replay`."""
     valid = None
-    if cfg.protocol == "paper" and not predictor.deterministic:
+    if cfg.protocol == "paper" and stochastic:
         valid = np.cumprod(pred.on_map, axis=2).astype(bool)
     chosen, chosen_valid = select(pred, cfg.select, valid, cfg.select_temperature)
-    err = displacement(chosen, w.future)
+    err = displacement(chosen, future)
     # Top-k on exactly k samples: the first k of the draw (samples are exchangeable).
     k = cfg.n_samples
-    err_s = displacement(pred.positions[:, :k], w.future)
+    err_s = displacement(pred.positions[:, :k], future)
     return {
         "err": np.where(chosen_valid, err, np.nan),
         "valid": chosen_valid,
         "err_s": err_s,
         "valid_s": None if valid is None else valid[:, :k],
     }
+
+
+def method_result(parts: list[dict], stochastic: bool) -> MethodResult:
+    """One seed's scored batches (from `score_prediction`) as a MethodResult."""
+    return _combine([_merge(parts)], 1, stochastic)
 
 
 def _merge(parts: list[dict]) -> dict:

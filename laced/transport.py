@@ -1,0 +1,96 @@
+"""Zenoh plumbing shared by the daemon and its clients (replay --publish, demo, benchmarks):
+the mapping of `ZenohSettings` onto a `zenoh.Config`, and payload encodings."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from typing import Any
+
+import msgspec
+import zenoh
+
+from laced.config import DEFAULT_LISTEN, ZenohSettings
+from laced.errors import LacedError
+from laced.router import zenoh_message
+
+JSON = "application/json"
+MSGPACK = "application/msgpack"
+OCTET = "application/octet-stream"
+ENCODINGS = {"json": JSON, "msgpack": MSGPACK}
+
+
+def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
+    """One `zenoh.Config` from the settings. Without a config file: mode peer, listening on
+    tcp/127.0.0.1:7447 (when ``default_listen`` and not a client); multicast scouting is off
+    unless asked for, so only explicit endpoints connect."""
+    if z.config_file:
+        try:
+            cfg = zenoh.Config.from_file(z.config_file)
+        except Exception as exc:  # zenoh raises its own error type for any bad file
+            raise LacedError(f"{z.config_file}: not a usable zenoh config ({zenoh_message(exc)})") from None
+    else:
+        cfg = zenoh.Config()
+    mode = z.mode or (None if z.config_file else "peer")
+    listen = z.listen
+    if listen is None and not z.config_file:
+        listen = [DEFAULT_LISTEN] if default_listen and mode != "client" else []
+    try:
+        if mode is not None:
+            cfg.insert_json5("mode", json.dumps(mode))
+        if listen is not None:
+            cfg.insert_json5("listen/endpoints", json.dumps(listen))
+        if z.connect is not None:
+            cfg.insert_json5("connect/endpoints", json.dumps(z.connect))
+        if not z.config_file or not z.multicast_scouting:
+            cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
+    except Exception as exc:
+        raise LacedError(f"zenoh settings rejected: {zenoh_message(exc)}") from None
+    return cfg
+
+
+def open_session(z: ZenohSettings, default_listen: bool = True, retry_s: float = 0.0,
+                 alive: Callable[[], bool] | None = None) -> zenoh.Session:
+    """Open a session; a client whose peer is not up yet retries for ``retry_s`` seconds
+    (while ``alive()`` holds)."""
+    deadline = time.monotonic() + retry_s
+    while True:
+        try:
+            return zenoh.open(zenoh_config(z, default_listen))
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline or (alive is not None and not alive()):
+                raise LacedError(
+                    f"cannot open the zenoh session ({zenoh_message(exc)}); is the endpoint in use, or not up?"
+                ) from None
+            time.sleep(0.1)
+
+
+def endpoints(z: ZenohSettings) -> str:
+    """Where a session with these settings listens and connects, for the log."""
+    cfg = zenoh_config(z)
+    listen, connect = (json.loads(cfg.get_json(k)) for k in ("listen/endpoints", "connect/endpoints"))
+    return f"listen {listen or 'nowhere'}, connect {connect or 'nowhere'}"
+
+
+def client_settings(endpoint: str) -> ZenohSettings:
+    """A client that connects to one endpoint and listens nowhere."""
+    return ZenohSettings(mode="client", connect=[endpoint], listen=[])
+
+
+def encoding_name(encoding: Any) -> str:
+    """The bare media type of a zenoh Encoding (no schema suffix)."""
+    return str(encoding).split(";", 1)[0] if encoding is not None else ""
+
+
+def is_msgpack(encoding: Any) -> bool:
+    return encoding_name(encoding) == MSGPACK
+
+
+_json = msgspec.json.Encoder()
+_msgpack = msgspec.msgpack.Encoder()
+
+
+def encode(obj: Any, msgpack: bool = False) -> tuple[bytes, str]:
+    """Payload bytes and their encoding name."""
+    return (_msgpack.encode(obj), MSGPACK) if msgpack else (_json.encode(obj), JSON)
