@@ -90,10 +90,14 @@ class TrackBuffers:
         """Add one frame of ``source`` (an integer id) at ``stamp_s``: ids (N,), xy float64 (N, 2)."""
         rejected: Counter = Counter()
         self._expire(source, stamp_s)
-        # A person listed twice in one frame: the last entry wins.
+        # A person listed twice in one frame: which entry is right is unknown, so none is taken
+        # (a ghost position would teach the map a jump that never happened).
         last_of = {pid: i for i, pid in enumerate(ids)}
         if len(last_of) != len(ids):
-            rejected["duplicate_person"] += len(ids) - len(last_of)
+            seen = Counter(ids)
+            twice = {pid for pid, n in seen.items() if n > 1}
+            rejected["duplicate_person"] += sum(seen[pid] for pid in twice)
+            last_of = {pid: i for pid, i in last_of.items() if pid not in twice}
         rows, slots, fresh = [], [], []
         for pid, i in last_of.items():
             key = (source, pid)
@@ -128,14 +132,21 @@ class TrackBuffers:
         predictable = np.isfinite(history[:, -2:]).all(axis=(1, 2)) if len(s) else np.zeros(0, dtype=bool)
         return Ingested([ids[i] for i in rows], history, predictable, obs, rejected)
 
+    def forget_source(self, source: int) -> int:
+        """Forget every person of ``source`` (it went silent); how many there were."""
+        return self._release(np.flatnonzero(self._active & (self._source == source)))
+
     # ------------------------------------------------------------------ internals
     def _expire(self, source: int, stamp_s: float) -> None:
-        old = np.flatnonzero(self._active & (self._source == source) & (self._last_t < stamp_s - self.timeout_s))
+        self._release(np.flatnonzero(self._active & (self._source == source) & (self._last_t < stamp_s - self.timeout_s)))
+
+    def _release(self, old: np.ndarray) -> int:
         for slot in old.tolist():
             del self._slot[self._key[slot]]
             self._key[slot] = None
             self._free.append(slot)
         self._active[old] = False
+        return len(old)
 
     def _start_piece(self, s: np.ndarray, t: float, xy: np.ndarray) -> None:
         """A new continuous piece: its first sample is grid point 0 and the only raw sample."""

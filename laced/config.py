@@ -48,6 +48,19 @@ class Limits(Section):
     max_sources: Annotated[int, _f("distinct track sources accepted", ge=1)] = 64
     track_timeout_s: Annotated[float, _f("forget a person not seen for this long (data time, s)", gt=0)] = 3.0
     queue_frames: Annotated[int, _f("frames waiting for the worker; more are dropped and counted", ge=1)] = 256
+    min_stamp_s: Annotated[float, _f(
+        "frames stamped before this unix time (s) are rejected; default 2000-01-01, which catches "
+        "trackers sending time since boot", ge=0)] = 946_684_800.0
+    max_stamp_ahead_s: Annotated[float, _f(
+        "frames stamped more than this ahead of this host's clock are rejected (s)", gt=0)] = 300.0
+    max_stamp_age_s: Annotated[Union[Annotated[float, msgspec.Meta(gt=0)], None], _f(
+        "frames stamped more than this behind this host's clock are rejected (s); unset: no limit, "
+        "so recorded logs can be replayed")] = None
+    source_idle_s: Annotated[float, _f(
+        "a source silent this long (s, this host's clock) is forgotten: its persons and its place "
+        "among max_sources are freed", gt=0)] = 60.0
+    log_interval_s: Annotated[float, _f(
+        "each rejection reason is logged at most once per this interval (s), with a count", gt=0)] = 60.0
 
 
 class PredictSettings(Section):
@@ -89,6 +102,9 @@ class RecordSettings(Section):
     flush_interval_s: Annotated[float, _f("close the open chunk and flush at least this often (s)", gt=0)] = 0.5
     queue_messages: Annotated[int, _f("messages waiting for the writer; more are dropped and counted", ge=1)] = 8192
     scene: Annotated[bool, _f("also record a foxglove.SceneUpdate channel (tracks and best predictions)")] = True
+    retry_s: Annotated[float, _f(
+        "after a write error (disk full, read-only folder) recording stops; a new file is tried this often (s)",
+        gt=0)] = 30.0
 
 
 class Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):

@@ -11,7 +11,7 @@ from typing import Annotated, Union
 
 import msgspec
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 # Coordinates beyond this are tracking garbage (the largest sites are hundreds of metres).
 MAX_ABS_COORD_M = 1.0e6
@@ -94,7 +94,10 @@ class LatencyStats(Message):
 
 
 class Status(Message):
-    """Answer of the ``{prefix}/{site}/status`` queryable."""
+    """Answer of the ``{prefix}/{site}/status`` queryable. ``rejected``: frames rejected by
+    reason, and persons refused inside accepted frames under ``person_<reason>`` (the reasons:
+    `laced.intake.REASONS`); ``recorder_dropped``: messages not recorded (queue full, or
+    recording stopped by a write error, see ``recorder_error``)."""
 
     instance: str
     uptime_s: float
@@ -119,6 +122,12 @@ class Status(Message):
     latency: LatencyStats
     last_rejection: Union[str, None] = None
     schema_version: int = SCHEMA_VERSION
+    # schema 2
+    sources: int = 0
+    recorder_errors: int = 0
+    recorder_error: Union[str, None] = None
+    snapshot_errors: int = 0
+    snapshot_error: Union[str, None] = None
 
 
 class MapSummary(Message):

@@ -71,6 +71,7 @@ class Pipeline:
         ring = int(np.clip(np.ceil(p.obs_steps * self.dt_s * lim.max_frames_per_s) + 2, 8, 512))
         self.buffers = TrackBuffers(self.dt_s, p.obs_steps, p.max_gap_s, lim.track_timeout_s, lim.max_persons, ring)
         self.sources: dict[str, int] = {}
+        self._next_source_id = 0
         self.refiner: OnlineRefiner | None = None
         want_learning = config.learn.enabled if learn is None else learn
         if want_learning:
@@ -101,8 +102,14 @@ class Pipeline:
         if sid is None:
             if len(self.sources) >= self.config.limits.max_sources:
                 return None
-            sid = self.sources[source] = len(self.sources)
+            sid = self.sources[source] = self._next_source_id
+            self._next_source_id += 1
         return sid
+
+    def forget_source(self, source: str) -> int:
+        """Forget a source that went silent and its persons (how many); its place is free."""
+        sid = self.sources.pop(source, None)
+        return 0 if sid is None else self.buffers.forget_source(sid)
 
     def process(self, source: str, frame: TrackFrame, index: int) -> FrameOutput:
         """Ingest frame ``index`` of ``source`` and predict its predictable persons in one batch."""

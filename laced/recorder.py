@@ -5,6 +5,11 @@ The worker hands over messages as Structs (or callables that build one); encodin
 happen on the recorder's thread. A full queue drops the message and counts it. Every
 ``flush_interval_s`` the open chunk is closed and written, so a killed daemon loses at most
 that much; a file cut short that way is still read up to its last complete chunk.
+
+Recording must never stop serving: a write error (disk full, folder read-only or gone) ends
+the file where it is (readable up to its last complete chunk), is counted in ``errors`` and
+logged, and messages are dropped (counted) until a new file can be opened, tried every
+``retry_s``. A file that could not even get its header is removed.
 """
 
 from __future__ import annotations
@@ -59,19 +64,28 @@ class Recorder:
         self._encoder = msgspec.json.Encoder()
         self.dropped = 0
         self.written = 0
+        self.errors = 0
         self.files: list[Path] = []
         self.error: str | None = None
         self._fh: BinaryIO | None = None
         self._writer: LogWriter | None = None
         self._opened_at = 0.0
+        self._retry_at = 0.0
+        self._failing = False
 
     @property
     def current_file(self) -> str | None:
-        return str(self.files[-1]) if self.files else None
+        """The file being written; None while recording is stopped by an error."""
+        return str(self.files[-1]) if self.files and self._writer is not None else None
+
+    @property
+    def recording(self) -> bool:
+        return self._writer is not None
 
     def start(self) -> "Recorder":
-        self.dir.mkdir(parents=True, exist_ok=True)
-        self._open()  # in the caller's thread, so a bad folder fails the start
+        # The first file is opened here, so it exists once start returns; a folder that cannot
+        # be written is counted and retried like any later failure, and serving goes on.
+        self._try_open()
         self._thread.start()
         return self
 
@@ -87,7 +101,10 @@ class Recorder:
     def close(self, timeout_s: float = 1.0) -> None:
         """Write what is queued (within ``timeout_s``), finish the file and stop the thread."""
         if not self._thread.is_alive():
-            self._finish_file()
+            try:
+                self._finish_file()
+            except Exception as exc:
+                self._fail(exc)
             return
         deadline = time.monotonic() + timeout_s
         while True:
@@ -116,26 +133,36 @@ class Recorder:
         next_flush = time.monotonic() + s.flush_interval_s
         try:
             while True:
+                wake = next_flush if self._writer is not None else self._retry_at
                 try:
-                    item = self._queue.get(timeout=max(0.0, next_flush - time.monotonic()))
+                    item = self._queue.get(timeout=max(0.0, wake - time.monotonic()))
                 except queue.Empty:
                     item = None
                 if item is _STOP:
                     break
-                if item is not None:
-                    self._write(item)
                 now = time.monotonic()
-                if now >= next_flush:
-                    self._writer.flush()
-                    next_flush = now + s.flush_interval_s
-                    if self._fh.tell() >= s.rotate_bytes or time.time() - self._opened_at >= s.rotate_s:
-                        self._finish_file()
-                        self._open()
-        except Exception as exc:  # the recorder must never take the daemon down
-            self.error = f"{type(exc).__name__}: {exc}"
-            log.exception("recorder stopped")
+                if self._writer is None:
+                    if item is not None:
+                        self.dropped += 1
+                    if now >= self._retry_at and self._try_open():
+                        next_flush = now + s.flush_interval_s
+                    continue
+                try:
+                    if item is not None:
+                        self._write(item)
+                    if now >= next_flush:
+                        self._writer.flush()
+                        next_flush = now + s.flush_interval_s
+                        if self._fh.tell() >= s.rotate_bytes or time.time() - self._opened_at >= s.rotate_s:
+                            self._finish_file()
+                            self._try_open()
+                except Exception as exc:  # the recorder must never take the daemon down
+                    self._fail(exc)
         finally:
-            self._finish_file()
+            try:
+                self._finish_file()
+            except Exception as exc:
+                self._fail(exc)
 
     def _write(self, item: _Item) -> None:
         payload = item.payload
@@ -145,29 +172,58 @@ class Recorder:
         self._writer.write(item.topic, item.schema, bytes(data), item.log_time_ns, item.sequence, metadata=item.metadata)
         self.written += 1
 
-    def _open(self) -> None:
+    def _try_open(self) -> bool:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         path = self.dir / f"laced-{stamp}-{self.instance}-{len(self.files):03d}.mcap"
-        self._fh = open(path, "wb")
-        self._writer = LogWriter(self._fh, self.settings.chunk_bytes)
-        self._writer.metadata(METADATA_NAME, {**self.header, "file_index": str(len(self.files))})
-        if self._start_map is not None:
-            self._writer.attach(MAP_ATTACHMENT, self._start_map, time.time_ns())
-            self._start_map = None
-        self._writer.flush()
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            self._fh = open(path, "xb")
+            self._writer = LogWriter(self._fh, self.settings.chunk_bytes)
+            self._writer.metadata(METADATA_NAME, {**self.header, "file_index": str(len(self.files))})
+            if self._start_map is not None:
+                self._writer.attach(MAP_ATTACHMENT, self._start_map, time.time_ns())
+            self._writer.flush()
+        except Exception as exc:
+            opened = self._fh is not None
+            self._fail(exc)
+            if opened:
+                path.unlink(missing_ok=True)  # not even a header: nothing to keep
+            return False
+        # The start map goes into the first file that gets written, so the log replays on its own.
+        self._start_map = None
         self._opened_at = time.time()
         self.files.append(path)
-        log.info("recording to %s", path)
+        if self._failing:
+            log.warning("recording resumed: %s (after %d write errors)", path, self.errors)
+        else:
+            log.info("recording to %s", path)
+        self._failing = False
+        return True
+
+    def _fail(self, exc: BaseException) -> None:
+        """Abandon the open file after a write error and retry later with a new one."""
+        self.errors += 1
+        self.error = f"{type(exc).__name__}: {exc}"
+        if self._fh is not None:
+            try:
+                self._fh.close()  # flushing what is buffered may fail again: the file ends here
+            except OSError:
+                pass
+        self._fh = None
+        self._writer = None
+        self._retry_at = time.monotonic() + self.settings.retry_s
+        # Loud when recording stops; quiet for each failed retry while it stays stopped.
+        level = logging.DEBUG if self._failing else logging.ERROR
+        self._failing = True
+        log.log(level, "recording stopped: %s (serving goes on; a new file is tried every %g s)",
+                self.error, self.settings.retry_s)
 
     def _finish_file(self) -> None:
         if self._writer is None:
             return
-        try:
-            self._writer.finish()
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-        finally:
-            self._fh.close()
-            self._writer = None
-            self._fh = None
-
+        self._writer.finish()
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self._fh.close()
+        self._writer = None
+        self._fh = None

@@ -1,19 +1,27 @@
 """`laced serve`: one Service owns the Zenoh session, the model worker and the recorder.
 
 Threads: Zenoh's callbacks only check a sample's size and put it into one bounded inbox (a full
-inbox drops the frame and counts it); one worker thread owns the maps and the pipeline (decode,
-admit, ingest, predict, publish, refine, snapshot, answer queries); the recorder writes MCAP on
-its own thread. Shutdown (SIGTERM, SIGINT; a second one exits at once) runs in reverse order:
-stop intake, let the worker finish its frame, apply the queued learning batch, write the final
-snapshot, finish the MCAP file, close the Zenoh session.
+inbox drops the frame and counts it); one worker thread owns the maps and the pipeline (admit
+(`laced.intake`), ingest, predict, publish, refine, snapshot, answer queries); the recorder
+writes MCAP on its own thread. Shutdown (SIGTERM, SIGINT; a second one exits at once) runs in
+reverse order: stop intake, let the worker finish its frame, apply the queued learning batch,
+write the final snapshot, finish the MCAP file, close the Zenoh session.
+
+Under systemd (`laced.notify`): READY=1 once the map is loaded and every subscription and
+queryable is declared; STATUS= with live counters every few seconds; STOPPING=1 when shutdown
+begins; WATCHDOG=1 from the worker loop itself (it wakes at least every quarter of the watchdog
+timeout), so a worker stuck in a frame, a query or a snapshot stops the pings and is restarted.
 """
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import logging
+import os
 import queue
 import sys
+import tempfile
 import threading
 import time
 from collections import Counter, deque
@@ -26,12 +34,14 @@ import numpy as np
 
 from laced import foxglove, mapfile, transport
 from laced.config import Config
-from laced.errors import MapFileError
+from laced.errors import LacedError, MapFileError
+from laced.intake import Intake, Rejection, RejectionLog
 from laced.keys import Keys
 from laced.mcaplog import (
     MAP_EVENT_SCHEMA, PREDICTION_SCHEMA, SCENE_SCHEMA, TRACK_SCHEMA, map_events_topic, scene_topic,
 )
 from laced.messages import LatencyStats, MapSummary, SnapshotEvent, Status, TrackFrame
+from laced.notify import Notifier
 from laced.pipeline import FrameOutput, Pipeline
 from laced.recorder import Recorder
 from laced.shutdown import stop_on_signals
@@ -44,14 +54,20 @@ GIL_SWITCH_S = 0.0005
 GC_YOUNG_THRESHOLD = 20_000
 STOP_TIMEOUT_S = 1.5  # of the 2 s a service manager waits after SIGTERM
 _QUERY_SLOTS = 64  # inbox room kept for queries beyond limits.queue_frames
+WAKE_S = 0.2  # the worker's longest sleep on an empty inbox (shorter under a short watchdog)
+STATUS_INTERVAL_S = 2.0  # STATUS= to systemd
+IDLE_CHECK_S = 1.0  # how often silent sources are looked for
+CLIENT_CONNECT_S = 60.0  # a client waits this long at start for its router to come up
+STARTUP_EXTEND_S = 60.0  # asked of systemd before each slow start step (map load, connect)
 
 
 @dataclass(frozen=True)
 class _Frame:
     key: str
-    payload: bytes
+    payload: bytes | None  # None: over limits.max_payload_bytes, not kept
+    size: int
     encoding: str
-    t_recv: float
+    t_recv: float  # perf_counter at arrival
 
 
 @dataclass(frozen=True)
@@ -85,6 +101,34 @@ def load_serving_maps(config: Config) -> tuple[dict[str, Any], str]:
     return maps, source
 
 
+def prepare_state_dir(path: str | Path) -> Path:
+    """Create the state folder and prove it writable, or fail the start with one clear line
+    (snapshots are how the learned map survives; finding out at the first snapshot, minutes
+    later, would be too late). Removes the half-written snapshot a killed daemon left."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".laced-write-test-", dir=p)
+        os.close(fd)
+        os.unlink(probe)
+        for stale in p.glob(".snapshot-*.tmp"):
+            stale.unlink()
+    except OSError as exc:
+        raise LacedError(
+            f"state directory {p} is not writable ({exc.strerror or exc}): the learned map could not be kept"
+        ) from None
+    return p
+
+
+def _name_native_thread(name: str) -> None:
+    """Give the calling thread its name in the OS too (top -H, ps -L, /proc/PID/task/*/comm)."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
+        except (OSError, AttributeError):
+            pass
+
+
 def _percentiles(values) -> LatencyStats:
     if not values:
         return LatencyStats()
@@ -93,37 +137,26 @@ def _percentiles(values) -> LatencyStats:
     return LatencyStats(len(a), p50, p90, p99, round(float(a.max()), 3))
 
 
-class RateLimiter:
-    """Token bucket per source: ``rate`` frames per second, bursts of one second's worth."""
-
-    def __init__(self, rate: float) -> None:
-        self.rate = rate
-        self._tokens: dict[str, tuple[float, float]] = {}
-
-    def allow(self, source: str, now: float) -> bool:
-        tokens, last = self._tokens.get(source, (self.rate, now))
-        tokens = min(self.rate, tokens + (now - last) * self.rate)
-        ok = tokens >= 1.0
-        self._tokens[source] = (tokens - 1.0 if ok else tokens, now)
-        return ok
-
-
 class Service:
     """The daemon: ``start()``, ``run()`` (blocks until a signal or ``request_stop()``), ``stop()``."""
 
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: Config, notifier: Notifier | None = None) -> None:
         self.config = config
         self.keys = Keys(config.prefix, config.site)
         self.instance = config.instance_name
+        self.notifier = notifier or Notifier()
         self._inbox: queue.Queue = queue.Queue(maxsize=config.limits.queue_frames + _QUERY_SLOTS)
         self._stop = threading.Event()
         self._lock = threading.Lock()  # guards the counters the Zenoh threads touch
-        self._in = Counter()  # frames_in, frames_dropped, rejected:<reason>, queries_dropped
-        self.rejected: Counter = Counter()
+        self._in = Counter()  # frames_in, frames_dropped, queries_dropped
+        self.intake = Intake(self.keys, config.limits)
+        self.rejections = RejectionLog(config.limits.log_interval_s)
         self.counts: Counter = Counter()
         self.latency_ms: deque = deque(maxlen=2048)
-        self.last_rejection: str | None = None
         self.last_snapshot: str | None = None
+        self.snapshot_error: str | None = None
+        ping = self.notifier.watchdog_interval_s
+        self._wake_s = WAKE_S if ping is None else min(WAKE_S, ping / 2)
         self.session = None
         self.recorder: Recorder | None = None
         self._worker = threading.Thread(target=self._work, name="laced-worker", daemon=True)
@@ -132,14 +165,14 @@ class Service:
         self._publishers: dict[str, Any] = {}
         self._started = time.monotonic()
         self._stopped = False
-        self._decoders = {
-            transport.JSON: msgspec.json.Decoder(TrackFrame),
-            transport.MSGPACK: msgspec.msgpack.Decoder(TrackFrame),
-        }
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Service":
         cfg = self.config
+        if cfg.snapshot.state_dir:
+            prepare_state_dir(cfg.snapshot.state_dir)
+        self.notifier.extend_timeout(STARTUP_EXTEND_S)
+        self.notifier.status("loading the map")
         self.maps, self.map_source = load_serving_maps(cfg)
         self.pipeline = Pipeline(self.maps, cfg)
         self.model = self.maps.get("lace") or next(iter(self.maps.values()))
@@ -147,8 +180,6 @@ class Service:
             "loaded %s: %s map v%d, %d clusters", self.map_source, self.model.kind,
             int(getattr(self.model, "version_", 0)), int(getattr(self.model, "n_clusters_", 0)),
         )
-        if cfg.snapshot.state_dir:
-            Path(cfg.snapshot.state_dir).mkdir(parents=True, exist_ok=True)
         if cfg.record.dir:
             header = {
                 "config": msgspec.json.encode(cfg).decode(),
@@ -158,7 +189,11 @@ class Service:
             }
             self.recorder = Recorder(cfg.record, self.instance, header, mapfile.to_bytes(self.model)).start()
         try:
-            self.session = transport.open_session(cfg.zenoh)
+            client = transport.zenoh_mode(cfg.zenoh) == "client"
+            if client:
+                self.notifier.extend_timeout(CLIENT_CONNECT_S + STARTUP_EXTEND_S)
+                self.notifier.status(f"connecting to {transport.endpoints(cfg.zenoh)}")
+            self.session = transport.open_session(cfg.zenoh, retry_s=CLIENT_CONNECT_S if client else 0.0)
             self._worker.start()
             s, k = self.session, self.keys
             self._entities.append(s.declare_queryable(k.status, lambda q: self._enqueue_query("status", q)))
@@ -180,6 +215,7 @@ class Service:
         gc.freeze()
         gc.set_threshold(GC_YOUNG_THRESHOLD, *gc.get_threshold()[1:])
         sys.setswitchinterval(GIL_SWITCH_S)
+        self.notifier.ready(self.status_line())
         return self
 
     def run(self) -> None:
@@ -200,6 +236,7 @@ class Service:
             return
         self._stopped = True
         deadline = time.monotonic() + STOP_TIMEOUT_S
+        self.notifier.stopping("stopping: final snapshot, closing the recording")
         self._stop.set()
         if self._token is not None:
             self._token.undeclare()
@@ -229,18 +266,18 @@ class Service:
 
     # ------------------------------------------------------------------ zenoh callbacks
     def _on_sample(self, sample) -> None:
-        payload = sample.payload.to_bytes()
+        t_recv = time.perf_counter()
+        size = len(sample.payload)
         with self._lock:
             self._in["frames_in"] += 1
-            if len(payload) > self.config.limits.max_payload_bytes:
-                self._in["rejected:payload_too_large"] += 1
-                return
             if self._inbox.qsize() >= self.config.limits.queue_frames:
                 self._in["frames_dropped"] += 1
                 return
+        # An oversized payload is not copied out of Zenoh; the worker counts and logs it.
+        payload = sample.payload.to_bytes() if size <= self.config.limits.max_payload_bytes else None
         try:
             self._inbox.put_nowait(
-                _Frame(str(sample.key_expr), payload, transport.encoding_name(sample.encoding), time.perf_counter())
+                _Frame(str(sample.key_expr), payload, size, transport.encoding_name(sample.encoding), t_recv)
             )
         except queue.Full:
             with self._lock:
@@ -255,64 +292,68 @@ class Service:
 
     # ------------------------------------------------------------------ worker
     def _work(self) -> None:
-        limiter = RateLimiter(self.config.limits.max_frames_per_s)
-        last_stamp: dict[str, float] = {}
+        _name_native_thread("laced-worker")
+        next_ping = next_status = next_idle = 0.0
         while True:
             try:
-                item = self._inbox.get(timeout=0.2)
+                item = self._inbox.get(timeout=self._wake_s)
             except queue.Empty:
                 item = None
             if item is _STOP or (item is None and self._stop.is_set()):
                 return
             try:
                 if isinstance(item, _Frame):
-                    self._handle_frame(item, limiter, last_stamp)
+                    self._handle_frame(item)
                 elif isinstance(item, _Query):
                     self._answer(item)
-                if time.monotonic() >= self._next_snapshot:
+                now = time.monotonic()
+                if now >= self._next_snapshot:
                     self._snapshot()
                     self._next_snapshot = time.monotonic() + self.config.snapshot.interval_s
+                if now >= next_idle:
+                    self._forget_idle_sources()
+                    next_idle = now + IDLE_CHECK_S
             except Exception:
-                self.rejected["internal_error"] += 1
-                log.exception("worker error")
+                if self.rejections.add("internal_error", f"{getattr(item, 'key', 'query')}: see the traceback"):
+                    log.exception("worker error")
+            # The pings come from here, after the work: a frame, query or snapshot that hangs
+            # stops them, and systemd restarts the daemon.
+            now = time.monotonic()
+            if now >= next_ping and self.notifier.watchdog_interval_s is not None:
+                self.notifier.watchdog()
+                next_ping = now + self.notifier.watchdog_interval_s
+            if now >= next_status and self.notifier.enabled:
+                self.notifier.status(self.status_line())
+                next_status = now + STATUS_INTERVAL_S
 
-    def _reject(self, reason: str, detail: str) -> None:
-        self.rejected[reason] += 1
-        self.last_rejection = detail
-        log.debug("rejected frame: %s", detail)
+    def _reject(self, key: str, r: Rejection) -> None:
+        self.rejections.add(r.reason, r.detail(key))
 
-    def _handle_frame(self, item: _Frame, limiter: RateLimiter, last_stamp: dict[str, float]) -> None:
-        cfg = self.config
-        try:
-            source = self.keys.source_of(item.key, "tracks")
-        except ValueError as exc:
-            return self._reject("bad_key", str(exc))
-        decoder = self._decoders[transport.MSGPACK if item.encoding == transport.MSGPACK else transport.JSON]
-        try:
-            frame = decoder.decode(item.payload)
-        except msgspec.DecodeError as exc:
-            return self._reject("invalid", f"{item.key}: {exc}")
-        if len(frame.persons) > cfg.limits.max_persons_per_frame:
-            return self._reject(
-                "too_many_persons", f"{item.key}: {len(frame.persons)} persons > {cfg.limits.max_persons_per_frame}"
-            )
-        if source not in last_stamp and self.pipeline.source_id(source) is None:
-            return self._reject("too_many_sources", f"{item.key}: more than {cfg.limits.max_sources} sources")
-        if not limiter.allow(source, item.t_recv):
-            return self._reject("rate_limit", f"{item.key}: more than {cfg.limits.max_frames_per_s:g} frames/s")
-        if frame.stamp_s <= last_stamp.get(source, 0.0):
-            return self._reject("out_of_order", f"{item.key}: stamp {frame.stamp_s} not after {last_stamp[source]}")
-        last_stamp[source] = frame.stamp_s
+    def _handle_frame(self, item: _Frame) -> None:
+        admitted = self.intake.admit(item.key, item.payload, item.size, item.encoding, time.time(), item.t_recv)
+        if isinstance(admitted, Rejection):
+            return self._reject(item.key, admitted)
+        source, frame = admitted
         index = self.counts["frames_processed"]
         self.counts["frames_processed"] += 1
         out = self.pipeline.process(source, frame, index)
-        self.rejected.update({f"person_{k}": v for k, v in out.rejected.items()})
+        for reason, n in out.rejected.items():
+            self.rejections.add(f"person_{reason}", f"{item.key}: $.persons: {n} in the frame at {frame.stamp_s!r}", n)
         if out.message is not None:
             self._publish(source, out, item.encoding)
         self.latency_ms.append((time.perf_counter() - item.t_recv) * 1e3)
         self._record_frame(item.key, source, frame, out)
         events = self.pipeline.learn(out.observations)
         self._record_events(events)
+
+    def _forget_idle_sources(self) -> None:
+        for source in self.intake.forget_idle(time.perf_counter()):
+            persons = self.pipeline.forget_source(source)
+            pub = self._publishers.pop(source, None)
+            if pub is not None:
+                pub.undeclare()
+            log.info("source %s silent for %g s: forgotten with its %d persons", source,
+                     self.config.limits.source_idle_s, persons)
 
     def _publish(self, source: str, out: FrameOutput, in_encoding: str) -> None:
         want = self.config.predict.encoding
@@ -355,8 +396,11 @@ class Service:
         try:
             mapfile.save(model, path)
         except OSError as exc:
-            self._reject("snapshot_failed", f"{path}: {exc}")
+            self.counts["snapshot_errors"] += 1
+            self.snapshot_error = f"{path}: {exc}"
+            log.error("snapshot failed (%d so far): %s", self.counts["snapshot_errors"], self.snapshot_error)
             return
+        self.snapshot_error = None
         self.last_snapshot = str(path)
         self.counts["snapshots_written"] += 1
         for old in sorted(Path(state).glob(SNAPSHOT_GLOB), reverse=True)[self.config.snapshot.keep :]:
@@ -368,8 +412,6 @@ class Service:
     def status(self) -> Status:
         with self._lock:
             incoming = Counter(self._in)
-        rejected = Counter({k.split(":", 1)[1]: v for k, v in incoming.items() if k.startswith("rejected:")})
-        rejected.update(self.rejected)
         ref = self.pipeline.refiner
         rec = self.recorder
         return Status(
@@ -381,7 +423,7 @@ class Service:
             learning=self.pipeline.learning,
             frames_in=incoming["frames_in"],
             frames_dropped=incoming["frames_dropped"],
-            rejected=dict(rejected),
+            rejected=dict(self.rejections.counts),
             persons_tracked=self.pipeline.buffers.n_tracked,
             predictions_out=self.counts["predictions_out"],
             persons_predicted=self.counts["persons_predicted"],
@@ -394,8 +436,29 @@ class Service:
             recorder_file=rec.current_file if rec else None,
             recorder_dropped=rec.dropped if rec else 0,
             latency=_percentiles(list(self.latency_ms)),
-            last_rejection=self.last_rejection,
+            last_rejection=self.rejections.last,
+            sources=len(self.intake.sources),
+            recorder_errors=rec.errors if rec else 0,
+            recorder_error=rec.error if rec else None,
+            snapshot_errors=self.counts["snapshot_errors"],
+            snapshot_error=self.snapshot_error,
         )
+
+    def status_line(self) -> str:
+        """One line of live counters, for systemd's STATUS= (``systemctl status laced``)."""
+        s = self.status()
+        parts = [
+            f"map v{s.map_version} ({s.map_clusters} clusters)", f"{s.frames_in} frames in",
+            f"{s.predictions_out} predictions out", f"{s.persons_tracked} persons",
+            f"{sum(s.rejected.values())} rejected", f"{s.frames_dropped} dropped",
+        ]
+        if s.latency.p99_ms is not None:
+            parts.append(f"p99 {s.latency.p99_ms:.1f} ms")
+        if self.recorder is not None and not self.recorder.recording:
+            parts.append(f"recording stopped: {s.recorder_error}")
+        if s.snapshot_error:
+            parts.append(f"snapshot failing: {s.snapshot_error}")
+        return ", ".join(parts)
 
     def map_summary(self) -> MapSummary:
         m = self.model
@@ -424,5 +487,6 @@ class Service:
 
 
 def serve(config: Config) -> None:
-    """Run the daemon until a signal arrives."""
-    Service(config).start().run()
+    """Run the daemon until a signal arrives, reporting to systemd when it runs under it."""
+    with Notifier.from_env() as notifier:
+        Service(config, notifier).start().run()

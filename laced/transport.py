@@ -34,8 +34,10 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
         cfg = zenoh.Config()
     mode = z.mode or (None if z.config_file else "peer")
     listen = z.listen
-    if listen is None and not z.config_file:
-        listen = [DEFAULT_LISTEN] if default_listen and mode != "client" else []
+    if listen is None and (not z.config_file or _listens_by_default(cfg)):
+        # Zenoh's own default is every interface; laced listens on loopback unless told otherwise.
+        effective = mode or json.loads(cfg.get_json("mode")) or "peer"
+        listen = [DEFAULT_LISTEN] if default_listen and effective != "client" else []
     try:
         if mode is not None:
             cfg.insert_json5("mode", json.dumps(mode))
@@ -48,6 +50,16 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
     except Exception as exc:
         raise LacedError(f"zenoh settings rejected: {zenoh_message(exc)}") from None
     return cfg
+
+
+def _listens_by_default(cfg: zenoh.Config) -> bool:
+    """True when a config file leaves the listen endpoints at Zenoh's defaults."""
+    return cfg.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints")
+
+
+def zenoh_mode(z: ZenohSettings) -> str:
+    """The mode a session with these settings runs in."""
+    return json.loads(zenoh_config(z).get_json("mode")) or "peer"
 
 
 def open_session(z: ZenohSettings, default_listen: bool = True, retry_s: float = 0.0,

@@ -76,15 +76,21 @@ def test_expiry_limits_and_stale_samples():
     assert ing.ids == ["a", "b"] and ing.rejected["persons_limit"] == 1 and buf.n_tracked == 2
     ing = buf.update(0, 100.0, ["a"], xy[:1])
     assert ing.ids == [] and ing.rejected["stale_sample"] == 1
-    ing = buf.update(0, 101.0, ["a", "a"], np.array([[0.0, 0.0], [1.0, 0.0]]))
-    assert ing.ids == ["a"] and ing.rejected["duplicate_person"] == 1
-    np.testing.assert_allclose(ing.history[0, -2:], [[0, 0], [1, 0]])
+    # listed twice in one frame: neither entry is taken, the person keeps their last sample
+    ing = buf.update(0, 101.0, ["a", "a"], np.array([[5.0, 0.0], [6.0, 0.0]]))
+    assert ing.ids == [] and ing.rejected["duplicate_person"] == 2
+    ing = buf.update(0, 101.4, ["a"], np.array([[1.4, 0.0]]))
+    assert ing.ids == ["a"] and not ing.rejected
+    np.testing.assert_allclose(ing.history[0, -2:], [[0.4, 0], [1.4, 0]])
     # b has not been seen for more than 3 s of its source's time: forgotten, the slot reused
-    ing = buf.update(0, 103.5, ["c"], xy[:1])
+    ing = buf.update(0, 103.9, ["c"], xy[:1])
     assert ing.ids == ["c"] and buf.n_tracked == 2
     # another source's clock does not expire source 0's persons
     buf.update(1, 200.0, [], np.zeros((0, 2)))
     assert buf.n_tracked == 2
+    # a source gone silent is forgotten as a whole, its slots reused
+    assert buf.forget_source(0) == 2 and buf.n_tracked == 0
+    assert buf.update(1, 201.0, ["x", "y"], xy[:2]).ids == ["x", "y"]
 
 
 def test_invalid_settings_are_named():

@@ -107,8 +107,8 @@ def test_status_map_and_liveliness_answer(served):
     s, d = served["status"], served["d"]
     assert s.frames_dropped == 0 and s.learning is False
     assert s.frames_in == sum(len(f) for f, _ in served["feeds"].values()) + 2
-    assert s.rejected == {"invalid": 1, "payload_too_large": 1}
-    assert "x_m" in s.last_rejection
+    assert s.rejected == {"wrong_type": 1, "payload_too_large": 1}
+    assert s.last_rejection.startswith("payload_too_large: laced/default/tracks/cam1: payload: 2000000 bytes")
     assert s.predictions_out == sum(len(v) for v in served["got"].values())
     assert s.latency.count > 0 and s.latency.p50_ms > 0
     assert s.recorder_file and s.recorder_file.endswith(".mcap")

@@ -1,0 +1,256 @@
+"""Admission of track frames: every check a frame passes before the pipeline sees it.
+
+The checks run cheapest first, so a flood of junk costs little: the key (one source chunk under
+``{prefix}/{site}/tracks/``), the payload size, the number of sources, the source's frame rate,
+the payload's encoding, decoding into a `TrackFrame` (schema, types, ranges, finite numbers),
+the persons per frame and the stamp (after the source's last one, within a window around this
+host's clock). A frame that fails one is dropped with a `Rejection`: a reason (the keys of
+`REASONS`), the field and a message. `RejectionLog` counts them by reason and logs each reason
+at most once per interval. Persons the buffers refuse inside an accepted frame are counted there
+too, under ``person_<reason>``.
+
+Per-source state (rate tokens, last stamp) is bounded by ``limits.max_sources``; a source silent
+for ``limits.source_idle_s`` is forgotten (`Intake.forget_idle`), so a tracker that went away
+does not hold a place forever.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import re
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any
+
+import msgspec
+
+from laced import transport
+from laced.config import Limits
+from laced.keys import Keys
+from laced.messages import TrackFrame
+
+log = logging.getLogger(__name__)
+
+# What each reason means (frame-level; the buffers' person-level reasons are prefixed person_).
+REASONS = {
+    "bad_key": "the key under tracks/ is not one plain key chunk (no '/', spaces, non-ASCII, 1-64 characters)",
+    "payload_too_large": "payload larger than limits.max_payload_bytes",
+    "too_many_sources": "a new source while limits.max_sources are active",
+    "rate_limit": "more frames per second from one source than limits.max_frames_per_s",
+    "unknown_encoding": "a Zenoh encoding other than JSON (application/json, text/json, zenoh/bytes, "
+                        "zenoh/string) or application/msgpack",
+    "malformed": "not parseable as its encoding (JSON or msgpack)",
+    "missing_field": "a required field is absent",
+    "unknown_field": "a field the message does not define",
+    "wrong_type": "a field of the wrong type",
+    "non_finite": "NaN or an infinite number",
+    "out_of_range": "a number or string outside its range (coordinates beyond 1e6 m, stamp <= 0, ...)",
+    "too_many_persons": "more persons in one frame than limits.max_persons_per_frame",
+    "stamp_too_old": "stamped before limits.min_stamp_s, or more than limits.max_stamp_age_s behind this host's clock",
+    "stamp_in_future": "stamped more than limits.max_stamp_ahead_s ahead of this host's clock",
+    "out_of_order": "stamped at or before the previous accepted frame of its source",
+    "internal_error": "the frame made the worker fail (a bug: the log has the traceback)",
+}
+PERSON_REASONS = {
+    "person_duplicate_person": "a person id listed more than once in one frame (every entry of it is dropped)",
+    "person_persons_limit": "a new person while limits.max_persons are tracked",
+    "person_stale_sample": "a person's sample not after their previous one",
+}
+
+# Zenoh encodings read as JSON: the explicit ones and Zenoh's defaults for bytes and strings
+# (what a publisher that sets no encoding sends).
+JSON_ENCODINGS = frozenset({transport.JSON, "text/json", "zenoh/bytes", "zenoh/string", ""})
+MSGPACK_ENCODINGS = frozenset({transport.MSGPACK})
+
+_AT = re.compile(r" - at `(\$[^`]*)`$")
+_NAMED = re.compile(r"field `([^`]+)`")
+_BOUND = re.compile(r"^Expected `[^`]+`( of length)? (<|>|<=|>=) ")
+_STEP = re.compile(r"\.([^.\[]+)|\[(\d+)\]")
+
+
+@dataclass(frozen=True)
+class Rejection:
+    reason: str
+    field: str
+    message: str
+
+    def detail(self, key: str) -> str:
+        return f"{key}: {self.field}: {self.message}"
+
+
+@dataclass
+class _Source:
+    tokens: float
+    refilled_s: float
+    last_stamp_s: float = -math.inf
+    last_seen_s: float = 0.0
+
+
+class Intake:
+    """Admits track frames for one daemon: ``admit`` returns ``(source, frame)`` or a Rejection.
+
+    Times: ``now_s`` is this host's unix time (stamp window), ``mono_s`` a monotonic clock
+    (rates, idleness). Not thread-safe: the worker owns it.
+    """
+
+    def __init__(self, keys: Keys, limits: Limits) -> None:
+        self.keys = keys
+        self.limits = limits
+        self._sources: dict[str, _Source] = {}
+        self._decoders = {
+            transport.JSON: msgspec.json.Decoder(TrackFrame),
+            transport.MSGPACK: msgspec.msgpack.Decoder(TrackFrame),
+        }
+
+    @property
+    def sources(self) -> list[str]:
+        return list(self._sources)
+
+    def admit(self, key: str, payload: bytes | None, size: int, encoding: str, now_s: float,
+              mono_s: float) -> tuple[str, TrackFrame] | Rejection:
+        """``payload`` None means it was over the size limit (``size`` bytes) and not kept."""
+        lim = self.limits
+        try:
+            source = self.keys.source_of(key, "tracks")
+        except ValueError as exc:
+            return Rejection("bad_key", "key", str(exc))
+        if payload is None or size > lim.max_payload_bytes:
+            return Rejection("payload_too_large", "payload", f"{size} bytes > limits.max_payload_bytes {lim.max_payload_bytes}")
+        state = self._sources.get(source)
+        if state is None:
+            if len(self._sources) >= lim.max_sources:
+                return Rejection("too_many_sources", "key", f"a new source while limits.max_sources {lim.max_sources} are active")
+            state = self._sources[source] = _Source(tokens=lim.max_frames_per_s, refilled_s=mono_s)
+        state.last_seen_s = mono_s
+        # Token bucket: max_frames_per_s per second, bursts of one second's worth.
+        state.tokens = min(lim.max_frames_per_s, state.tokens + (mono_s - state.refilled_s) * lim.max_frames_per_s)
+        state.refilled_s = mono_s
+        if state.tokens < 1.0:
+            return Rejection("rate_limit", "key", f"more than limits.max_frames_per_s {lim.max_frames_per_s:g} frames/s")
+        state.tokens -= 1.0
+        kind = transport.JSON if encoding in JSON_ENCODINGS else transport.MSGPACK if encoding in MSGPACK_ENCODINGS else None
+        if kind is None:
+            return Rejection("unknown_encoding", "encoding", f"{encoding!r} is neither JSON nor msgpack")
+        try:
+            frame = self._decoders[kind].decode(payload)
+        except msgspec.ValidationError as exc:
+            return _classify_invalid(str(exc), payload, kind)
+        except msgspec.DecodeError as exc:
+            return _classify_malformed(str(exc), payload, kind)
+        if len(frame.persons) > lim.max_persons_per_frame:
+            return Rejection("too_many_persons", "$.persons",
+                             f"{len(frame.persons)} persons > limits.max_persons_per_frame {lim.max_persons_per_frame}")
+        stamp = frame.stamp_s
+        if stamp < lim.min_stamp_s:
+            return Rejection("stamp_too_old", "$.stamp_s",
+                             f"{stamp!r} is before limits.min_stamp_s {lim.min_stamp_s!r} (time since boot, not unix time?)")
+        if lim.max_stamp_age_s is not None and stamp < now_s - lim.max_stamp_age_s:
+            return Rejection("stamp_too_old", "$.stamp_s",
+                             f"{stamp!r} is {now_s - stamp:.0f} s behind this host's clock (limits.max_stamp_age_s {lim.max_stamp_age_s:g})")
+        if stamp > now_s + lim.max_stamp_ahead_s:
+            return Rejection("stamp_in_future", "$.stamp_s",
+                             f"{stamp!r} is {stamp - now_s:.0f} s ahead of this host's clock (limits.max_stamp_ahead_s {lim.max_stamp_ahead_s:g})")
+        if stamp <= state.last_stamp_s:
+            return Rejection("out_of_order", "$.stamp_s", f"{stamp!r} is not after the source's previous frame {state.last_stamp_s!r}")
+        state.last_stamp_s = stamp
+        return source, frame
+
+    def forget_idle(self, mono_s: float) -> list[str]:
+        """Forget the sources silent for ``limits.source_idle_s``; their names."""
+        idle = [s for s, st in self._sources.items() if mono_s - st.last_seen_s > self.limits.source_idle_s]
+        for s in idle:
+            del self._sources[s]
+        return idle
+
+
+def _split(text: str) -> tuple[str, str]:
+    """msgspec's message and the path it names ("$" when it names none)."""
+    m = _AT.search(text)
+    return (text[: m.start()], m.group(1)) if m else (text, "$")
+
+
+def _classify_invalid(text: str, payload: bytes, kind: str) -> Rejection:
+    message, path = _split(text)
+    named = _NAMED.search(message)
+    if message.startswith("Object missing required field") and named:
+        return Rejection("missing_field", f"{path}.{named.group(1)}", message)
+    if "unknown field" in message and named:
+        return Rejection("unknown_field", f"{path}.{named.group(1)}", message)
+    if message.startswith("Number out of range"):  # JSON beyond float64: infinite
+        return Rejection("non_finite", path, message)
+    if _BOUND.match(message):
+        # NaN fails every bound; name it for what it is.
+        value = _value_at(payload, kind, path)
+        if isinstance(value, float) and not math.isfinite(value):
+            return Rejection("non_finite", path, f"{value!r} ({message})")
+        return Rejection("out_of_range", path, message if value is None else f"{value!r}: {message}")
+    if message.startswith("Expected"):
+        return Rejection("wrong_type", path, message)
+    return Rejection("malformed", path, message)
+
+
+def _classify_malformed(text: str, payload: bytes, kind: str) -> Rejection:
+    if kind == transport.JSON:
+        # JSON has no NaN or Infinity, but Python's json.dumps (and others) write them; the
+        # standard library reads them, which tells such a frame from garbage.
+        try:
+            doc = json.loads(payload)
+        except (ValueError, RecursionError):
+            doc = None
+        if doc is not None:
+            path = _non_finite_path(doc, "$")
+            if path is not None:
+                return Rejection("non_finite", path, "NaN or Infinity (not valid JSON)")
+    return Rejection("malformed", "payload", text)
+
+
+def _value_at(payload: bytes, kind: str, path: str) -> Any:
+    try:
+        node = (msgspec.json.decode if kind == transport.JSON else msgspec.msgpack.decode)(payload)
+        for name, index in _STEP.findall(path[1:]):
+            node = node[int(index)] if index else node[name]
+        return node
+    except (msgspec.DecodeError, KeyError, IndexError, TypeError, ValueError):
+        return None
+
+
+def _non_finite_path(node: Any, path: str) -> str | None:
+    if isinstance(node, float):
+        return None if math.isfinite(node) else path
+    items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
+    for k, v in items:
+        found = _non_finite_path(v, f"{path}[{k}]" if isinstance(k, int) else f"{path}.{k}")
+        if found is not None:
+            return found
+    return None
+
+
+class RejectionLog:
+    """Rejections by reason, each reason logged at most once per ``interval_s`` (the newest one's
+    key and field, and how many of that reason went unlogged since)."""
+
+    def __init__(self, interval_s: float, clock=time.monotonic) -> None:
+        self.interval_s = interval_s
+        self.counts: Counter = Counter()
+        self.last: str | None = None
+        self._clock = clock
+        self._logged_at: dict[str, float] = {}
+        self._unlogged: Counter = Counter()
+
+    def add(self, reason: str, detail: str, n: int = 1) -> bool:
+        """Count ``n`` rejections; True when this one was logged."""
+        self.counts[reason] += n
+        self.last = f"{reason}: {detail}"
+        now = self._clock()
+        at = self._logged_at.get(reason)
+        if at is not None and now - at < self.interval_s:
+            self._unlogged[reason] += n
+            return False
+        skipped = self._unlogged.pop(reason, 0)
+        self._logged_at[reason] = now
+        more = f" ({skipped} more since the last report)" if skipped else ""
+        log.warning("rejected (%s) %s%s", reason, detail, more)
+        return True
