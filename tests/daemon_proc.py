@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
+from collections import defaultdict
 from pathlib import Path
+
+import msgspec
 
 from laced.demo import free_port, wait_for_status
 from laced.keys import Keys
@@ -13,7 +17,15 @@ from laced.transport import client_settings, open_session
 
 
 class Daemon:
-    def __init__(self, tmp: Path, *args: str) -> None:
+    """``laced serve ARGS`` with recording and a state dir under ``tmp``, once it answers.
+
+    wrapper: a command line it runs under (which must exec it in place: the sandbox, a private
+    mount namespace); env: added to its environment; connect: False for a daemon that is not
+    reachable on its own endpoint (a client of a router): the test connects itself.
+    """
+
+    def __init__(self, tmp: Path, *args: str, wrapper: tuple[str, ...] = (), env: dict[str, str] | None = None,
+                 listen: bool = True, wait: bool = True) -> None:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.tmp = tmp
@@ -21,18 +33,26 @@ class Daemon:
         self.state_dir = tmp / "state"
         self.log_path = tmp / "serve.log"
         cmd = [
-            sys.executable, "-m", "laced", "serve", "--listen", self.endpoint, "--record", str(self.record_dir),
-            "--state-dir", str(self.state_dir), "--set", "limits.max_frames_per_s=1000", *args,
+            *wrapper, sys.executable, "-m", "laced", "serve", *(("--listen", self.endpoint) if listen else ()),
+            "--record", str(self.record_dir), "--state-dir", str(self.state_dir),
+            "--set", "limits.max_frames_per_s=1000", *args,
         ]
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT)
+        self._log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
         self.keys = Keys()
-        self.session = open_session(client_settings(self.endpoint), retry_s=30.0, alive=lambda: self.proc.poll() is None)
+        self.session = None
+        if wait:
+            self.connect(self.endpoint)
+
+    def connect(self, endpoint: str, timeout_s: float = 30.0):
+        """Open the test's session to ``endpoint`` and wait for the daemon's first status."""
         try:
-            self.first_status = wait_for_status(self.session, self.keys, 30.0, self.proc)
+            self.session = open_session(client_settings(endpoint), retry_s=timeout_s, alive=lambda: self.proc.poll() is None)
+            self.first_status = wait_for_status(self.session, self.keys, timeout_s, self.proc)
         except BaseException:
             self.close()
             raise
+        return self.first_status
 
     def status(self):
         return wait_for_status(self.session, self.keys, 5.0, self.proc)
@@ -52,8 +72,40 @@ class Daemon:
         return sorted(self.record_dir.glob("*.mcap"))
 
     def close(self) -> None:
-        self.session.close()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
         if self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait(5)
         self._log.close()
+
+
+def drive(d: Daemon, feeds: dict[str, tuple[list, str]], pause_s: float = 0.004):
+    """Publish each source's frames (interleaved) and collect the predictions that come back."""
+    got = defaultdict(list)
+    sub = d.session.declare_subscriber(
+        d.keys.predictions_all, lambda s: got[str(s.key_expr).rsplit("/", 1)[1]].append((str(s.encoding), s.payload.to_bytes()))
+    )
+    pubs = {src: d.session.declare_publisher(d.keys.tracks(src)) for src in feeds}
+    deadline = time.monotonic() + 10
+    while not all(p.matching_status.matching for p in pubs.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)  # let the daemon learn about our subscriber before its first prediction
+    longest = max(len(frames) for frames, _ in feeds.values())
+    for k in range(longest):
+        for src, (frames, encoding) in feeds.items():
+            if k < len(frames):
+                enc = msgspec.msgpack.encode if encoding == "application/msgpack" else msgspec.json.encode
+                pubs[src].put(enc(frames[k]), encoding=encoding)
+        time.sleep(pause_s)
+    return got, sub, pubs
+
+
+def wait_until(fn, timeout_s=10.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if fn():
+            return True
+        time.sleep(0.1)
+    return False

@@ -100,6 +100,32 @@ class NotifyListener:
                 return message
         raise AssertionError(f"no {key} notification within {timeout_s} s")
 
+    def collect(self, seconds: float) -> list[dict[str, str]]:
+        """Every message that arrives within ``seconds`` (those already queued first)."""
+        got, deadline = [], time.monotonic() + seconds
+        while (left := deadline - time.monotonic()) > 0:
+            self.sock.settimeout(left)
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                break
+            got.append(dict(line.split("=", 1) for line in data.decode().split("\n")))
+        return got
+
+    def drain(self) -> list[dict[str, str]]:
+        """The messages already queued, without waiting."""
+        got = []
+        self.sock.setblocking(False)
+        try:
+            while True:
+                try:
+                    data = self.sock.recv(4096)
+                except BlockingIOError:
+                    return got
+                got.append(dict(line.split("=", 1) for line in data.decode().split("\n")))
+        finally:
+            self.sock.setblocking(True)
+
     def close(self) -> None:
         self.sock.close()
 

@@ -17,42 +17,12 @@ from laced.cli import app
 from laced.mcaplog import LogContents, read_log
 from laced.messages import MapSummary, PredictionFrame
 from laced.replay import ReplayLog, config_for, replay
-from tests.daemon_proc import Daemon
+from tests.daemon_proc import Daemon, drive, wait_until
 from tests.walkers import walker_frames
 
 SCHEMAS = Path(__file__).resolve().parents[1] / "schemas"
 SETTINGS = ["--set", "predict.horizon_s=6", "--set", "predict.samples=3"]
 runner = CliRunner()
-
-
-def drive(d: Daemon, feeds: dict[str, tuple[list, str]], pause_s: float = 0.004):
-    """Publish each source's frames (interleaved) and collect the predictions that come back."""
-    got = defaultdict(list)
-    sub = d.session.declare_subscriber(
-        d.keys.predictions_all, lambda s: got[str(s.key_expr).rsplit("/", 1)[1]].append((str(s.encoding), s.payload.to_bytes()))
-    )
-    pubs = {src: d.session.declare_publisher(d.keys.tracks(src)) for src in feeds}
-    deadline = time.monotonic() + 10
-    while not all(p.matching_status.matching for p in pubs.values()) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.5)  # let the daemon learn about our subscriber before its first prediction
-    longest = max(len(frames) for frames, _ in feeds.values())
-    for k in range(longest):
-        for src, (frames, encoding) in feeds.items():
-            if k < len(frames):
-                enc = msgspec.msgpack.encode if encoding == "application/msgpack" else msgspec.json.encode
-                pubs[src].put(enc(frames[k]), encoding=encoding)
-        time.sleep(pause_s)
-    return got, sub, pubs
-
-
-def wait_until(fn, timeout_s=10.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if fn():
-            return True
-        time.sleep(0.1)
-    return False
 
 
 @pytest.fixture(scope="module")

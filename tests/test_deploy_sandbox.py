@@ -88,3 +88,36 @@ def test_prediction_and_process_figures_work_with_procfs_reduced_to_processes():
         pytest.skip(f"cannot make a mount and pid namespace here: {r.stderr.strip()}")
     assert r.returncode == 0, r.stderr
     assert "LaCE-LHMP" in r.stdout and "rss True True" in r.stdout
+
+
+def test_the_daemon_serves_learns_and_records_under_its_units_sandbox(tmp_path):
+    # laced serve as laced.service runs it (system calls, address families, W^X), with a fake
+    # NOTIFY_SOCKET and a watchdog: Zenoh, the worker, the recorder, snapshots and the notify
+    # socket all work under the filter, and SIGTERM still ends it cleanly.
+    from laced.mcaplog import LogContents, read_log
+    from tests.daemon_proc import Daemon, drive, wait_until
+    from tests.netutil import NotifyListener
+    from tests.walkers import walker_frames
+
+    notify = NotifyListener()
+    d = Daemon(tmp_path, "--learn", "--set", "learn.batch_observations=20", "--set", "predict.horizon_s=4",
+               wrapper=sandboxed("laced.service"), env={"NOTIFY_SOCKET": notify.name, "WATCHDOG_USEC": "2000000"})
+    try:
+        notify.wait_for("READY", 10)
+        got, sub, _ = drive(d, {"cam": (walker_frames(seed=6, n_persons=10, duration_s=12), "application/json")})
+        assert wait_until(lambda: d.status().predictions_out == len(got["cam"]) > 0)
+        status = d.status()
+        assert status.refinement_batches > 0 and not status.rejected and status.recorder_errors == 0
+        notify.wait_for("WATCHDOG", 3)
+        d.proc.send_signal(signal.SIGTERM)
+        notify.wait_for("STOPPING", 5)
+        assert d.proc.wait(10) == 0, d.log_text()
+        assert "worker error" not in d.log_text() and "Traceback" not in d.log_text()
+        (snap,) = d.state_dir.glob("snapshot-*.lace")
+        contents = LogContents({}, {})
+        (rec,) = d.recordings()
+        assert sum(1 for m in read_log(rec, contents) if m.schema == "laced.TrackFrame") > 0
+        assert not contents.truncated
+    finally:
+        d.close()
+        notify.close()
