@@ -187,6 +187,8 @@ def _classify_invalid(text: str, payload: bytes, kind: str) -> Rejection:
         if isinstance(value, float) and not math.isfinite(value):
             return Rejection("non_finite", path, f"{value!r} ({message})")
         return Rejection("out_of_range", path, message if value is None else f"{value!r}: {message}")
+    if path == "$" and message.startswith("Expected `object`"):
+        return Rejection("malformed", "payload", message)  # not a frame at all
     if message.startswith("Expected"):
         return Rejection("wrong_type", path, message)
     return Rejection("malformed", path, message)

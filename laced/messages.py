@@ -123,6 +123,7 @@ class Status(Message):
     last_rejection: Union[str, None] = None
     schema_version: int = SCHEMA_VERSION
     # schema 2
+    frames_accepted: int = 0
     sources: int = 0
     recorder_errors: int = 0
     recorder_error: Union[str, None] = None

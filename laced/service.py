@@ -437,6 +437,7 @@ class Service:
             recorder_dropped=rec.dropped if rec else 0,
             latency=_percentiles(list(self.latency_ms)),
             last_rejection=self.rejections.last,
+            frames_accepted=self.counts["frames_processed"],
             sources=len(self.intake.sources),
             recorder_errors=rec.errors if rec else 0,
             recorder_error=rec.error if rec else None,

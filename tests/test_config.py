@@ -89,3 +89,17 @@ def test_zenoh_config_file_with_flags_on_top():
     assert json.loads(z.get_json("scouting/multicast/enabled")) is False
     with pytest.raises(LacedError, match="not a usable zenoh config"):
         zenoh_config(load_config(None, {"zenoh.config_file": str(peer.parent / "missing.json5")}).zenoh)
+
+
+def test_a_zenoh_config_file_without_listen_endpoints_listens_on_loopback_only(tmp_path):
+    # Zenoh's own default would be every interface (tcp/[::]:0); laced keeps to loopback
+    f = tmp_path / "peer.json5"
+    f.write_text('{ mode: "peer" }')
+    z = zenoh_config(load_config(None, {"zenoh.config_file": str(f)}).zenoh)
+    assert json.loads(z.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7000"] } }')
+    z = zenoh_config(load_config(None, {"zenoh.config_file": str(f)}).zenoh)
+    assert json.loads(z.get_json("listen/endpoints")) == []
+    f.write_text('{ mode: "peer", listen: { endpoints: ["tcp/0.0.0.0:7448"] } }')  # configured: kept
+    z = zenoh_config(load_config(None, {"zenoh.config_file": str(f)}).zenoh)
+    assert json.loads(z.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7448"]

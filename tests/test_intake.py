@@ -1,0 +1,105 @@
+"""The admission checks of track frames, in-process (the daemon tests send the same through Zenoh)."""
+
+import logging
+
+import msgspec
+import pytest
+
+from laced.config import Limits
+from laced.intake import PERSON_REASONS, REASONS, Intake, Rejection, RejectionLog
+from laced.keys import Keys
+
+KEY = "laced/default/tracks/cam"
+NOW = 1.7e9
+
+
+def frame(stamp: float, n: int = 1) -> bytes:
+    return msgspec.json.encode({"stamp_s": stamp, "persons": [{"id": i, "x_m": 1.0, "y_m": 2.0} for i in range(n)]})
+
+
+def admit(intake, payload, key=KEY, t=0.0, encoding="application/json", now=NOW):
+    return intake.admit(key, payload, len(payload), encoding, now, t)
+
+
+def test_rate_limit_is_a_token_bucket_per_source():
+    intake = Intake(Keys(), Limits(max_frames_per_s=10))
+    results = [admit(intake, frame(NOW + i * 0.001), t=i * 0.001) for i in range(15)]
+    # a burst of one second's worth passes, then one frame per 0.1 s
+    assert [isinstance(r, Rejection) for r in results] == [False] * 10 + [True] * 5
+    assert results[-1].reason == "rate_limit"
+    assert not isinstance(admit(intake, frame(NOW + 1), t=0.3), Rejection)
+    # another source has its own bucket
+    assert not isinstance(admit(intake, frame(NOW), key=KEY + "2", t=0.3), Rejection)
+
+
+def test_sources_are_bounded_and_silent_ones_forgotten():
+    intake = Intake(Keys(), Limits(max_sources=2, source_idle_s=5))
+    for i, src in enumerate(["a", "b"]):
+        assert not isinstance(admit(intake, frame(NOW), key=f"laced/default/tracks/{src}", t=i), Rejection)
+    r = admit(intake, frame(NOW), key="laced/default/tracks/c", t=2)
+    assert r.reason == "too_many_sources"
+    assert intake.forget_idle(5.5) == ["a"] and intake.sources == ["b"]
+    assert not isinstance(admit(intake, frame(NOW), key="laced/default/tracks/c", t=6), Rejection)
+
+
+def test_stamp_window_around_the_host_clock():
+    intake = Intake(Keys(), Limits(max_stamp_age_s=60, max_stamp_ahead_s=10))
+    assert admit(intake, frame(NOW - 61)).reason == "stamp_too_old"
+    assert admit(intake, frame(NOW + 11)).reason == "stamp_in_future"
+    assert admit(intake, frame(5e8)).reason == "stamp_too_old"  # before limits.min_stamp_s
+    source, f = admit(intake, frame(NOW - 59))
+    assert source == "cam" and f.stamp_s == NOW - 59
+    assert admit(intake, frame(NOW - 59)).reason == "out_of_order"
+    # the default: no age limit, so recorded logs replay
+    assert not isinstance(admit(Intake(Keys(), Limits()), frame(1.35e9)), Rejection)
+
+
+def test_oversized_payloads_are_rejected_without_being_read():
+    intake = Intake(Keys(), Limits(max_payload_bytes=1000))
+    r = intake.admit(KEY, None, 5000, "application/json", NOW, 0.0)
+    assert r == Rejection("payload_too_large", "payload", "5000 bytes > limits.max_payload_bytes 1000")
+
+
+def test_msgpack_and_the_default_zenoh_encodings_are_read():
+    intake = Intake(Keys(), Limits())
+    body = {"stamp_s": NOW, "persons": [{"id": 1, "x_m": 0.0, "y_m": 0.0}]}
+    assert admit(intake, msgspec.msgpack.encode(body), encoding="application/msgpack")[1].persons[0].id == "1"
+    body["stamp_s"] += 1
+    assert admit(intake, msgspec.json.encode(body), encoding="zenoh/bytes")[1].stamp_s == NOW + 1
+    body["stamp_s"] += 1
+    assert admit(intake, msgspec.json.encode(body), encoding="application/msgpack").reason == "malformed"
+
+
+def test_every_reason_is_documented():
+    assert set(REASONS) >= {"bad_key", "malformed", "non_finite", "out_of_order", "internal_error"}
+    assert all(r.startswith("person_") for r in PERSON_REASONS)
+
+
+def test_rejection_log_once_per_reason_per_interval(caplog):
+    t = [0.0]
+    rl = RejectionLog(60.0, clock=lambda: t[0])
+    with caplog.at_level(logging.WARNING, logger="laced.intake"):
+        assert rl.add("malformed", "k: payload: junk")
+        assert not rl.add("malformed", "k: payload: junk again")
+        assert rl.add("wrong_type", "k: $.x: str")
+        t[0] = 61.0
+        assert rl.add("malformed", "k: payload: later", 3)
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines == ["rejected (malformed) k: payload: junk", "rejected (wrong_type) k: $.x: str",
+                     "rejected (malformed) k: payload: later (1 more since the last report)"]
+    assert rl.counts == {"malformed": 5, "wrong_type": 1} and rl.last == "malformed: k: payload: later"
+
+
+@pytest.mark.parametrize("payload, reason, field", [
+    (b'{"stamp_s": 1.7e9, "persons": [{"id": 1, "x_m": NaN, "y_m": 0}]}', "non_finite", "$.persons[0].x_m"),
+    (b'{"stamp_s": 1.7e9, "persons": [{"id": 1, "x_m": 0, "y_m": -Infinity}]}', "non_finite", "$.persons[0].y_m"),
+    (b'{"stamp_s": 1.7e9, "persons": [{"id": true, "x_m": 0, "y_m": 0}]}', "wrong_type", "$.persons[0].id"),
+    (b'{"stamp_s": 1.7e9, "persons": {}}', "wrong_type", "$.persons"),
+    (b'{"stamp_s": -1, "persons": []}', "out_of_range", "$.stamp_s"),
+    (b'{"stamp_s": 1.7e9, "persons": [{"id": "", "x_m": 0, "y_m": 0}]}', "out_of_range", "$.persons[0].id"),
+    (b'[1, 2', "malformed", "payload"),
+    (b'', "malformed", "payload"),
+])
+def test_decode_errors_get_a_reason_and_the_field(payload, reason, field):
+    r = admit(Intake(Keys(), Limits()), payload)
+    assert (r.reason, r.field) == (reason, field), r
