@@ -1,0 +1,286 @@
+"""Faults the daemon must live through, each provoked for real on the real `laced serve`:
+kill -9 while learning and recording, corrupt and cut snapshots, the tracker and the Zenoh
+router restarting, the recording folder full or unwritable, the state folder unwritable."""
+
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import msgspec
+import pytest
+from typer.testing import CliRunner
+
+from laced import mapfile
+from laced.cli import app
+from laced.messages import PredictionFrame, TrackFrame
+from laced.replay import ReplayLog
+from tests.daemon_proc import Daemon, wait_until
+from tests.faults import immutable, in_private_mount, seen_by
+from tests.netutil import free_port, laced_command, router_process
+from tests.walkers import walker_frames
+
+SETTINGS = ("--set", "predict.horizon_s=4", "--set", "predict.samples=2")
+LEARN = ("--learn", "--set", "learn.batch_observations=20")
+runner = CliRunner()
+
+
+class Feeder:
+    """Publishes frames on one source from a thread, at a steady pace, remembering when each went."""
+
+    def __init__(self, d: Daemon, frames: list[TrackFrame], source: str = "cam", pause_s: float = 0.01):
+        self.pub = d.session.declare_publisher(d.keys.tracks(source))
+        assert wait_until(lambda: self.pub.matching_status.matching)
+        self.frames, self.pause_s = frames, pause_s
+        self.sent: list[tuple[float, float]] = []  # (monotonic time, stamp)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        for f in self.frames:
+            if self._stop.is_set():
+                return
+            self.pub.put(msgspec.json.encode(f), encoding="application/json")
+            self.sent.append((time.monotonic(), f.stamp_s))
+            time.sleep(self.pause_s)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(10)
+
+
+def later(frames: list[TrackFrame], after_s: float) -> list[TrackFrame]:
+    """The same walks, stamped from ``after_s`` on."""
+    shift = after_s - frames[0].stamp_s + 1.0
+    return [TrackFrame(f.stamp_s + shift, f.persons) for f in frames]
+
+
+def test_kill_9_while_learning_and_recording_then_restart_from_the_newest_valid_snapshot(tmp_path):
+    args = (*LEARN, *SETTINGS, "--set", "snapshot.interval_s=0.3", "--set", "record.flush_interval_s=0.2")
+    d = Daemon(tmp_path, *args)
+    try:
+        frames = walker_frames(seed=11, n_persons=15, duration_s=60)
+        first_feed = Feeder(d, frames)
+        assert wait_until(lambda: d.status().snapshots_written >= 3, 20)
+        time.sleep(0.3)
+        d.proc.send_signal(signal.SIGKILL)  # mid-stream: frames, learning, snapshots all in flight
+        t_kill = time.monotonic()
+        assert d.proc.wait(5) == -signal.SIGKILL
+        first_feed.stop()
+    finally:
+        d.close()
+
+    snapshots = sorted(d.state_dir.glob("snapshot-*.lace"))
+    newest = snapshots[-1]
+    newest_version = mapfile.load(newest).version_
+    assert newest_version > 1
+    # disk trouble on top: a newer snapshot cut in half and an empty one must be skipped
+    cut = d.state_dir / "snapshot-999999999999998-v000999998.lace"
+    cut.write_bytes(newest.read_bytes()[: newest.stat().st_size // 2])
+    (d.state_dir / "snapshot-999999999999999-v000999999.lace").write_bytes(b"")
+    half_written = d.state_dir / f".{newest.name}.x1y2.tmp"  # what a kill during a save leaves
+    half_written.write_bytes(b"PK")
+
+    d2 = Daemon(tmp_path, *args)
+    try:
+        first = d2.first_status
+        assert first.map_source == f"snapshot {newest}" and first.map_version == newest_version
+        log = d2.log_text()
+        assert log.count("skipping snapshot") == 2 and "v000999998" in log and "v000999999" in log
+        assert not half_written.exists()
+        # learning goes on from there
+        feeder = Feeder(d2, later(frames[:150], frames[-1].stamp_s))
+        assert wait_until(lambda: d2.status().map_version > newest_version and d2.status().frames_accepted == 150, 20)
+        feeder.stop()
+        assert d2.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        d2.close()
+
+    killed, clean = d2.recordings()
+    # the killed file holds every frame that was sent a second before the kill, and replays
+    killed_log = ReplayLog.read([killed])
+    assert killed_log.contents.truncated  # no summary: it ends where the kill cut it
+    stamps = {lf.frame.stamp_s for lf in killed_log.frames}
+    assert {s for t, s in first_feed.sent if t < t_kill - 1.0} <= stamps
+    for path in (killed, clean):
+        r = runner.invoke(app, ["replay", str(path)])
+        assert r.exit_code == 0, r.output
+        assert "LaCE-LHMP" in r.output
+
+
+
+class Predictions:
+    """The predictions of one source as they arrive: (arrival monotonic time, frame stamp)."""
+
+    def __init__(self, session, key: str):
+        self.got: queue.Queue = queue.Queue()
+        decoder = msgspec.json.Decoder(PredictionFrame)
+        self.sub = session.declare_subscriber(
+            key, lambda s: self.got.put((time.monotonic(), decoder.decode(s.payload.to_bytes()).stamp_s)))
+
+    def first_after(self, stamp_s: float, timeout_s: float) -> float | None:
+        """Seconds until a prediction of a frame stamped after ``stamp_s`` arrives, or None."""
+        t0 = deadline = time.monotonic()
+        deadline += timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                t, stamp = self.got.get(timeout=left)
+            except queue.Empty:
+                return None
+            if stamp > stamp_s:
+                return t - t0
+        return None
+
+
+def tracker(endpoint: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "tests.tracker", endpoint, "cam"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def test_tracker_and_router_restarts_are_ridden_out_without_a_restart_of_the_daemon(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    trackers: list[subprocess.Popen] = []
+    d = None
+    try:
+        with router_process("--listen", endpoint):
+            d = Daemon(tmp_path, "--mode", "client", "--connect", endpoint, "--no-learn", *SETTINGS,
+                       listen=False, wait=False)
+            d.connect(endpoint)
+            preds = Predictions(d.session, d.keys.predictions("cam"))
+            trackers.append(tracker(endpoint))
+            assert preds.first_after(0, 30) is not None, d.log_text()
+            # the tracker dies and comes back: a new process, a new Zenoh session
+            trackers[0].kill()
+            trackers[0].wait(5)
+            time.sleep(1.0)
+            trackers.append(tracker(endpoint))
+            took = preds.first_after(time.time(), 30)
+            assert took is not None and took < 5.0, (took, d.log_text())
+        # the router was killed with its context: predictions stop, the daemon lives on
+        time.sleep(1.0)
+        assert d.proc.poll() is None
+        with router_process("--listen", endpoint):
+            took = preds.first_after(time.time(), 30)
+            assert took is not None and took < 8.0, (took, d.log_text())
+            status = d.status()
+            assert status.instance == d.first_status.instance and status.uptime_s > d.first_status.uptime_s + 3
+            assert status.frames_dropped == 0 and not status.rejected, status
+            assert d.terminate(signal.SIGTERM)[0] == 0, d.log_text()
+    finally:
+        for t in trackers:
+            if t.poll() is None:
+                t.kill()
+                t.wait(5)
+        if d is not None:
+            d.close()
+
+
+def rec_settings(retry_s: float = 0.3) -> tuple[str, ...]:
+    return ("--no-learn", *SETTINGS, "--set", f"record.retry_s={retry_s}", "--set", "record.flush_interval_s=0.1",
+            "--set", "record.chunk_bytes=4096")
+
+
+def serving_on(d: Daemon, frames: list[TrackFrame]) -> None:
+    """Frames in, every one predicted: serving goes on whatever the recorder suffers."""
+    before = d.status()
+    feed = Feeder(d, frames, pause_s=0.005)
+    assert wait_until(lambda: d.status().frames_accepted == before.frames_accepted + len(frames), 15)
+    feed.stop()
+    after = d.status()
+    assert after.predictions_out > before.predictions_out and after.frames_dropped == 0 and not after.rejected
+
+
+def test_recording_folder_full_stops_recording_with_a_counted_error_and_serving_goes_on(tmp_path):
+    from laced.resources import default_map
+
+    rec = tmp_path / "rec"
+    # a small filesystem of the daemon's own at its recording folder: room for the map attached
+    # to the first file and 128 KiB of messages
+    size_k = len(mapfile.to_bytes(mapfile.load(default_map()))) // 1024 + 128
+    wrap = in_private_mount(f"mkdir -p {rec} && mount -t tmpfs -o size={size_k}k tmpfs {rec}")
+    d = Daemon(tmp_path, *rec_settings(), wrapper=wrap)
+    try:
+        frames = walker_frames(seed=12, n_persons=20, duration_s=40)
+        feed = Feeder(d, frames[:200], pause_s=0.005)
+        assert wait_until(lambda: d.status().recorder_errors > 0, 20), d.log_text()
+        feed.stop()
+        status = d.status()
+        assert "No space left on device" in status.recorder_error and status.recorder_file is None
+        serving_on(d, later(frames[200:300], frames[199].stamp_s))
+        assert d.status().recorder_errors > status.recorder_errors  # it keeps trying, and counting
+        # what was recorded before the disk filled is readable (seen inside the daemon's namespace)
+        files = sorted(seen_by(d.proc.pid, rec).glob("*.mcap"))
+        assert len(files) == 1 and ReplayLog.read(files).frames
+        assert "recording stopped: OSError: [Errno 28] No space left on device" in d.log_text()
+        assert d.terminate(signal.SIGTERM)[0] == 0
+        assert "Traceback" not in d.log_text()
+    finally:
+        d.close()
+
+
+def test_recording_folder_read_only_from_the_start_leaves_serving_alone(tmp_path):
+    rec = tmp_path / "rec"
+    wrap = in_private_mount(f"mkdir -p {rec} && mount --bind {rec} {rec} && mount -o remount,bind,ro {rec}")
+    d = Daemon(tmp_path, *rec_settings(), wrapper=wrap)
+    try:
+        status = d.first_status
+        assert status.recorder_errors >= 1 and "Read-only file system" in status.recorder_error
+        serving_on(d, walker_frames(seed=13, n_persons=6, duration_s=10))
+        assert d.terminate(signal.SIGTERM)[0] == 0
+        assert not d.recordings() and "Traceback" not in d.log_text()
+    finally:
+        d.close()
+
+
+def test_recording_folder_made_unwritable_mid_run_then_writable_again(tmp_path):
+    # chattr +i: even root cannot write the open file or create the next one
+    d = Daemon(tmp_path, *rec_settings())
+    try:
+        frames = walker_frames(seed=14, n_persons=8, duration_s=40)
+        serving_on(d, frames[:100])
+        (first,) = d.recordings()
+        with immutable(first, d.record_dir):
+            serving_on(d, later(frames[100:200], frames[99].stamp_s))
+            status = d.status()
+            assert status.recorder_errors >= 1 and "Operation not permitted" in status.recorder_error
+            assert status.recorder_file is None and status.recorder_dropped > 0
+        # writable again: within record.retry_s a new file is opened and recording goes on
+        assert wait_until(lambda: d.status().recorder_file is not None, 5)
+        serving_on(d, later(frames[200:260], frames[199].stamp_s + 100))
+        assert "recording resumed" in d.log_text()
+        assert d.terminate(signal.SIGTERM)[0] == 0
+        old, new = d.recordings()
+        assert old == first and ReplayLog.read([old]).frames and len(ReplayLog.read([new]).frames) == 60
+    finally:
+        d.close()
+
+
+@pytest.mark.parametrize("make", ["immutable", "a file"])
+def test_state_folder_unwritable_at_start_is_one_clear_error_and_exit_2(tmp_path, make):
+    state = tmp_path / "state"
+    if make == "a file":
+        state.write_text("not a folder")
+        target = state / "snapshots"
+        expected = "Not a directory"
+    else:
+        state.mkdir()
+        target = state
+        expected = "Operation not permitted"
+
+    def run():
+        return subprocess.run([*laced_command("serve", "--state-dir", str(target), "--listen",
+                                              f"tcp/127.0.0.1:{free_port()}")],
+                              capture_output=True, text=True, timeout=60)
+
+    if make == "immutable":
+        with immutable(state):
+            r = run()
+    else:
+        r = run()
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert lines[-1] == f"laced: error: state directory {target} is not writable ({expected}): the learned map could not be kept"
+    assert "Traceback" not in r.stderr
