@@ -482,6 +482,53 @@ def router(
         serve(cfg, stop, notifier)
 
 
+# ---- clients: laced watch (issue 7) ------------------------------------------------------
+ConnectOpt = Annotated[Optional[list[str]], typer.Option("--connect", help="Zenoh endpoint of the daemon or a router, repeatable (default tcp/127.0.0.1:7447).")]
+ListenOpt = Annotated[Optional[list[str]], typer.Option("--listen", help="Endpoint to listen on, repeatable (makes this a peer unless --mode says otherwise).")]
+ModeOpt = Annotated[Optional[str], typer.Option("--mode", help="Zenoh mode: client (default) or peer.")]
+ZenohConfigOpt = Annotated[Optional[Path], typer.Option("--zenoh-config", help="Zenoh JSON5 config file (the flags above apply on top).")]
+SiteOpt = Annotated[str, typer.Option(help="Site key chunk.")]
+PrefixOpt = Annotated[str, typer.Option(help="Key prefix.")]
+
+
+@app.command()
+@user_errors
+def watch(
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    mode: ModeOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    site: SiteOpt = "default",
+    prefix: PrefixOpt = "laced",
+    json_lines: Annotated[bool, typer.Option("--json", help="Print each prediction frame as one JSON line instead of the live view.")] = False,
+    count: Annotated[Optional[int], typer.Option(help="Stop after this many prediction frames.", min=1)] = None,
+    timeout: Annotated[Optional[float], typer.Option(help="With --json: give up (exit 2) when no frame arrives for this many seconds.")] = None,
+    wait: Annotated[float, typer.Option(help="Keep trying this many seconds to reach the endpoint (client mode needs it up).")] = 0.0,
+) -> None:
+    """Watch the persons the daemon predicts: id, position (m), speed (m/s), laminar dominance
+    (KL, nats), where the best trajectory ends after 5/10/20 s, frame rate and latency (ms).
+    Ctrl-C stops."""
+    from laced.client import Client
+    from laced.shutdown import stop_on_signals
+    from laced.watch import WatchState, echo, follow, render
+
+    _setup_logging("warning")
+    with Client(connect, listen=listen, mode=mode, site=site, prefix=prefix, zenoh_config=zenoh_config,
+                open_timeout_s=wait) as client, stop_on_signals() as stop:
+        if json_lines:
+            echo(client, sys.stdout, count, timeout, stop)
+            return
+        import time
+
+        from rich.live import Live
+
+        state = WatchState()
+        title = f"laced watch · {client.keys.base} via {', '.join(client.settings.connect or client.settings.listen or ['zenoh config'])}"
+        rows = max(5, console.size.height - 8)
+        with Live(console=console, refresh_per_second=4, auto_refresh=False) as live:
+            follow(client, state, stop, lambda: live.update(render(state, time.time(), title, rows), refresh=True), count)
+
+
 # ---- figures: laced plot ... (issue 5)
 plot_app = typer.Typer(help="Figures as PNG: map, cluster, kl, fde, curves, examples.", no_args_is_help=True)
 app.add_typer(plot_app, name="plot")

@@ -213,21 +213,14 @@ def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Call
             on_frame: Callable[[LoggedFrame, float], None] | None = None) -> int:
     """Put the logged frames onto Zenoh at the recorded pace (by frame stamps) times ``speed``;
     returns the number of frames sent."""
-    if not speed > 0:
-        raise ValueError(f"speed must be positive, got {speed}")
+    from laced.client import paced
+
     enc = msgspec.json.Encoder()
     publishers: dict[str, Any] = {}
-    t_first = log_.frames[0].frame.stamp_s
-    wall0 = time.perf_counter()
     sent = 0
     try:
-        for f in log_.frames:
-            if stop is not None and stop():
-                break
-            due = wall0 + (f.frame.stamp_s - t_first) / speed
-            delay = due - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+        for i in paced([f.frame.stamp_s for f in log_.frames], speed, stop):
+            f = log_.frames[i]
             pub = publishers.get(f.source)
             if pub is None:
                 pub = publishers[f.source] = session.declare_publisher(keys.tracks(f.source))

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 import threading
 from collections import Counter
 from collections.abc import Sequence
@@ -20,20 +19,12 @@ import zenoh
 
 from laced.errors import LacedError
 from laced.notify import Notifier
+from laced.transport import zenoh_message
 
 log = logging.getLogger(__name__)
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 STATUS_INTERVAL_S = 5.0
-
-# zenoh's errors end with the Rust source location of the failure; users need the message only.
-_RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
-
-
-def zenoh_message(exc: BaseException) -> str:
-    """A zenoh error's text without its Rust source locations."""
-    return _RUST_LOCATION.sub("", str(exc)).strip()
-
 
 def _get(cfg: zenoh.Config, key: str):
     return json.loads(cfg.get_json(key))

@@ -4,8 +4,9 @@ the mapping of `ZenohSettings` onto a `zenoh.Config`, and payload encodings."""
 from __future__ import annotations
 
 import json
+import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import msgspec
@@ -19,6 +20,14 @@ MSGPACK = "application/msgpack"
 OCTET = "application/octet-stream"
 ENCODINGS = {"json": JSON, "msgpack": MSGPACK}
 
+# zenoh's errors end with the Rust source location of the failure; users need the message only.
+_RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """A zenoh error's text without its Rust source locations."""
+    return _RUST_LOCATION.sub("", str(exc)).strip()
+
 
 def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
     """One `zenoh.Config` from the settings. Without a config file: mode peer, listening on
@@ -28,7 +37,7 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
         try:
             cfg = zenoh.Config.from_file(z.config_file)
         except Exception as exc:  # zenoh raises its own error type for any bad file
-            raise LacedError(f"{z.config_file}: not a usable zenoh config ({exc})") from None
+            raise LacedError(f"{z.config_file}: not a usable zenoh config ({zenoh_message(exc)})") from None
     else:
         cfg = zenoh.Config()
     mode = z.mode or (None if z.config_file else "peer")
@@ -45,7 +54,7 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
         if not z.config_file or not z.multicast_scouting:
             cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
     except Exception as exc:
-        raise LacedError(f"zenoh settings rejected: {exc}") from None
+        raise LacedError(f"zenoh settings rejected: {zenoh_message(exc)}") from None
     return cfg
 
 
@@ -59,13 +68,39 @@ def open_session(z: ZenohSettings, default_listen: bool = True, retry_s: float =
             return zenoh.open(zenoh_config(z, default_listen))
         except zenoh.ZError as exc:
             if time.monotonic() >= deadline or (alive is not None and not alive()):
-                raise LacedError(f"cannot open the zenoh session ({exc}); is the endpoint in use, or not up?") from None
+                raise LacedError(f"cannot open the zenoh session ({zenoh_message(exc)}); is the endpoint in use, or not up?") from None
             time.sleep(0.1)
 
 
-def client_settings(endpoint: str) -> ZenohSettings:
-    """A client that connects to one endpoint and listens nowhere."""
-    return ZenohSettings(mode="client", connect=[endpoint], listen=[])
+def client_settings(
+    connect: str | Sequence[str] | None = None,
+    listen: str | Sequence[str] | None = None,
+    mode: str | None = None,
+    config_file: str | None = None,
+    multicast_scouting: bool = False,
+) -> ZenohSettings:
+    """The settings of a program that talks to a daemon (a tracker, a consumer, `laced watch`).
+
+    Without a config file: mode client connecting to ``connect`` (default the daemon's default
+    endpoint, tcp/127.0.0.1:7447) and listening nowhere; given ``listen`` endpoints, mode peer.
+    With a config file, only the arguments given are applied on top of it.
+    """
+    connect, listen = _endpoints(connect), _endpoints(listen)
+    if not config_file:
+        mode = mode or ("peer" if listen else "client")
+        connect = connect if connect is not None else ([] if listen else [DEFAULT_LISTEN])
+        listen = listen or []
+    try:
+        return msgspec.convert(
+            {"mode": mode, "listen": listen, "connect": connect, "config_file": config_file,
+             "multicast_scouting": multicast_scouting}, ZenohSettings,
+        )
+    except msgspec.ValidationError as exc:
+        raise LacedError(f"zenoh settings: {exc}") from None
+
+
+def _endpoints(value: str | Sequence[str] | None) -> list[str] | None:
+    return [value] if isinstance(value, str) else (None if value is None else list(value))
 
 
 def encoding_name(encoding: Any) -> str:

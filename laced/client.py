@@ -1,0 +1,484 @@
+"""A typed client of `laced serve`, for the programs around it: trackers that publish tracks,
+planners and safety monitors that consume predictions, dashboards that read status.
+
+    from laced.client import Client
+
+    with Client(connect="tcp/10.0.0.5:7447", site="hall") as c:
+        c.wait_for_daemon(timeout_s=10)
+        c.publish_tracks(["a", "b"], [[1.0, 2.0], [3.5, -1.0]], stamp_s=time.time())
+        for frame in c.predictions(timeout_s=5):
+            ...
+
+The messages are `laced.messages`, the keys `laced.keys` and the Zenoh mapping
+`laced.transport`: the daemon's own definitions. Samples are decoded once, at the edge; a
+sample that does not decode is counted and logged, never passed on. Every wait has a timeout
+and ends in a `LacedError` saying what did not answer.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import weakref
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import msgspec
+import numpy as np
+import zenoh
+
+from laced import mapfile, transport
+from laced.errors import LacedError
+from laced.keys import DEFAULT_PREFIX, DEFAULT_SITE, Keys, validate_chunk
+from laced.messages import MapSummary, PredictionFrame, Status, TrackFrame
+
+log = logging.getLogger(__name__)
+
+DEFAULT_SOURCE = "client"
+QUERY_TIMEOUT_S = 5.0
+MAP_TIMEOUT_S = 30.0
+
+_DECODERS: dict[type, tuple[msgspec.json.Decoder, msgspec.msgpack.Decoder]] = {
+    t: (msgspec.json.Decoder(t), msgspec.msgpack.Decoder(t)) for t in (TrackFrame, PredictionFrame, Status, MapSummary)
+}
+
+
+def decode(payload: bytes, encoding: Any, type_: type) -> Any:
+    """``payload`` as ``type_``, by the sample's encoding (msgpack, else JSON); LacedError if it
+    is not one, naming the field."""
+    json_dec, msgpack_dec = _DECODERS[type_]
+    try:
+        return (msgpack_dec if transport.is_msgpack(encoding) else json_dec).decode(payload)
+    except msgspec.DecodeError as exc:
+        raise LacedError(f"not a {type_.__name__}: {exc}") from None
+
+
+# Zenoh runs Python callbacks on its own non-daemon thread, which the interpreter joins at exit
+# before any atexit hook runs: a process that leaves a callback subscriber declared never
+# exits. Clients still open when the main thread ends are closed first, from the hook that
+# threading runs before it joins threads (what concurrent.futures uses for the same reason).
+_OPEN: "weakref.WeakSet[Client]" = weakref.WeakSet()
+_CLOSED = object()  # end mark of a PredictionStream's queue
+
+
+def _close_open_clients() -> None:
+    for client in list(_OPEN):
+        client.close()
+
+
+getattr(threading, "_register_atexit", lambda fn: None)(_close_open_clients)
+
+
+class Subscription:
+    """A declared subscriber; ``received`` and ``invalid`` count its samples. Undeclared by
+    ``close()``, by its client's close, or as a context manager."""
+
+    def __init__(self, client: "Client", key: str) -> None:
+        self.key = key
+        self.received = 0
+        self.invalid = 0
+        self.last_error: str | None = None
+        self._client = client
+        self._subscriber: Any = None
+
+    def _declare(self, on_sample: Callable[[zenoh.Sample], None], indirect: bool) -> "Subscription":
+        handler = zenoh.handlers.Callback(on_sample, indirect=indirect)
+        self._subscriber = self._client.session.declare_subscriber(self.key, handler)
+        self._client._subscriptions.add(self)
+        return self
+
+    def _invalid(self, key: str, exc: LacedError) -> None:
+        self.invalid += 1
+        if self.invalid == 1 or self.invalid % 1000 == 0:
+            log.warning("%s: %s (%d undecodable so far)", key, exc, self.invalid)
+        self.last_error = f"{key}: {exc}"
+
+    def close(self) -> None:
+        sub, self._subscriber = self._subscriber, None
+        self._client._subscriptions.discard(self)
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except zenoh.ZError:  # its session is already closed
+                pass
+
+    def __enter__(self) -> "Subscription":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class Received:
+    """A decoded prediction frame and when it arrived (unix seconds, this host's clock)."""
+
+    frame: PredictionFrame
+    key: str
+    received_s: float
+
+    @property
+    def latency_s(self) -> float:
+        """Receive time minus the frame's stamp: tracker, network and daemon together (and any
+        clock offset between the tracker's host and this one)."""
+        return self.received_s - self.frame.stamp_s
+
+
+class PredictionStream(Subscription):
+    """Prediction frames as an iterator, through a bounded queue: when the consumer falls behind,
+    the oldest queued frames are dropped (a planner wants the newest, not a backlog) and
+    counted in ``dropped``.
+
+    Iterating yields `PredictionFrame`s until the stream is closed; with ``timeout_s`` set,
+    waiting longer than that for the next one raises LacedError. ``receive`` also gives the
+    arrival time.
+    """
+
+    def __init__(self, client: "Client", key: str, queue_size: int, timeout_s: float | None) -> None:
+        super().__init__(client, key)
+        if queue_size < 1:
+            raise ValueError(f"queue_size must be at least 1, got {queue_size}")
+        self.timeout_s = timeout_s
+        self.dropped = 0
+        self._closed = False
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+
+    def _put_newest(self, item: Any) -> None:
+        while True:
+            try:
+                self._queue.put_nowait(item)
+                return
+            except queue.Full:
+                try:
+                    self._queue.get_nowait()
+                    self.dropped += 1
+                except queue.Empty:
+                    pass
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs on a Zenoh network thread: enqueue only, decode in the consumer.
+        self._put_newest((time.time(), str(sample.key_expr), sample.encoding, sample.payload.to_bytes()))
+
+    def receive(self, timeout_s: float | None = None) -> Received:
+        """The next frame that decodes, waiting at most ``timeout_s`` (None: the stream's)."""
+        wait = self.timeout_s if timeout_s is None else timeout_s
+        deadline = None if wait is None else time.monotonic() + wait
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                item = self._queue.get(timeout=left)
+            except queue.Empty:
+                raise LacedError(f"no prediction on {self.key} within {wait:g} s") from None
+            if item is _CLOSED:
+                self._queue.put_nowait(_CLOSED)  # for every later call too
+                raise LacedError("the prediction stream is closed")
+            t_recv, key, encoding, payload = item
+            try:
+                frame = decode(payload, encoding, PredictionFrame)
+            except LacedError as exc:
+                self._invalid(key, exc)
+                continue
+            self.received += 1
+            return Received(frame, key, t_recv)
+
+    def get(self, timeout_s: float | None = None) -> PredictionFrame:
+        return self.receive(timeout_s).frame
+
+    def __iter__(self) -> Iterator[PredictionFrame]:
+        """Frames until the stream is closed (those already queued included)."""
+        while True:
+            try:
+                yield self.get()
+            except LacedError:
+                if self._closed:
+                    return
+                raise
+
+    def close(self) -> None:
+        super().close()
+        self._closed = True
+        self._put_newest(_CLOSED)
+
+    def __enter__(self) -> "PredictionStream":
+        return self
+
+
+class Client:
+    """One Zenoh session to a laced site: publish tracks, receive predictions, query the daemon.
+
+    The session comes from a few arguments or a Zenoh config file (``zenoh_config``; the other
+    arguments given apply on top). Without either: client mode, connecting to the daemon's
+    default endpoint tcp/127.0.0.1:7447; with ``listen`` endpoints and no ``mode``: a peer.
+    Multicast scouting stays off unless asked for. A client-mode session cannot open until its
+    router (or daemon) is reachable: ``open_timeout_s`` keeps trying that long.
+
+    ``source`` is the key chunk the tracks are published under (one per tracker), ``encoding``
+    "json" or "msgpack" (the daemon answers in the encoding it received).
+    Use as a context manager, or call ``close()``: it undeclares everything and closes the session.
+    """
+
+    def __init__(
+        self,
+        connect: str | Sequence[str] | None = None,
+        *,
+        listen: str | Sequence[str] | None = None,
+        mode: str | None = None,
+        site: str = DEFAULT_SITE,
+        prefix: str = DEFAULT_PREFIX,
+        zenoh_config: str | None = None,
+        multicast_scouting: bool = False,
+        source: str = DEFAULT_SOURCE,
+        encoding: str = "json",
+        open_timeout_s: float = 0.0,
+    ) -> None:
+        if encoding not in transport.ENCODINGS:
+            raise ValueError(f"encoding must be one of {', '.join(transport.ENCODINGS)}, got {encoding!r}")
+        self.keys = Keys(prefix, site)
+        self.source = validate_chunk(source, "source")
+        self.msgpack = encoding == "msgpack"
+        self.settings = transport.client_settings(
+            connect, listen, mode, str(zenoh_config) if zenoh_config else None, multicast_scouting
+        )
+        self._publishers: dict[str, Any] = {}
+        self._subscriptions: set[Subscription] = set()
+        self._lock = threading.Lock()
+        self._closed = False
+        self.session = transport.open_session(self.settings, default_listen=False, retry_s=open_timeout_s)
+        _OPEN.add(self)
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        """Undeclare subscribers and publishers, close the session. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        _OPEN.discard(self)
+        for sub in list(self._subscriptions):
+            sub.close()
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        self._publishers.clear()
+        self.session.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise LacedError("the client is closed")
+
+    # ------------------------------------------------------------------ tracks out
+    def publish(self, frame: TrackFrame, source: str | None = None) -> None:
+        """Put one TrackFrame on ``{prefix}/{site}/tracks/{source}``. It is validated as the
+        daemon will decode it, so a bad value fails here, naming the field."""
+        self._check_open()
+        data, enc = transport.encode(frame, self.msgpack)
+        decode(data, enc, TrackFrame)
+        src = self.source if source is None else source
+        pub = self._publishers.get(src)
+        if pub is None:
+            pub = self._publishers[src] = self.session.declare_publisher(self.keys.tracks(src))
+        pub.put(data, encoding=enc)
+
+    def publish_tracks(
+        self,
+        ids: Sequence[str | int] | np.ndarray,
+        positions: Sequence[Sequence[float]] | np.ndarray,
+        stamp_s: float | None = None,
+        velocities: Sequence[Sequence[float]] | np.ndarray | None = None,
+        source: str | None = None,
+        frame_id: str = "map",
+    ) -> TrackFrame:
+        """Publish the persons ``ids`` at ``positions`` (n x 2, metres in ``frame_id``), with
+        optional ``velocities`` (n x 2, m/s), observed at ``stamp_s`` (unix seconds; default
+        now). Returns the frame sent."""
+        frame = track_frame(ids, positions, time.time() if stamp_s is None else stamp_s, velocities, frame_id)
+        self.publish(frame, source)
+        return frame
+
+    def wait_for_subscriber(self, timeout_s: float = 10.0, source: str | None = None) -> None:
+        """Wait until a subscriber (a daemon) matches this client's track key: frames put
+        before that are lost. LacedError after ``timeout_s``."""
+        self._check_open()
+        src = self.source if source is None else source
+        pub = self._publishers.get(src)
+        if pub is None:
+            pub = self._publishers[src] = self.session.declare_publisher(self.keys.tracks(src))
+        deadline = time.monotonic() + timeout_s
+        while not pub.matching_status.matching:
+            if time.monotonic() >= deadline:
+                raise LacedError(f"nothing subscribes to {self.keys.tracks(src)} within {timeout_s:g} s")
+            time.sleep(0.05)
+
+    # ------------------------------------------------------------------ predictions in
+    def _prediction_key(self, source: str | None) -> str:
+        return self.keys.predictions_all if source is None else self.keys.predictions(source)
+
+    def on_predictions(self, callback: Callable[[PredictionFrame], Any], source: str | None = None) -> Subscription:
+        """Call ``callback(frame)`` for every prediction frame (of ``source``, default all), on a
+        thread of Zenoh's: keep it short, or hand the frame to your own queue."""
+        self._check_open()
+        sub = Subscription(self, self._prediction_key(source))
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                frame = decode(sample.payload.to_bytes(), sample.encoding, PredictionFrame)
+            except LacedError as exc:
+                sub._invalid(str(sample.key_expr), exc)
+                return
+            sub.received += 1
+            try:
+                callback(frame)
+            except Exception:
+                log.exception("prediction callback failed")
+
+        return sub._declare(on_sample, indirect=True)
+
+    def predictions(self, source: str | None = None, queue_size: int = 64, timeout_s: float | None = None) -> PredictionStream:
+        """Prediction frames (of ``source``, default all) as an iterator; see PredictionStream."""
+        self._check_open()
+        stream = PredictionStream(self, self._prediction_key(source), queue_size, timeout_s)
+        return stream._declare(stream._on_sample, indirect=False)
+
+    def on_tracks(self, callback: Callable[[str, TrackFrame], Any]) -> Subscription:
+        """Call ``callback(source, frame)`` for every track frame any tracker of the site puts."""
+        self._check_open()
+        sub = Subscription(self, self.keys.tracks_all)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            try:
+                source = self.keys.source_of(key, "tracks")
+                frame = decode(sample.payload.to_bytes(), sample.encoding, TrackFrame)
+            except (LacedError, ValueError) as exc:
+                sub._invalid(key, LacedError(str(exc)))
+                return
+            sub.received += 1
+            try:
+                callback(source, frame)
+            except Exception:
+                log.exception("track callback failed")
+
+        return sub._declare(on_sample, indirect=True)
+
+    # ------------------------------------------------------------------ queries
+    def _query(self, selector: str, timeout_s: float) -> zenoh.Sample:
+        self._check_open()
+        errors = []
+        for reply in self.session.get(selector, timeout=timeout_s, encoding=transport.MSGPACK if self.msgpack else transport.JSON):
+            if reply.ok is not None:
+                return reply.ok
+            errors.append(reply.err.payload.to_string())
+        if errors:
+            raise LacedError(f"{selector}: the daemon answered with an error: {errors[0]}")
+        raise LacedError(f"no laced daemon answered {selector} within {timeout_s:g} s")
+
+    def status(self, timeout_s: float = QUERY_TIMEOUT_S) -> Status:
+        """The daemon's counters, latency and map version (the first daemon that answers)."""
+        sample = self._query(self.keys.status, timeout_s)
+        try:
+            return decode(sample.payload.to_bytes(), sample.encoding, Status)
+        except LacedError as exc:
+            raise LacedError(f"{self.keys.status}: {exc}") from None
+
+    def map_summary(self, timeout_s: float = QUERY_TIMEOUT_S) -> MapSummary:
+        sample = self._query(self.keys.map, timeout_s)
+        try:
+            return decode(sample.payload.to_bytes(), sample.encoding, MapSummary)
+        except LacedError as exc:
+            raise LacedError(f"{self.keys.map}: {exc}") from None
+
+    def fetch_map(self, timeout_s: float = MAP_TIMEOUT_S) -> Any:
+        """The map the daemon serves now (refined so far), loaded: a LaceMap (or CliffMap)."""
+        selector = self.keys.map + "?format=lace"
+        sample = self._query(selector, timeout_s)
+        return mapfile.from_bytes(sample.payload.to_bytes(), selector)
+
+    # ------------------------------------------------------------------ liveliness
+    def daemons(self, timeout_s: float = QUERY_TIMEOUT_S) -> list[str]:
+        """Instance names of the daemons alive on this site now."""
+        self._check_open()
+        head = self.keys.alive_all[:-1]
+        return sorted(str(r.ok.key_expr)[len(head):] for r in self.session.liveliness().get(self.keys.alive_all, timeout=timeout_s) if r.ok)
+
+    def wait_for_daemon(self, timeout_s: float = 30.0) -> str:
+        """Wait until a daemon's liveliness token ``{prefix}/{site}/alive/{instance}`` is
+        there; its instance name. LacedError after ``timeout_s``."""
+        self._check_open()
+        appeared: queue.Queue[str] = queue.Queue()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                appeared.put(str(sample.key_expr))
+
+        handler = zenoh.handlers.Callback(on_token, indirect=False)
+        sub = self.session.liveliness().declare_subscriber(self.keys.alive_all, handler, history=True)
+        try:
+            key = appeared.get(timeout=timeout_s)
+        except queue.Empty:
+            raise LacedError(f"no laced daemon appeared on {self.keys.alive_all} within {timeout_s:g} s") from None
+        finally:
+            sub.undeclare()
+        return key.rsplit("/", 1)[1]
+
+
+def paced(stamps_s: Sequence[float], speed: float = 1.0, stop: Callable[[], bool] | None = None) -> Iterator[int]:
+    """Indices into ``stamps_s`` (ascending unix seconds) as each falls due: the first at once,
+    each later one (stamp - first stamp) / ``speed`` seconds of wall time after it. Ends early
+    when ``stop()`` holds. The pace of a recorded feed replayed as a live tracker would send it."""
+    if not speed > 0:
+        raise ValueError(f"speed must be positive, got {speed}")
+    if len(stamps_s) == 0:
+        return
+    t_first = stamps_s[0]
+    wall0 = time.perf_counter()
+    for i, t in enumerate(stamps_s):
+        if stop is not None and stop():
+            return
+        delay = wall0 + (t - t_first) / speed - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        yield i
+
+
+def track_frame(
+    ids: Sequence[str | int] | np.ndarray,
+    positions: Sequence[Sequence[float]] | np.ndarray,
+    stamp_s: float,
+    velocities: Sequence[Sequence[float]] | np.ndarray | None = None,
+    frame_id: str = "map",
+) -> TrackFrame:
+    """A validated TrackFrame from arrays: ``ids`` (n, strings or integers), ``positions``
+    (n x 2, metres), ``velocities`` (n x 2, m/s, optional). LacedError names the bad field."""
+    xy = np.asarray(positions, dtype=float).reshape(-1, 2) if len(positions) else np.empty((0, 2))
+    ids = np.asarray(ids).tolist() if isinstance(ids, np.ndarray) else list(ids)
+    if len(ids) != len(xy):
+        raise LacedError(f"{len(ids)} ids but {len(xy)} positions")
+    bad = np.flatnonzero(~np.isfinite(xy).all(axis=1))
+    if len(bad):
+        raise LacedError(f"position of person {ids[bad[0]]!r} is not finite: {xy[bad[0]].tolist()}")
+    persons: list[dict[str, Any]] = [{"id": i, "x_m": x, "y_m": y} for i, (x, y) in zip(ids, xy.tolist())]
+    if velocities is not None:
+        v = np.asarray(velocities, dtype=float).reshape(-1, 2)
+        if len(v) != len(xy):
+            raise LacedError(f"{len(xy)} positions but {len(v)} velocities")
+        for p, (vx, vy) in zip(persons, v.tolist()):
+            p["vx_m_s"], p["vy_m_s"] = vx, vy
+    try:
+        return msgspec.convert({"stamp_s": float(stamp_s), "frame_id": frame_id, "persons": persons}, TrackFrame)
+    except msgspec.ValidationError as exc:
+        raise LacedError(f"not a valid TrackFrame: {exc}") from None

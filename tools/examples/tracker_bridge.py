@@ -1,0 +1,99 @@
+"""A tracker bridge: publish a recorded track log to a laced daemon as a live tracker would.
+
+    python tools/examples/tracker_bridge.py LOG [--connect tcp/HOST:7447] [--site default]
+        [--speed 1] [--rate 10] [--source tracker] [--start S] [--duration S] [--keep-stamps]
+
+LOG is a dataset CSV (ATC-style ``unix_time_s, person_id, x_m, y_m``, also .csv.gz: every
+person's position is interpolated at --rate frames per second) or a TrackFrame MCAP log (as
+`laced serve --record` writes: its frames and sources as recorded). Frames go out at the log's
+own pace times --speed (2 = twice as fast). Their stamps are shifted so the first frame is
+stamped with the time it is sent, as a live tracker stamps its frames; --keep-stamps sends the
+log's stamps unchanged. With --speed other than 1 the stamps keep the log's spacing (data
+time), so the daemon sees the persons move at their real speed.
+
+Everything goes through `laced.client`: the same messages, keys and Zenoh settings as the daemon.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import msgspec
+
+from laced.client import Client, paced
+from laced.datasets import load_tracks
+from laced.errors import LacedError
+from laced.framing import frames_from_tracks
+from laced.mcaplog import read_track_frames
+
+
+def read_frames(path: Path, rate_hz: float, max_gap_s: float, source: str | None) -> list[tuple[str, object]]:
+    """(source, TrackFrame) pairs of the log, oldest first."""
+    if path.suffix == ".mcap":
+        return [(source or f.source, f.frame) for f in read_track_frames(path)]
+    tracks = load_tracks([path])
+    return [(source or "tracker", f) for f in frames_from_tracks(tracks, rate_hz, max_gap_s)]
+
+
+def window(frames: list, start_s: float, duration_s: float | None) -> list:
+    """The frames from ``start_s`` after the first, for ``duration_s`` seconds (data time)."""
+    if not frames:
+        return frames
+    t0 = frames[0][1].stamp_s + start_s
+    t1 = float("inf") if duration_s is None else t0 + duration_s
+    return [(s, f) for s, f in frames if t0 <= f.stamp_s <= t1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("log", type=Path, help="track log: .csv, .csv.gz or .mcap")
+    ap.add_argument("--connect", action="append", help="Zenoh endpoint of the daemon or a router (repeatable; default tcp/127.0.0.1:7447)")
+    ap.add_argument("--listen", action="append", help="endpoint to listen on (makes this a peer)")
+    ap.add_argument("--mode", choices=["client", "peer"], help="Zenoh mode (default client)")
+    ap.add_argument("--zenoh-config", help="Zenoh JSON5 config file (the flags above apply on top)")
+    ap.add_argument("--site", default="default")
+    ap.add_argument("--prefix", default="laced")
+    ap.add_argument("--source", help="source key chunk (CSV default 'tracker'; MCAP default: as recorded)")
+    ap.add_argument("--speed", type=float, default=1.0, help="pace factor: 2 sends twice as fast as recorded")
+    ap.add_argument("--rate", type=float, default=10.0, help="CSV only: frames per second (Hz)")
+    ap.add_argument("--max-gap", type=float, default=1.5, help="CSV only: a track gap longer than this (s) ends the person's piece")
+    ap.add_argument("--start", type=float, default=0.0, help="skip this many seconds (data time) of the log")
+    ap.add_argument("--duration", type=float, help="send only this many seconds (data time)")
+    ap.add_argument("--keep-stamps", action="store_true", help="send the log's stamps instead of stamping at send time")
+    ap.add_argument("--msgpack", action="store_true", help="encode frames as msgpack (default JSON)")
+    ap.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the endpoint and for the daemon's subscriber")
+    args = ap.parse_args(argv)
+    try:
+        if not args.speed > 0:
+            raise LacedError(f"--speed must be positive, got {args.speed}")
+        frames = window(read_frames(args.log, args.rate, args.max_gap, args.source), args.start, args.duration)
+        if not frames:
+            raise LacedError(f"{args.log}: no track frames to send")
+        with Client(args.connect, listen=args.listen, mode=args.mode, site=args.site, prefix=args.prefix,
+                    zenoh_config=args.zenoh_config, encoding="msgpack" if args.msgpack else "json",
+                    open_timeout_s=args.wait) as client:
+            for source in sorted({s for s, _ in frames}):
+                client.wait_for_subscriber(args.wait, source)
+            offset = 0.0 if args.keep_stamps else time.time() - frames[0][1].stamp_s
+            persons = 0
+            t_start = time.perf_counter()
+            for i in paced([f.stamp_s for _, f in frames], args.speed):
+                source, frame = frames[i]
+                if offset:
+                    frame = msgspec.structs.replace(frame, stamp_s=frame.stamp_s + offset)
+                client.publish(frame, source)
+                persons += len(frame.persons)
+            took = time.perf_counter() - t_start
+    except LacedError as exc:
+        print(f"tracker_bridge: error: {exc}", file=sys.stderr)
+        return 2
+    keys = ", ".join(client.keys.tracks(s) for s in sorted({s for s, _ in frames}))
+    print(f"published {len(frames)} frames ({persons} person observations) from {args.log} to {keys} in {took:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
