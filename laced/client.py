@@ -22,6 +22,7 @@ import queue
 import threading
 import time
 import weakref
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -61,7 +62,7 @@ def decode(payload: bytes, encoding: Any, type_: type) -> Any:
 # exits. Clients still open when the main thread ends are closed first, from the hook that
 # threading runs before it joins threads (what concurrent.futures uses for the same reason).
 _OPEN: "weakref.WeakSet[Client]" = weakref.WeakSet()
-_CLOSED = object()  # end mark of a PredictionStream's queue
+_CLOSED = object()  # what a closed, drained PredictionStream hands out
 
 
 def _close_open_clients() -> None:
@@ -144,23 +145,26 @@ class PredictionStream(Subscription):
         self.timeout_s = timeout_s
         self.dropped = 0
         self._closed = False
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
-
-    def _put_newest(self, item: Any) -> None:
-        while True:
-            try:
-                self._queue.put_nowait(item)
-                return
-            except queue.Full:
-                try:
-                    self._queue.get_nowait()
-                    self.dropped += 1
-                except queue.Empty:
-                    pass
+        self._size = queue_size
+        self._queue: deque = deque()
+        self._ready = threading.Condition()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Runs on a Zenoh network thread: enqueue only, decode in the consumer.
-        self._put_newest((time.time(), str(sample.key_expr), sample.encoding, sample.payload.to_bytes()))
+        item = (time.time(), str(sample.key_expr), sample.encoding, sample.payload.to_bytes())
+        with self._ready:
+            if len(self._queue) == self._size:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append(item)
+            self._ready.notify()
+
+    def _next_item(self, timeout_s: float | None) -> Any:
+        """The oldest queued item, _CLOSED once closed and drained, None after ``timeout_s``."""
+        with self._ready:
+            if not self._ready.wait_for(lambda: self._queue or self._closed, timeout_s):
+                return None
+            return self._queue.popleft() if self._queue else _CLOSED
 
     def receive(self, timeout_s: float | None = None) -> Received:
         """The next frame that decodes, waiting at most ``timeout_s`` (None: the stream's)."""
@@ -168,12 +172,10 @@ class PredictionStream(Subscription):
         deadline = None if wait is None else time.monotonic() + wait
         while True:
             left = None if deadline is None else max(0.0, deadline - time.monotonic())
-            try:
-                item = self._queue.get(timeout=left)
-            except queue.Empty:
-                raise LacedError(f"no prediction on {self.key} within {wait:g} s") from None
+            item = self._next_item(left)
+            if item is None:
+                raise LacedError(f"no prediction on {self.key} within {wait:g} s")
             if item is _CLOSED:
-                self._queue.put_nowait(_CLOSED)  # for every later call too
                 raise LacedError("the prediction stream is closed")
             t_recv, key, encoding, payload = item
             try:
@@ -199,8 +201,9 @@ class PredictionStream(Subscription):
 
     def close(self) -> None:
         super().close()
-        self._closed = True
-        self._put_newest(_CLOSED)
+        with self._ready:
+            self._closed = True
+            self._ready.notify_all()
 
     def __enter__(self) -> "PredictionStream":
         return self

@@ -148,6 +148,13 @@ def _num(v: float | None, fmt: str) -> str:
     return "-" if v is None else format(v, fmt)
 
 
+def _ms(v: float | None) -> str:
+    """Milliseconds, or seconds once that is easier to read (a log replayed with its old stamps)."""
+    if v is None:
+        return "-"
+    return f"{v:.1f} ms" if abs(v) < 10_000 else f"{v / 1e3:,.0f} s"
+
+
 def render(state: WatchState, now: float, title: str = "laced watch", max_rows: int = 40) -> Group:
     """The view: a headline (frames, rate, latency, daemon) and a table of persons: position
     (x,y m) and speed (m/s) from the tracks, laminar dominance (KL, nats; "off map" beyond the
@@ -157,7 +164,7 @@ def render(state: WatchState, now: float, title: str = "laced watch", max_rows: 
     head = Text(title, style="bold")
     head.append(
         f"  ·  {state.frames:,} prediction frames, {state.rate_hz(now):.1f} frames/s, {len(rows)} persons"
-        f"  ·  latency stamp→here p50 {_num(lat and lat[0], '.1f')} / p99 {_num(lat and lat[1], '.1f')} ms",
+        f"  ·  latency stamp→here p50 {_ms(lat and lat[0])} / p99 {_ms(lat and lat[1])}",
         style="default",
     )
     s = state.status

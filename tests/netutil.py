@@ -81,10 +81,15 @@ def laced_command(*args: str) -> list[str]:
 class NotifyListener:
     """A fake systemd NOTIFY_SOCKET (abstract) that a child process reports to."""
 
-    def __init__(self) -> None:
-        self.name = f"@laced-test-{uuid.uuid4().hex}"
+    def __init__(self, path: Path | None = None) -> None:
+        """An abstract socket, or one at ``path`` (abstract names do not cross network namespaces)."""
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(b"\0" + self.name[1:].encode())
+        if path is None:
+            self.name = f"@laced-test-{uuid.uuid4().hex}"
+            self.sock.bind(b"\0" + self.name[1:].encode())
+        else:
+            self.name = str(path)
+            self.sock.bind(self.name)
 
     def wait_for(self, key: str, timeout_s: float) -> dict[str, str]:
         """The first message holding ``key`` within the timeout (earlier ones are skipped)."""
@@ -102,17 +107,19 @@ class NotifyListener:
 
     def close(self) -> None:
         self.sock.close()
+        if not self.name.startswith("@"):
+            Path(self.name).unlink(missing_ok=True)
 
 
 @contextmanager
 def router_process(*args: str, ready_timeout_s: float = 30.0, wrapper: tuple[str, ...] = (),
-                   env: dict[str, str] | None = None):
+                   env: dict[str, str] | None = None, notify_path: Path | None = None):
     """`laced router ARGS` as a subprocess and its notify socket, once it has sent READY=1.
 
     ``wrapper`` is a command line the router runs under (it must exec the router in place);
-    ``env`` adds to its environment.
+    ``env`` adds to its environment; ``notify_path`` puts the notify socket at that path.
     """
-    notify = NotifyListener()
+    notify = NotifyListener(notify_path)
     env = {**os.environ, **(env or {}), "NOTIFY_SOCKET": notify.name}
     proc = subprocess.Popen([*wrapper, *laced_command("router", *args)], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)

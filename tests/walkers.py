@@ -28,3 +28,18 @@ def walker_frames(n_persons: int = 12, rate_hz: float = 10.0, duration_s: float 
         if persons:
             frames.append(TrackFrame(stamp_s=t0 + t, persons=persons))
     return frames
+
+
+def feed(client, frames: list[TrackFrame], until, pause_s: float = 0.01, source: str | None = None) -> int:
+    """Publish ``frames`` through a laced.client Client, one every ``pause_s``, until ``until()``
+    holds (or the frames run out); the number sent."""
+    import time
+
+    sent = 0
+    for frame in frames:
+        if until():
+            break
+        client.publish(frame, source)
+        sent += 1
+        time.sleep(pause_s)
+    return sent

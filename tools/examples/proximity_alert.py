@@ -152,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
             positions = TrackPositions()
             client.on_tracks(positions.add)
             with client.predictions(timeout_s=args.timeout) as stream:
+                print(f"listening on {stream.key}", file=sys.stderr, flush=True)
                 while args.count is None or frames < args.count:
                     wait = args.timeout
                     if end is not None:

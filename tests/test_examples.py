@@ -1,0 +1,120 @@
+"""tools/examples against a real daemon subprocess on loopback: the tracker bridge publishing a
+CSV and an MCAP log, the proximity consumer reporting a walker heading at the robot."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from laced.client import Client
+from laced.mcaplog import read_track_frames
+from laced.resources import sample_log
+from tests.daemon_proc import Daemon
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "tools" / "examples"
+ROBOT, RADIUS, SPEED_M_S, X0, T0 = (-12.5, 2.5), 1.5, 1.2, -28.0, 1.36e9
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    d = Daemon(tmp_path_factory.mktemp("examples"), "--no-learn", "--set", "predict.samples=5")
+    yield d
+    d.close()
+
+
+def example(name: str, *args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(EXAMPLES / name), *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def walkers_csv(path: Path) -> Path:
+    """Person 1 walks east at 1.2 m/s straight at the robot; person 2 walks north, away from it."""
+    k = np.arange(26)
+    rows = [(T0 + k, 1, X0 + SPEED_M_S * k, np.full(26, ROBOT[1])), (T0 + k, 2, np.full(26, -10.0), 5.0 + 1.1 * k)]
+    lines = [f"{t:.3f},{p},{x:.3f},{y:.3f}\n" for ts, p, xs, ys in rows for t, x, y in zip(ts, xs, ys)]
+    path.write_text("".join(sorted(lines)))
+    return path
+
+
+def test_a_walker_heading_at_the_robot_is_reported_with_a_plausible_time(daemon, tmp_path):
+    csv = walkers_csv(tmp_path / "walkers.csv")
+    robot = f"--robot={ROBOT[0]},{ROBOT[1]}"
+    common = (robot, "--radius", str(RADIUS), "--connect", daemon.endpoint, "--duration", "6")
+    alerts = [example("proximity_alert.py", *common, "--json", "--any"), example("proximity_alert.py", *common)]
+    for a in alerts:
+        assert a.stderr.readline() == "listening on laced/default/predictions/**\n"
+    time.sleep(0.3)  # the subscriptions reach the daemon
+    before = daemon.status().frames_in
+    bridge = subprocess.run([sys.executable, str(EXAMPLES / "tracker_bridge.py"), str(csv), "--connect", daemon.endpoint,
+                             "--speed", "10", "--keep-stamps", "--source", "cam"], capture_output=True, text=True, timeout=60)
+    assert bridge.returncode == 0, bridge.stderr
+    assert bridge.stdout.startswith(f"published 251 frames (502 person observations) from {csv} to laced/default/tracks/cam in ")
+    assert daemon.status().frames_in - before == 251
+    (json_out, json_err), (text_out, text_err) = (a.communicate(timeout=30) for a in alerts)
+    assert [a.returncode for a in alerts] == [0, 0], json_err + text_err
+
+    rows = [json.loads(line) for line in json_out.splitlines()]
+    assert rows and {r["id"] for r in rows} == {"1"} and {r["source"] for r in rows} == {"cam"}
+    t = np.array([r["stamp_s"] - T0 for r in rows])
+    truth = np.maximum((ROBOT[0] - RADIUS - (X0 + SPEED_M_S * t)) / SPEED_M_S, 0.0)
+    ahead = (truth >= 1.0) & (truth <= 18.0)
+    assert ahead.sum() > 80  # 10 frames/s for the ~11 s the walker is 1-18 s away
+    best = np.array([np.nan if r["in_s"] is None else r["in_s"] for r in rows])
+    hit = ahead & np.isfinite(best)
+    assert hit.sum() > 0.6 * ahead.sum()  # the best trajectory comes that close in most frames
+    err = np.abs(best[hit] - truth[hit])
+    assert np.median(err) < 0.5 and np.mean(err < 1.5) > 0.8, (np.median(err), np.mean(err < 1.5))
+    near_now = truth == 0.0  # already within the radius: reported at once
+    assert near_now.any() and np.all(best[near_now] == 0.0)
+    for r in rows:
+        assert r["any_probability"] >= r["probability"] - 1e-9 or r["in_s"] is None
+        assert r["in_s"] is None or (r["any_in_s"] <= r["in_s"] and r["at_s"] == pytest.approx(r["stamp_s"] + r["in_s"], abs=0.02))
+
+    lines = text_out.splitlines()
+    assert lines and all(" cam/1: " in line for line in lines)
+    assert "cam/1: best trajectory within 1.5 m of the robot in " in lines[0]
+    assert "cam/1: no longer predicted within 1.5 m" in lines[-1]  # once the walker has passed
+
+
+def test_the_bridge_publishes_an_mcap_log_in_real_time_restamped(daemon):
+    logged = [f.frame.stamp_s for f in read_track_frames(sample_log())]
+    window = [t for t in logged if t <= logged[0] + 30]
+    span = window[-1] - window[0]
+    with Client(daemon.endpoint) as c:
+        before = c.status().frames_in
+        with c.predictions(source="tracker", queue_size=10_000) as stream:
+            t_start = time.time()
+            bridge = subprocess.run([sys.executable, str(EXAMPLES / "tracker_bridge.py"), str(sample_log()), "--connect",
+                                     daemon.endpoint, "--duration", "30", "--speed", "10"], capture_output=True, text=True, timeout=60)
+            t_end = time.time()
+            assert bridge.returncode == 0, bridge.stderr
+            head, took = bridge.stdout.rsplit(" in ", 1)
+            sent = int(head.split()[1])
+            assert head.startswith(f"published {len(window)} frames") and head.endswith("to laced/default/tracks/tracker")
+            assert float(took.split()[0]) == pytest.approx(span / 10, abs=0.3)  # 30 s of data at 10 times the pace
+            deadline = time.monotonic() + 10
+            while c.status().frames_in - before < sent and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert c.status().frames_in - before == sent
+            got = []
+            while True:
+                try:
+                    got.append(stream.get(1.0))
+                except Exception:
+                    break
+    assert len(got) > 0.5 * sent
+    stamps = np.array([f.stamp_s for f in got])
+    # stamped from the moment the bridge started sending, spaced in data time (10 x wall time)
+    assert stamps.min() >= t_start - 1 and stamps.min() <= t_end
+    assert stamps.max() - stamps.min() > 0.5 * span and stamps.max() > t_end + 0.4 * span
+
+
+def test_the_bridge_reports_a_bad_log_in_one_line(tmp_path):
+    bad = tmp_path / "tracks.csv"
+    bad.write_text("1.0,1,2.0\n")
+    r = subprocess.run([sys.executable, str(EXAMPLES / "tracker_bridge.py"), str(bad)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.startswith(f"tracker_bridge: error: {bad}") and "Traceback" not in r.stderr

@@ -1,0 +1,106 @@
+"""`laced watch` against a real daemon subprocess: --json lines for real, the live view rendered."""
+
+import io
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jsonschema
+import msgspec
+import pytest
+from rich.console import Console
+
+from laced.client import Client
+from laced.messages import PredictionFrame
+from laced.watch import WatchState, render
+from tests.daemon_proc import Daemon
+from tests.netutil import laced_command
+from tests.walkers import feed, walker_frames
+
+SCHEMA = json.loads((Path(__file__).resolve().parents[1] / "schemas" / "laced.PredictionFrame.schema.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    d = Daemon(tmp_path_factory.mktemp("watch"), "--no-learn", "--set", "predict.samples=3")
+    yield d
+    d.close()
+
+
+def watch(daemon, *args, env=None):
+    return subprocess.Popen(laced_command("watch", "--connect", daemon.endpoint, *args), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
+
+
+@pytest.mark.parametrize("encoding", ["json", "msgpack"])
+def test_json_prints_one_decoded_message_per_line(daemon, encoding):
+    proc = watch(daemon, "--json", "--count", "5", "--timeout", "30")
+    with Client(daemon.endpoint, source=f"w-{encoding}", encoding=encoding) as c:
+        c.wait_for_subscriber(10)
+        feed(c, walker_frames(seed=6, duration_s=60), until=lambda: proc.poll() is not None)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    lines = out.splitlines()
+    assert len(lines) == 5
+    for line in lines:
+        jsonschema.validate(json.loads(line), SCHEMA)
+        frame = msgspec.json.decode(line, type=PredictionFrame)
+        assert frame.source == f"w-{encoding}" and frame.persons and frame.horizon_s == 20.0
+
+
+def test_json_gives_up_after_the_timeout_with_one_line(daemon):
+    r = subprocess.run(laced_command("watch", "--connect", daemon.endpoint, "--site", "nobody", "--json", "--timeout", "0.5"),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip() == "laced: error: no prediction on laced/nobody/predictions/** within 0.5 s"
+
+
+def test_the_live_view_shows_persons_positions_speeds_and_ends(daemon):
+    proc = watch(daemon, "--count", "20", env={"COLUMNS": "160"})
+    with Client(daemon.endpoint, source="live") as c:
+        c.wait_for_subscriber(10)
+        feed(c, walker_frames(seed=7, n_persons=4, duration_s=60), until=lambda: proc.poll() is not None, pause_s=0.02)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert "laced watch · laced/default via" in out and "prediction frames" in out
+    assert "@5 s" in out and "@20 s" in out and "live" in out
+    assert f"daemon {daemon.first_status.instance}: map v1, 500 clusters, learning off" in out
+
+
+def test_render_joins_tracks_and_predictions(daemon):
+    state = WatchState()
+    frames = walker_frames(seed=8, n_persons=5, duration_s=12)
+    with Client(daemon.endpoint, source="render") as c:
+        c.on_tracks(lambda source, frame: state.add_tracks(source, frame, time.time()))
+        c.on_predictions(lambda frame: state.add_prediction(frame, time.time()), source="render")
+        state.status = c.status()
+        c.wait_for_subscriber(10)
+        time.sleep(0.3)
+        feed(c, frames, until=lambda: False, pause_s=0.02)
+        deadline = time.monotonic() + 10
+        while state.frames < 1 or state._latest["render"][1].stamp_s != frames[-1].stamp_s:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        latest = state._latest["render"][1]
+    now = time.time()
+    rows = state.rows(now)
+    assert [r.id for r in rows] == sorted((p.id for p in latest.persons), key=lambda i: (len(i), i))
+    last = {p.id: p for p in frames[-1].persons}
+    for r, p in zip(rows, sorted(latest.persons, key=lambda p: (len(p.id), p.id))):
+        assert r.source == "render" and r.position == (last[r.id].x_m, last[r.id].y_m)
+        assert 0.9 < r.speed_m_s < 1.6  # the walkers go at 1-1.5 m/s
+        points = p.trajectories[p.best].points
+        assert r.ends == (tuple(points[4]), tuple(points[9]), tuple(points[19]))
+    assert 1 < state.rate_hz(now) < 100 and state.latency_ms(now) is not None
+    console = Console(file=io.StringIO(), width=160)
+    console.print(render(state, now, "laced watch test"))
+    text = console.file.getvalue()
+    assert text.startswith("laced watch test") and f"{state.frames:,} prediction frames" in text
+    assert f"daemon {state.status.instance}: map v1, 500 clusters, learning off" in text
+    for r in rows:
+        line = next(line for line in text.splitlines() if f" {r.id} " in line)
+        assert f"{r.position[0]:.1f},{r.position[1]:.1f}" in line and f"{r.speed_m_s:.2f}" in line
+        assert all(f"{e[0]:.1f},{e[1]:.1f}" in line for e in r.ends)
