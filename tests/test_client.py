@@ -3,10 +3,12 @@ frames, predictions out as an iterator and through a callback, status, map and l
 every failure a clear LacedError."""
 
 import json
+import re
 import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import msgspec
 import numpy as np
@@ -223,3 +225,14 @@ def test_a_process_that_forgets_to_close_still_exits():
         finally:
             proc.kill()
             proc.wait()
+
+
+def test_the_readme_example_runs(daemon, capsys):
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = re.search(r"```python\n(.*?)```", readme[readme.index("## Clients"):], re.S).group(1)
+    code = code.replace('connect="tcp/10.0.0.5:7447", site="hall"', f'connect="{daemon.endpoint}"')
+    namespace: dict = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].startswith("7 ") and printed[1].startswith("LatencyStats(count=")
+    assert isinstance(namespace["lace_map"], LaceMap)
