@@ -17,6 +17,7 @@ and ends in a `LacedError` saying what did not answer.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import queue
 import threading
@@ -390,20 +391,19 @@ class Client:
             raise LacedError(f"{selector}: the daemon answered with an error: {errors[0]}")
         raise LacedError(f"no laced daemon answered {selector} within {timeout_s:g} s")
 
+    def _query_as(self, selector: str, type_: type, timeout_s: float) -> Any:
+        sample = self._query(selector, timeout_s)
+        try:
+            return decode(sample.payload.to_bytes(), sample.encoding, type_)
+        except LacedError as exc:
+            raise LacedError(f"{selector}: {exc}") from None
+
     def status(self, timeout_s: float = QUERY_TIMEOUT_S) -> Status:
         """The daemon's counters, latency and map version (the first daemon that answers)."""
-        sample = self._query(self.keys.status, timeout_s)
-        try:
-            return decode(sample.payload.to_bytes(), sample.encoding, Status)
-        except LacedError as exc:
-            raise LacedError(f"{self.keys.status}: {exc}") from None
+        return self._query_as(self.keys.status, Status, timeout_s)
 
     def map_summary(self, timeout_s: float = QUERY_TIMEOUT_S) -> MapSummary:
-        sample = self._query(self.keys.map, timeout_s)
-        try:
-            return decode(sample.payload.to_bytes(), sample.encoding, MapSummary)
-        except LacedError as exc:
-            raise LacedError(f"{self.keys.map}: {exc}") from None
+        return self._query_as(self.keys.map, MapSummary, timeout_s)
 
     def fetch_map(self, timeout_s: float = MAP_TIMEOUT_S) -> Any:
         """The map the daemon serves now (refined so far), loaded: a LaceMap (or CliffMap)."""
@@ -485,3 +485,22 @@ def track_frame(
         return msgspec.convert({"stamp_s": float(stamp_s), "frame_id": frame_id, "persons": persons}, TrackFrame)
     except msgspec.ValidationError as exc:
         raise LacedError(f"not a valid TrackFrame: {exc}") from None
+
+
+# ---------------------------------------------------------------------------- command-line tools
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options every laced client program takes to reach its daemon (argparse)."""
+    parser.add_argument("--connect", action="append",
+                        help="Zenoh endpoint of the daemon or a router (repeatable; default tcp/127.0.0.1:7447)")
+    parser.add_argument("--listen", action="append", help="endpoint to listen on (makes this a peer)")
+    parser.add_argument("--mode", choices=["client", "peer"], help="Zenoh mode (default client)")
+    parser.add_argument("--zenoh-config", help="Zenoh JSON5 config file (the flags above apply on top)")
+    parser.add_argument("--site", default=DEFAULT_SITE, help=f"site key chunk (default {DEFAULT_SITE})")
+    parser.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})")
+    parser.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the endpoint (and the daemon) to be up")
+
+
+def from_arguments(args: argparse.Namespace, **kwargs: Any) -> Client:
+    """A Client from the options of `add_arguments` (``kwargs``: the other Client arguments)."""
+    return Client(args.connect, listen=args.listen, mode=args.mode, site=args.site, prefix=args.prefix,
+                  zenoh_config=args.zenoh_config, open_timeout_s=args.wait, **kwargs)

@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from laced.client import Client
+from laced.client import add_arguments, from_arguments
 from laced.errors import LacedError
 from laced.messages import PredictionFrame, TrackFrame
 
@@ -129,25 +129,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--within", type=float, default=20.0, help="look this far ahead (s)")
     ap.add_argument("--any", action="store_true", help="also any sampled trajectory, with its probability")
     ap.add_argument("--resolution", type=float, default=1.0, help="text output: report again when the time changes by more (s)")
-    ap.add_argument("--connect", action="append", help="Zenoh endpoint of the daemon or a router (repeatable; default tcp/127.0.0.1:7447)")
-    ap.add_argument("--listen", action="append", help="endpoint to listen on (makes this a peer)")
-    ap.add_argument("--mode", choices=["client", "peer"], help="Zenoh mode (default client)")
-    ap.add_argument("--zenoh-config", help="Zenoh JSON5 config file (the flags above apply on top)")
-    ap.add_argument("--site", default="default")
-    ap.add_argument("--prefix", default="laced")
+    add_arguments(ap)
     ap.add_argument("--json", action="store_true", help="one JSON line per person and frame")
     ap.add_argument("--count", type=int, help="stop after this many prediction frames")
     ap.add_argument("--duration", type=float, help="stop after this many seconds")
     ap.add_argument("--timeout", type=float, default=None, help="give up (exit 2) when no prediction arrives for this long (s)")
-    ap.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the endpoint")
     args = ap.parse_args(argv)
     if not args.radius > 0 or not args.within > 0:
         ap.error("--radius and --within must be positive")
     reported: dict[tuple[str, str], float] = {}
     frames = 0
     try:
-        with Client(args.connect, listen=args.listen, mode=args.mode, site=args.site, prefix=args.prefix,
-                    zenoh_config=args.zenoh_config, open_timeout_s=args.wait) as client:
+        with from_arguments(args) as client:
             end = None if args.duration is None else time.monotonic() + args.duration
             positions = TrackPositions()
             client.on_tracks(positions.add)

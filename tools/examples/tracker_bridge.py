@@ -23,7 +23,7 @@ from pathlib import Path
 
 import msgspec
 
-from laced.client import Client, paced
+from laced.client import add_arguments, from_arguments, paced
 from laced.datasets import load_tracks
 from laced.errors import LacedError
 from laced.framing import frames_from_tracks
@@ -50,12 +50,7 @@ def window(frames: list, start_s: float, duration_s: float | None) -> list:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("log", type=Path, help="track log: .csv, .csv.gz or .mcap")
-    ap.add_argument("--connect", action="append", help="Zenoh endpoint of the daemon or a router (repeatable; default tcp/127.0.0.1:7447)")
-    ap.add_argument("--listen", action="append", help="endpoint to listen on (makes this a peer)")
-    ap.add_argument("--mode", choices=["client", "peer"], help="Zenoh mode (default client)")
-    ap.add_argument("--zenoh-config", help="Zenoh JSON5 config file (the flags above apply on top)")
-    ap.add_argument("--site", default="default")
-    ap.add_argument("--prefix", default="laced")
+    add_arguments(ap)
     ap.add_argument("--source", help="source key chunk (CSV default 'tracker'; MCAP default: as recorded)")
     ap.add_argument("--speed", type=float, default=1.0, help="pace factor: 2 sends twice as fast as recorded")
     ap.add_argument("--rate", type=float, default=10.0, help="CSV only: frames per second (Hz)")
@@ -64,7 +59,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, help="send only this many seconds (data time)")
     ap.add_argument("--keep-stamps", action="store_true", help="send the log's stamps instead of stamping at send time")
     ap.add_argument("--msgpack", action="store_true", help="encode frames as msgpack (default JSON)")
-    ap.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the endpoint and for the daemon's subscriber")
     args = ap.parse_args(argv)
     try:
         if not args.speed > 0:
@@ -72,9 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         frames = window(read_frames(args.log, args.rate, args.max_gap, args.source), args.start, args.duration)
         if not frames:
             raise LacedError(f"{args.log}: no track frames to send")
-        with Client(args.connect, listen=args.listen, mode=args.mode, site=args.site, prefix=args.prefix,
-                    zenoh_config=args.zenoh_config, encoding="msgpack" if args.msgpack else "json",
-                    open_timeout_s=args.wait) as client:
+        with from_arguments(args, encoding="msgpack" if args.msgpack else "json") as client:
             for source in sorted({s for s, _ in frames}):
                 client.wait_for_subscriber(args.wait, source)
             offset = 0.0 if args.keep_stamps else time.time() - frames[0][1].stamp_s
