@@ -72,6 +72,13 @@ def open_session(z: ZenohSettings, default_listen: bool = True, retry_s: float =
             time.sleep(0.1)
 
 
+def endpoints(z: ZenohSettings) -> str:
+    """Where a session with these settings listens and connects, for the log."""
+    cfg = zenoh_config(z)
+    listen, connect = (json.loads(cfg.get_json(k)) for k in ("listen/endpoints", "connect/endpoints"))
+    return f"listen {listen or 'nowhere'}, connect {connect or 'nowhere'}"
+
+
 def client_settings(
     connect: str | Sequence[str] | None = None,
     listen: str | Sequence[str] | None = None,
