@@ -55,7 +55,10 @@ class PredictSettings(Section):
     preset: Annotated[str, _f("method settings preset (laced.methods.PRESETS): default or paper")] = "default"
     horizon_s: Annotated[float, _f("prediction horizon (s); rounded to steps of the map's dt", gt=0)] = 20.0
     obs_steps: Annotated[int, _f("observed velocities O_p before the current position", ge=1, le=50)] = 3
-    samples: Annotated[int, _f("sampled trajectories per person", ge=1, le=100)] = 5
+    samples: Annotated[int, _f("sampled trajectories per person (published; top-k)", ge=1, le=100)] = 5
+    select_samples: Annotated[int, _f(
+        "samples drawn for the single output (its 'output' field); 0: the published samples only, "
+        "which keeps latency low (laced eval draws 20, about 1 % better ADE)", ge=0, le=200)] = 0
     seed: Annotated[int, _f("seed of the sampler; frame n uses the generator seeded (seed, n)", ge=0)] = 0
     radius_m: Annotated[float, _f("map reach r_s: farther from every centre is off the map (m)", gt=0)] = 1.0
     max_gap_s: Annotated[float, _f("a person's track restarts after a gap longer than this (s)", gt=0)] = 1.5

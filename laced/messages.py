@@ -60,11 +60,18 @@ class Trajectory(Message):
 
 
 class PersonPrediction(Message):
+    """One person's futures: ``trajectories`` ranked by score (``best`` is the index of the most
+    likely, always 0 from laced), and ``output``, the method's single trajectory (the frame's
+    ``select`` rule, e.g. the score-weighted mean of the samples: what `laced eval` scores as
+    ADE/FDE). Consumers that want one trajectory take ``output``, falling back on
+    ``trajectories[best]`` when it is absent."""
+
     id: str
     on_map: bool
     laminar_dominance: Union[float, None]
     best: Annotated[int, msgspec.Meta(ge=0)]
     trajectories: list[Trajectory]
+    output: Union[list[tuple[float, float]], None] = None
 
 
 class PredictionFrame(Message):
@@ -79,6 +86,7 @@ class PredictionFrame(Message):
     persons: list[PersonPrediction]
     method: str = "lace"
     source: str = ""
+    select: str = "most-likely"
 
 
 # ---------------------------------------------------------------------------- daemon status

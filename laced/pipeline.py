@@ -24,6 +24,7 @@ from laced.methods import make_predictors, preset
 from laced.observations import Observations
 from laced.predictors.base import History, Prediction
 from laced.refine import OnlineRefiner, RefineSettings
+from laced.selection import select
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +64,7 @@ class Pipeline:
         self.dt_s = common_dt(maps)
         self.horizon_steps = max(1, int(round(p.horizon_s / self.dt_s)))
         self.method = p.method
-        self.options = preset(p.preset, radius_m=p.radius_m)
+        self.options = preset(p.preset, radius_m=p.radius_m, select_samples=p.select_samples or None)
         self.predictor = make_predictors([p.method], maps, self.options)[p.method]
         self.lace_map: LaceMap | None = maps.get("lace")
         lim = config.limits
@@ -121,12 +122,21 @@ class Pipeline:
         if len(keep) == 0:
             return out
         rng = np.random.default_rng((self.config.predict.seed, index))
-        pred = self.predictor.predict(
-            History(out.history, self.dt_s), self.horizon_steps, self.config.predict.samples, rng
-        )
+        pred = self.predictor.predict(History(out.history, self.dt_s), self.horizon_steps, self.drawn_samples, rng)
         out.prediction = pred
         out.message = self._message(source, frame, out.ids, out.history[:, -1], pred)
         return out
+
+    @property
+    def drawn_samples(self) -> int:
+        """Samples drawn per person: the published ones, or more for the single output."""
+        return max(self.config.predict.samples, self.options.select_samples or 0)
+
+    def single_output(self, pred: Prediction) -> np.ndarray:
+        """The method's one trajectory per person (P, T, 2), chosen as `laced eval` chooses it."""
+        if self.predictor.deterministic:
+            return pred.positions[:, 0]
+        return select(pred, self.options.select, None, self.options.select_temperature)[0]
 
     def learn(self, obs: Observations) -> list[MapEvent]:
         """Refine the map with a frame's observations; when that changed the map, rebuild the
@@ -153,13 +163,16 @@ class Pipeline:
 
     def _message(self, source: str, frame: TrackFrame, ids: list[str], current: np.ndarray, pred: Prediction) -> PredictionFrame:
         on_map, kl = self._dominance(current, pred)
-        score = pred.log_prob  # (P, S)
+        output = np.round(self.single_output(pred), POINT_DECIMALS).tolist()
+        # The published samples are the first k drawn (as top-k is scored), ranked by score.
+        k = min(self.config.predict.samples, pred.n_samples)
+        score = pred.log_prob[:, :k]  # (P, k)
         rank = np.argsort(-score, axis=1, kind="stable")
         score = np.take_along_axis(score, rank, axis=1)
         finite = np.where(np.isfinite(score), score, -1e300)
         w = np.exp(finite - finite[:, :1])
         prob = w / w.sum(axis=1, keepdims=True)
-        points = np.round(np.take_along_axis(pred.positions, rank[:, :, None, None], axis=1), POINT_DECIMALS).tolist()
+        points = np.round(np.take_along_axis(pred.positions[:, :k], rank[:, :, None, None], axis=1), POINT_DECIMALS).tolist()
         score_l = np.round(finite, 6).tolist()
         prob_l = np.round(prob, 6).tolist()
         kl_l = [None if not np.isfinite(v) else round(float(v), 6) for v in kl]
@@ -170,15 +183,17 @@ class Pipeline:
                 laminar_dominance=kl_l[i],
                 best=0,
                 trajectories=[
-                    Trajectory(points=points[i][j], log_prob=score_l[i][j], probability=prob_l[i][j])
-                    for j in range(len(points[i]))
+                    Trajectory(points=pts, log_prob=lp, probability=pr)
+                    for pts, lp, pr in zip(points[i], score_l[i], prob_l[i])
                 ],
+                output=output[i],
             )
             for i, pid in enumerate(ids)
         ]
         return PredictionFrame(
             stamp_s=frame.stamp_s, frame_id=frame.frame_id, map_version=self.map_version, dt_s=self.dt_s,
             horizon_s=self.horizon_steps * self.dt_s, persons=persons, method=self.method, source=source,
+            select="constant-velocity" if self.predictor.deterministic else self.options.select,
         )
 
     def _dominance(self, current: np.ndarray, pred: Prediction) -> tuple[np.ndarray, np.ndarray]:

@@ -151,9 +151,12 @@ def replay(
     number = {k: i for i, k in enumerate(keys)}
     truth = TrackTruth(tracks, config.predict.max_gap_s)
     steps, dt = pipeline.horizon_steps, pipeline.dt_s
+    # Scored as the daemon published: its single output and top-k on the published samples.
+    opts = pipeline.options
     cfg = EvalConfig(
         obs_steps=config.predict.obs_steps, horizon_steps=steps, n_samples=config.predict.samples,
-        seeds=(config.predict.seed,), select="most-likely", protocol="full", select_samples=None,
+        seeds=(config.predict.seed,), select=opts.select, protocol="full", select_samples=pipeline.drawn_samples,
+        select_temperature=opts.select_temperature,
     )
     stochastic = not pipeline.predictor.deterministic
     parts, hist, fut, person, t_now = [], [], [], [], []
