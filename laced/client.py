@@ -35,7 +35,7 @@ import zenoh
 from laced import mapfile, transport
 from laced.errors import LacedError
 from laced.keys import DEFAULT_PREFIX, DEFAULT_SITE, Keys, validate_chunk
-from laced.messages import MapSummary, PredictionFrame, Status, TrackFrame
+from laced.messages import MapSummary, PersonPrediction, PredictionFrame, Status, TrackFrame
 
 log = logging.getLogger(__name__)
 
@@ -437,6 +437,14 @@ class Client:
         finally:
             sub.undeclare()
         return key.rsplit("/", 1)[1]
+
+
+def predicted_path(person: PersonPrediction) -> list[tuple[float, float]]:
+    """The one trajectory to act on: the method's single output when the frame carries it (what
+    `laced eval` scores), else the best-ranked sample; points at stamp_s + k dt, k = 1, 2, ..."""
+    if person.output is not None:
+        return person.output
+    return person.trajectories[person.best].points if person.trajectories else []
 
 
 def paced(stamps_s: Sequence[float], speed: float = 1.0, stop: Callable[[], bool] | None = None) -> Iterator[int]:

@@ -1,8 +1,8 @@
 """`laced watch`: what the daemon predicts, live in a terminal, or one JSON line per message.
 
 The view joins the two streams of a site: track frames (where each person is now and how fast
-they move) and prediction frames (laminar dominance at their position and where the best
-trajectory ends after 5, 10 and 20 s). Frame rate and latency are measured over the last few
+they move) and prediction frames (laminar dominance at their position and where the predicted
+path ends after 5, 10 and 20 s: the method's single output, else the best-ranked sample). Frame rate and latency are measured over the last few
 seconds of predictions received; latency is receive time minus the frame's stamp (tracker,
 network and daemon together, plus any clock offset between hosts), and the daemon's own
 processing latency comes from its status queryable.
@@ -23,7 +23,7 @@ from rich.console import Group
 from rich.table import Table
 from rich.text import Text
 
-from laced.client import Client
+from laced.client import Client, predicted_path
 from laced.errors import LacedError
 from laced.messages import PersonPrediction, PredictionFrame, Status, TrackFrame
 
@@ -61,7 +61,7 @@ class Row:
     on_map: bool
     laminar_dominance: float | None
     best_probability: float
-    ends: tuple[tuple[float, float] | None, ...]  # best trajectory at each of HORIZONS_S
+    ends: tuple[tuple[float, float] | None, ...]  # the predicted path at each of HORIZONS_S
 
 
 class WatchState:
@@ -133,9 +133,7 @@ class WatchState:
         return rows
 
     def _ends(self, p: PersonPrediction, dt_s: float) -> tuple[tuple[float, float] | None, ...]:
-        if not p.trajectories:
-            return tuple(None for _ in self.horizons_s)
-        points = p.trajectories[p.best].points  # points[k - 1] is at stamp_s + k dt
+        points = predicted_path(p)  # points[k - 1] is at stamp_s + k dt
         steps = [int(round(h / dt_s)) for h in self.horizons_s]
         return tuple(tuple(points[k - 1]) if 1 <= k <= len(points) else None for k in steps)
 
@@ -158,7 +156,8 @@ def _ms(v: float | None) -> str:
 def render(state: WatchState, now: float, title: str = "laced watch", max_rows: int = 40) -> Group:
     """The view: a headline (frames, rate, latency, daemon) and a table of persons: position
     (x,y m) and speed (m/s) from the tracks, laminar dominance (KL, nats; "off map" beyond the
-    map's reach), the best trajectory's probability and its positions after each horizon."""
+    map's reach), the probability of the best-ranked sample and where the predicted path is
+    after each horizon."""
     rows = state.rows(now)
     lat = state.latency_ms(now)
     head = Text(title, style="bold")
@@ -180,7 +179,7 @@ def render(state: WatchState, now: float, title: str = "laced watch", max_rows: 
         head.append(f"\ndaemon status: {state.status_error}", style="yellow")
     table = Table(show_edge=False, pad_edge=False, header_style="bold")
     for col, justify in (("source", "left"), ("id", "left"), ("x,y m", "right"), ("m/s", "right"),
-                         ("KL", "right"), ("p", "right")):
+                         ("KL", "right"), ("p best", "right")):
         table.add_column(col, justify=justify, no_wrap=True)
     for h in state.horizons_s:
         table.add_column(f"@{h:g} s", justify="right", no_wrap=True)

@@ -65,18 +65,23 @@ def test_a_walker_heading_at_the_robot_is_reported_with_a_plausible_time(daemon,
     assert ahead.sum() > 80  # 10 frames/s for the ~11 s the walker is 1-18 s away
     best = np.array([np.nan if r["in_s"] is None else r["in_s"] for r in rows])
     hit = ahead & np.isfinite(best)
-    assert hit.sum() > 0.6 * ahead.sum()  # the best trajectory comes that close in most frames
+    assert hit.sum() > 0.6 * ahead.sum()  # the predicted path comes that close in most frames
     err = np.abs(best[hit] - truth[hit])
+    print(f"\nwalker at the robot: {hit.sum()} of {ahead.sum()} frames 1-18 s away reported, |error| median "
+          f"{np.median(err):.2f} s, 90th percentile {np.percentile(err, 90):.2f} s")
     assert np.median(err) < 0.5 and np.mean(err < 1.5) > 0.8, (np.median(err), np.mean(err < 1.5))
     near_now = truth == 0.0  # already within the radius: reported at once
     assert near_now.any() and np.all(best[near_now] == 0.0)
     for r in rows:
-        assert r["any_probability"] >= r["probability"] - 1e-9 or r["in_s"] is None
-        assert r["in_s"] is None or (r["any_in_s"] <= r["in_s"] and r["at_s"] == pytest.approx(r["stamp_s"] + r["in_s"], abs=0.02))
+        assert 0.0 <= r["any_probability"] <= 1.0 + 1e-6
+        assert r["any_in_s"] is not None or r["any_probability"] == 0
+        assert r["in_s"] is None or r["at_s"] == pytest.approx(r["stamp_s"] + r["in_s"], abs=0.02)
+    # the sampled trajectories mostly agree: where the path comes near, most of the probability does
+    assert np.median([r["any_probability"] for r in rows if r["in_s"] is not None]) > 0.5
 
     lines = text_out.splitlines()
     assert lines and all(" cam/1: " in line for line in lines)
-    assert "cam/1: best trajectory within 1.5 m of the robot in " in lines[0]
+    assert "cam/1: predicted within 1.5 m of the robot in " in lines[0]
     assert "cam/1: no longer predicted within 1.5 m" in lines[-1]  # once the walker has passed
 
 

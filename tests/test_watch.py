@@ -13,7 +13,7 @@ import msgspec
 import pytest
 from rich.console import Console
 
-from laced.client import Client
+from laced.client import Client, predicted_path
 from laced.messages import PredictionFrame
 from laced.watch import WatchState, render
 from tests.daemon_proc import Daemon
@@ -92,8 +92,8 @@ def test_render_joins_tracks_and_predictions(daemon):
     for r, p in zip(rows, sorted(latest.persons, key=lambda p: (len(p.id), p.id))):
         assert r.source == "render" and r.position == (last[r.id].x_m, last[r.id].y_m)
         assert 0.9 < r.speed_m_s < 1.6  # the walkers go at 1-1.5 m/s
-        points = p.trajectories[p.best].points
-        assert r.ends == (tuple(points[4]), tuple(points[9]), tuple(points[19]))
+        points = predicted_path(p)
+        assert p.output is not None and r.ends == (tuple(points[4]), tuple(points[9]), tuple(points[19]))
     assert 1 < state.rate_hz(now) < 100 and state.latency_ms(now) is not None
     console = Console(file=io.StringIO(), width=160)
     console.print(render(state, now, "laced watch test"))

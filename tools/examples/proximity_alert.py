@@ -3,18 +3,18 @@
     python tools/examples/proximity_alert.py --robot=X,Y --radius R [--within 20] [--any]
         [--connect tcp/HOST:7447] [--site default] [--json] [--count N] [--duration S]
 
-For every prediction frame from the daemon, each person whose best trajectory comes within
---radius metres of the robot at (X, Y) (metres, in the map frame) inside the next --within
-seconds is reported with the time until it first does (s after the frame's stamp, linear
-between the person's tracked position and the trajectory's points) and the trajectory's
-probability. With --any, every sampled
-trajectory counts: the report adds the probability that the person comes that close (the sum
-over the trajectories that do) and the earliest time among them.
+For every prediction frame from the daemon, each person whose predicted path (the method's
+single output, else the best-ranked trajectory) comes within --radius metres of the robot at
+(X, Y) (metres, in the map frame) inside the next --within seconds is reported with the time
+until it first does (s after the frame's stamp, linear between the person's tracked position
+and the path's points). With --any, every sampled trajectory counts too: the report adds the
+probability that the person comes that close (the sum over the trajectories that do) and the
+earliest time among them.
 
 Text output reports a person when they start to be predicted near, when the predicted time
 changes by more than --resolution s, and when they no longer are; --json prints one line per
 person and frame instead: {"stamp_s", "source", "id", "in_s", "at_s", "closest_m",
-"probability", "any_probability", "any_in_s"} (null where a trajectory does not come near).
+"any_probability", "any_in_s"} (in_s and at_s null when only other trajectories come near).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from laced.client import add_arguments, from_arguments
+from laced.client import add_arguments, from_arguments, predicted_path
 from laced.errors import LacedError
 from laced.messages import PredictionFrame, TrackFrame
 
@@ -66,29 +66,27 @@ def near(frame: PredictionFrame, robot: np.ndarray, radius_m: float, within_s: f
     steps = int(round(within_s / frame.dt_s))
     now = now or {}
     for p in frame.persons:
-        if not p.trajectories:
-            continue
-        pts = np.array([t.points[:steps] for t in p.trajectories], dtype=float).reshape(len(p.trajectories), -1, 2)
+        paths = [predicted_path(p)] + [t.points for t in p.trajectories]  # the path, then the samples
+        pts = np.array([path[:steps] for path in paths], dtype=float).reshape(len(paths), -1, 2)
         if pts.shape[1] == 0:
             continue
         t_first = frame.dt_s
         if p.id in now:
             pts = np.concatenate([np.broadcast_to(np.asarray(now[p.id], dtype=float), (len(pts), 1, 2)), pts], axis=1)
             t_first = 0.0
-        prob = np.array([t.probability for t in p.trajectories])
         times = entry_times(pts, robot, radius_m, frame.dt_s, t_first)
         hit = np.isfinite(times)
         if not hit.any():
             continue
-        best = times[p.best]
+        prob = np.array([t.probability for t in p.trajectories])
+        path_in, sample_hit = times[0], hit[1:]
         rows.append({
             "stamp_s": frame.stamp_s, "source": frame.source, "id": p.id,
-            "in_s": None if np.isnan(best) else round(float(best), 2),
-            "at_s": None if np.isnan(best) else round(frame.stamp_s + float(best), 2),
-            "closest_m": round(float(np.sqrt(((pts[p.best] - robot) ** 2).sum(axis=-1).min())), 2),
-            "probability": round(float(prob[p.best]), 4),
-            "any_probability": round(float(prob[hit].sum()), 4),
-            "any_in_s": round(float(times[hit].min()), 2),
+            "in_s": None if np.isnan(path_in) else round(float(path_in), 2),
+            "at_s": None if np.isnan(path_in) else round(frame.stamp_s + float(path_in), 2),
+            "closest_m": round(float(np.sqrt(((pts[0] - robot) ** 2).sum(axis=-1).min())), 2),
+            "any_probability": round(float(prob[sample_hit].sum()), 4),
+            "any_in_s": round(float(times[1:][sample_hit].min()), 2) if sample_hit.any() else None,
         })
     return rows
 
@@ -127,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robot", type=_robot, required=True, help="robot position X,Y (m, map frame)")
     ap.add_argument("--radius", type=float, required=True, help="alert radius around the robot (m)")
     ap.add_argument("--within", type=float, default=20.0, help="look this far ahead (s)")
-    ap.add_argument("--any", action="store_true", help="also any sampled trajectory, with its probability")
+    ap.add_argument("--any", action="store_true", help="also any sampled trajectory, with the probability")
     ap.add_argument("--resolution", type=float, default=1.0, help="text output: report again when the time changes by more (s)")
     add_arguments(ap)
     ap.add_argument("--json", action="store_true", help="one JSON line per person and frame")
@@ -184,10 +182,10 @@ def _report_changes(frame: PredictionFrame, rows: list[dict], reported: dict, ar
         if key in reported and abs(reported[key] - t) <= args.resolution:
             continue
         reported[key] = t
-        what = (f"best trajectory within {args.radius:g} m of the robot in {r['in_s']:.1f} s (p={r['probability']:.2f})"
-                if r["in_s"] is not None else f"best trajectory stays farther than {args.radius:g} m")
-        if args.any:
-            what += f"; any trajectory: p={r['any_probability']:.2f}, earliest in {r['any_in_s']:.1f} s"
+        what = (f"predicted within {args.radius:g} m of the robot in {r['in_s']:.1f} s" if r["in_s"] is not None
+                else f"predicted path stays farther than {args.radius:g} m")
+        if args.any and r["any_in_s"] is not None:
+            what += f"; p={r['any_probability']:.2f} that a sampled trajectory comes that close, earliest in {r['any_in_s']:.1f} s"
         print(f"{stamp} {r['source']}/{r['id']}: {what}", flush=True)
     for key in [k for k in reported if k[0] == frame.source and k not in now]:
         del reported[key]
