@@ -236,3 +236,19 @@ def test_the_readme_example_runs(daemon, capsys):
     printed = capsys.readouterr().out.splitlines()
     assert printed[0].startswith("7 ") and printed[1].startswith("LatencyStats(count=")
     assert isinstance(namespace["lace_map"], LaceMap)
+
+
+def test_wait_for_daemon_sees_one_that_starts_later(tmp_path):
+    # A peer client listening for the daemon, which connects to it once it is up.
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Client(listen=endpoint) as c:
+        with pytest.raises(LacedError, match="no laced daemon appeared"):
+            c.wait_for_daemon(0.2)
+        d = Daemon(tmp_path, "--no-learn", "--set", "instance=late-daemon", zenoh_args=("--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", endpoint), probe=None)
+        try:
+            t0 = time.monotonic()
+            assert c.wait_for_daemon(30) == "late-daemon"
+            assert time.monotonic() - t0 > 0.2  # it really was not there yet
+            assert c.status(timeout_s=10).instance == "late-daemon"
+        finally:
+            d.close()
