@@ -3,11 +3,13 @@ planners and safety monitors that consume predictions, dashboards that read stat
 
     from laced.client import Client
 
-    with Client(connect="tcp/10.0.0.5:7447", site="hall") as c:
+    with Client(connect="tcp/10.0.0.5:7447", site="hall", source="lidar1") as c:
         c.wait_for_daemon(timeout_s=10)
-        c.publish_tracks(["a", "b"], [[1.0, 2.0], [3.5, -1.0]], stamp_s=time.time())
-        for frame in c.predictions(timeout_s=5):
+        stream = c.predictions(timeout_s=5)     # subscribe before the tracks go out
+        while tracking:                         # each tracker frame: ids, x/y in metres
+            c.publish_tracks(ids, positions, stamp_s=time.time())
             ...
+        frame = stream.get()                    # a PredictionFrame, once persons have history
 
 The messages are `laced.messages`, the keys `laced.keys` and the Zenoh mapping
 `laced.transport`: the daemon's own definitions. Samples are decoded once, at the edge; a
