@@ -12,12 +12,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-# Candidates stored per grid cell; cells needing more are answered by the k-d tree.
-CANDIDATES = 4
-MAX_CELLS = 4_000_000
-# What a grid cell holds: its one possible nearest centre, several candidates, too many
-# (ask the tree), or no centre within reach of any of its points.
-ONE, SEVERAL, FALLBACK, OFF = 0, 1, 2, 3
+# Candidates stored per grid cell; the rare cells needing more are answered by the k-d tree.
+CANDIDATES = 8
+MAX_CELLS = 1_000_000
 
 
 class NearestCentre:
@@ -28,8 +25,9 @@ class NearestCentre:
         if not radius_m > 0:
             raise ValueError(f"radius_m must be positive, got {radius_m}")
         self.centres = centres
-        self._cx = centres[:, 0].copy()
-        self._cy = centres[:, 1].copy()
+        # A sentinel centre at infinity fills the candidate lists of cells out of reach.
+        self._cx = np.append(centres[:, 0], np.inf)
+        self._cy = np.append(centres[:, 1], np.inf)
         self.radius_m = float(radius_m)
         self._tree = cKDTree(centres) if len(centres) else None
         if self._tree is None:
@@ -37,7 +35,7 @@ class NearestCentre:
         lo = centres.min(axis=0) - radius_m
         hi = centres.max(axis=0) + radius_m
         extent = hi - lo
-        # An eighth of the mean centre spacing leaves most cells with a single candidate.
+        # An eighth of the mean centre spacing leaves most cells with one or two candidates.
         spacing = np.sqrt(extent[0] * extent[1] / len(centres))
         cell = cell_m or max(spacing / 8.0, 1e-3)
         cell = max(cell, float(np.sqrt(extent[0] * extent[1] / MAX_CELLS)))
@@ -58,48 +56,46 @@ class NearestCentre:
         table = np.where(possible[:, :CANDIDATES], idx[:, :CANDIDATES], idx[:, :1])
         if table.shape[1] < CANDIDATES:
             table = np.pad(table, ((0, 0), (0, CANDIDATES - table.shape[1])), mode="edge")
-        fallback = possible[:, CANDIDATES] if k > CANDIDATES else np.zeros(len(grid), dtype=bool)
-        # No point of the cell is within reach of any centre: off the map without a look.
+        # No point of the cell is within reach of any centre: only the sentinel, at infinity.
         off = dist[:, 0] - half_diag > radius_m
-        kind = np.where(possible[:, 1:CANDIDATES].any(axis=1), SEVERAL, ONE).astype(np.int8)
-        kind[fallback] = FALLBACK
-        kind[off] = OFF
-        table[off] = 0
-        # One extra cell, off the map, for points outside the grid.
-        self._kind = np.append(kind, np.int8(OFF))
-        self._table = np.vstack([table, np.zeros((1, CANDIDATES), dtype=table.dtype)]).astype(np.int32)
-        self._off_cell = len(grid)
+        table[off] = len(centres)
+        count = np.where(off, 1, possible[:, :CANDIDATES].sum(axis=1))
+        # Keep only as many columns as the busiest cell needs: fewer gathers per query.
+        self._table = np.ascontiguousarray(table[:, : max(int(count.max()), 1)], dtype=np.int32)
+        self._several = count > 1
+        self._fallback = (possible[:, CANDIDATES] & ~off) if k > CANDIDATES else np.zeros(len(grid), dtype=bool)
+        self._any_fallback = bool(self._fallback.any())
         self._lo = lo
-        self._cell = cell
+        self._inv_cell = 1.0 / cell
         self._shape = shape
 
     def query(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Index of the nearest centre (N,) and whether it is within reach (N,) bool, for xy (N, 2).
 
         No validation (hot path); the index is meaningless where the second array is False.
-        Column-wise arithmetic throughout: reductions over a length-2 axis are several times
-        slower in numpy.
+        Points off the grid are clamped to its border cells: those lie beyond the reach of every
+        centre, and the exact distance test below turns such points away whatever the cell's
+        candidates. Column-wise arithmetic: reductions over a length-2 axis are slow in numpy.
         """
         n = len(xy)
         if self._tree is None:
             return np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool)
         x, y = xy[:, 0], xy[:, 1]
-        fx = (x - self._lo[0]) * (1.0 / self._cell)
-        fy = (y - self._lo[1]) * (1.0 / self._cell)
-        inside = (fx >= 0) & (fy >= 0) & (fx < self._shape[0]) & (fy < self._shape[1])
-        flat = fx.astype(np.int64) * self._shape[1] + fy.astype(np.int64)
-        flat[~inside] = self._off_cell
-        kind = self._kind[flat]
+        nx, ny = self._shape
+        ix = np.clip(((x - self._lo[0]) * self._inv_cell).astype(np.int64), 0, nx - 1)
+        iy = np.clip(((y - self._lo[1]) * self._inv_cell).astype(np.int64), 0, ny - 1)
+        flat = ix * ny + iy
+        # Most cells have a single possible nearest centre: a lookup; the others compare theirs.
         nearest = self._table[flat, 0].astype(np.int64)
-        several = np.flatnonzero(kind == SEVERAL)
+        several = np.flatnonzero(self._several[flat])
         if several.size:
-            cand = self._table[flat[several]]
+            cand = self._table[flat[several]]  # (M, C)
             d2 = (self._cx[cand] - x[several, None]) ** 2 + (self._cy[cand] - y[several, None]) ** 2
             nearest[several] = cand[np.arange(len(several)), np.argmin(d2, axis=1)]
-        slow = np.flatnonzero(kind == FALLBACK)
-        if slow.size:
-            nearest[slow] = self._tree.query(xy[slow], k=1)[1]
+        if self._any_fallback:
+            slow = np.flatnonzero(self._fallback[flat])
+            if slow.size:
+                nearest[slow] = self._tree.query(xy[slow], k=1)[1]
         # The distance itself, not its square, is compared: the same rounding as the tree's.
         dist = np.sqrt((self._cx[nearest] - x) ** 2 + (self._cy[nearest] - y) ** 2)
-        hit = (kind != OFF) & (dist <= self.radius_m)
-        return nearest, hit
+        return nearest, dist <= self.radius_m

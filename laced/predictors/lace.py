@@ -29,6 +29,10 @@ PAPER_SETTINGS = {
 }
 
 
+# Walkers per step from which sorting the sampling keys by cluster pays off (measured on ATC).
+SORT_FROM = 1024
+
+
 class LacePredictor:
     """Sample trajectories from a LaCE map.
 
@@ -180,11 +184,15 @@ class LacePredictor:
                 w_hit = w[hit]
             if c.size:
                 key = c + rng.random(c.size)
-                # searchsorted is several times faster on keys grouped by cluster (each group
-                # then searches its own, cached, CDF); a stable sort of small ints is a radix sort.
-                order = np.argsort(c.astype(t._label_dtype), kind="stable")
-                flat = np.empty_like(c)
-                flat[order] = np.searchsorted(t._flat_cdf, key[order], side="right")
+                if c.size >= SORT_FROM:
+                    # searchsorted is several times faster on keys grouped by cluster (each group
+                    # then searches its own, cached, CDF); a stable sort of small ints is a radix
+                    # sort. Small batches (the daemon's frames) are faster unsorted.
+                    order = np.argsort(c.astype(t._label_dtype), kind="stable")
+                    flat = np.empty_like(c)
+                    flat[order] = np.searchsorted(t._flat_cdf, key[order], side="right")
+                else:
+                    flat = np.searchsorted(t._flat_cdf, key, side="right")
                 cell = np.clip(flat - c * ns, 0, ns - 1)
                 delta = wrap_angle(t._grid.cell_direction(cell) - w_hit)
                 w_hit = w_hit + delta * np.exp(-t._beta[c] * delta**2)
