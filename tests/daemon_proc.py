@@ -17,15 +17,19 @@ from laced.transport import client_settings, open_session
 
 
 class Daemon:
-    """``laced serve ARGS`` with recording and a state dir under ``tmp``, once it answers.
+    """``laced serve ARGS``, by default a peer listening on a free loopback port, and a client
+    session of this process to it, open once the daemon answers its status query.
 
-    wrapper: a command line it runs under (which must exec it in place: the sandbox, a private
-    mount namespace); env: added to its environment; connect: False for a daemon that is not
-    reachable on its own endpoint (a client of a router): the test connects itself.
+    ``zenoh_args`` replace the default ``--listen`` (e.g. a client of a router), ``probe`` is the
+    endpoint this process reaches the daemon through (None: none yet, for a daemon this process
+    cannot reach, such as one in another network namespace, or one to `connect` to later),
+    ``wrapper`` a command line the daemon runs under and must exec it in place (``ip netns exec
+    NS``, the unit's sandbox, a private mount namespace) and ``env`` is added to its environment.
     """
 
-    def __init__(self, tmp: Path, *args: str, wrapper: tuple[str, ...] = (), env: dict[str, str] | None = None,
-                 listen: bool = True, wait: bool = True) -> None:
+    def __init__(self, tmp: Path, *args: str, zenoh_args: tuple[str, ...] | None = None,
+                 probe: str | None | bool = True, wrapper: tuple[str, ...] = (),
+                 env: dict[str, str] | None = None) -> None:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.tmp = tmp
@@ -33,19 +37,20 @@ class Daemon:
         self.state_dir = tmp / "state"
         self.log_path = tmp / "serve.log"
         cmd = [
-            *wrapper, sys.executable, "-m", "laced", "serve", *(("--listen", self.endpoint) if listen else ()),
-            "--record", str(self.record_dir), "--state-dir", str(self.state_dir),
-            "--set", "limits.max_frames_per_s=1000", *args,
+            *wrapper, sys.executable, "-m", "laced", "serve", *(("--listen", self.endpoint) if zenoh_args is None else zenoh_args),
+            "--record", str(self.record_dir), "--state-dir", str(self.state_dir), "--set", "limits.max_frames_per_s=1000", *args,
         ]
         self._log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
         self.keys = Keys()
-        self.session = None
-        if wait:
-            self.connect(self.endpoint)
+        self.session = self.first_status = None
+        if probe is True:
+            probe = self.endpoint
+        if probe is not None:
+            self.connect(probe)
 
     def connect(self, endpoint: str, timeout_s: float = 30.0):
-        """Open the test's session to ``endpoint`` and wait for the daemon's first status."""
+        """Open this process's session to ``endpoint`` and wait for the daemon's first status."""
         try:
             self.session = open_session(client_settings(endpoint), retry_s=timeout_s, alive=lambda: self.proc.poll() is None)
             self.first_status = wait_for_status(self.session, self.keys, timeout_s, self.proc)

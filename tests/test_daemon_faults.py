@@ -146,9 +146,8 @@ def test_tracker_and_router_restarts_are_ridden_out_without_a_restart_of_the_dae
     d = None
     try:
         with router_process("--listen", endpoint):
-            d = Daemon(tmp_path, "--mode", "client", "--connect", endpoint, "--no-learn", *SETTINGS,
-                       listen=False, wait=False)
-            d.connect(endpoint)
+            d = Daemon(tmp_path, "--no-learn", *SETTINGS, zenoh_args=("--mode", "client", "--connect", endpoint),
+                       probe=endpoint)
             preds = Predictions(d.session, d.keys.predictions("cam"))
             trackers.append(tracker(endpoint))
             assert preds.first_after(0, 30) is not None, d.log_text()

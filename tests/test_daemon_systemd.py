@@ -23,7 +23,7 @@ def pings(messages) -> int:
 def test_ready_status_watchdog_and_stopping_from_the_real_daemon(tmp_path):
     notify = NotifyListener()
     d = Daemon(tmp_path, *SETTINGS, env={"NOTIFY_SOCKET": notify.name, "WATCHDOG_USEC": str(WATCHDOG_USEC)},
-               wait=False)
+               probe=None)
     try:
         before = []
         while not any("READY" in m for m in before):
