@@ -94,8 +94,12 @@ def to_bytes(model: MapKind, compact: bool = False) -> bytes:
 
 def save(model: MapKind, path: str | Path, compact: bool = False) -> Path:
     """Write atomically: a temporary file in the same folder, fsync, rename, fsync the folder."""
+    return write_atomic(to_bytes(model, compact), path)
+
+
+def write_atomic(data: bytes, path: str | Path) -> Path:
+    """Write map bytes (`to_bytes`) as `save` does: whole or not at all, even across a crash."""
     path = Path(path)
-    data = to_bytes(model, compact)
     directory = path.parent if str(path.parent) else Path(".")
     directory.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)

@@ -2,15 +2,15 @@
 
 Threads: Zenoh's callbacks only check a sample's size and put it into one bounded inbox (a full
 inbox drops the frame and counts it); one worker thread owns the maps and the pipeline (admit
-(`laced.intake`), ingest, predict, publish, refine, snapshot, answer queries); the recorder
-writes MCAP on its own thread. Shutdown (SIGTERM, SIGINT; a second one exits at once) runs in
+(`laced.intake`), ingest, predict, publish, refine, serialise snapshots, answer queries); the
+recorder writes MCAP on its own thread, and each snapshot is written to disk on one of its own. Shutdown (SIGTERM, SIGINT; a second one exits at once) runs in
 reverse order: stop intake, let the worker finish its frame, apply the queued learning batch,
 write the final snapshot, finish the MCAP file, close the Zenoh session.
 
 Under systemd (`laced.notify`): READY=1 once the map is loaded and every subscription and
 queryable is declared; STATUS= with live counters every few seconds; STOPPING=1 when shutdown
 begins; WATCHDOG=1 from the worker loop itself (it wakes at least every quarter of the watchdog
-timeout), so a worker stuck in a frame, a query or a snapshot stops the pings and is restarted.
+timeout), so a worker stuck in a frame or a query stops the pings and is restarted.
 """
 
 from __future__ import annotations
@@ -153,8 +153,12 @@ class Service:
         self.rejections = RejectionLog(config.limits.log_interval_s)
         self.counts: Counter = Counter()
         self.latency_ms: deque = deque(maxlen=2048)
+        # written by the snapshot thread, read by the worker's status
         self.last_snapshot: str | None = None
         self.snapshot_error: str | None = None
+        self.snapshots_written = 0
+        self.snapshot_errors = 0
+        self._snapshot_thread: threading.Thread | None = None
         ping = self.notifier.watchdog_interval_s
         self._wake_s = WAKE_S if ping is None else min(WAKE_S, ping / 2)
         self.session = None
@@ -252,7 +256,7 @@ class Service:
                 log.warning("worker still busy at shutdown; skipping the final snapshot")
         if not self._worker.is_alive() and hasattr(self, "pipeline"):
             self._record_events(self.pipeline.flush())
-            self._snapshot()
+            self._snapshot(final=True)
         if self.recorder is not None:
             self.recorder.close(max(0.2, deadline - time.monotonic()))
         for entity in (*self._publishers.values(), *self._entities):
@@ -387,25 +391,44 @@ class Service:
             if self.recorder is not None:
                 self.recorder.put(map_events_topic(self.keys), MAP_EVENT_SCHEMA, e)
 
-    def _snapshot(self) -> None:
+    def _snapshot(self, final: bool = False) -> None:
+        """Serialise the map here (the worker owns it) and write it on a thread of its own: a
+        disk slowed by the recorder's writes must not hold up frames. The final one is waited for."""
         state = self.config.snapshot.state_dir
         model = self.maps.get("lace")
         if not state or model is None or not getattr(model, "has_running_sums_", False):
             return
-        path = Path(state) / f"snapshot-{time.time_ns() // 1_000_000:015d}-v{int(model.version_):09d}.lace"
+        busy = self._snapshot_thread is not None and self._snapshot_thread.is_alive()
+        if busy and not final:
+            log.warning("the previous snapshot is still being written; skipping this one")
+            return
+        if busy:
+            self._snapshot_thread.join()
+        data, version = mapfile.to_bytes(model), int(model.version_)
+        path = Path(state) / f"snapshot-{time.time_ns() // 1_000_000:015d}-v{version:09d}.lace"
+        self._snapshot_thread = threading.Thread(target=self._write_snapshot, args=(data, path, version),
+                                                 name="laced-snapshot", daemon=True)
+        self._snapshot_thread.start()
+        if final:
+            self._snapshot_thread.join()
+
+    def _write_snapshot(self, data: bytes, path: Path, version: int) -> None:
+        _name_native_thread("laced-snapshot")
         try:
-            mapfile.save(model, path)
+            mapfile.write_atomic(data, path)
         except OSError as exc:
-            self.counts["snapshot_errors"] += 1
+            self.snapshot_errors += 1
             self.snapshot_error = f"{path}: {exc}"
-            log.error("snapshot failed (%d so far): %s", self.counts["snapshot_errors"], self.snapshot_error)
+            log.error("snapshot failed (%d so far): %s", self.snapshot_errors, self.snapshot_error)
             return
         self.snapshot_error = None
         self.last_snapshot = str(path)
-        self.counts["snapshots_written"] += 1
-        for old in sorted(Path(state).glob(SNAPSHOT_GLOB), reverse=True)[self.config.snapshot.keep :]:
+        self.snapshots_written += 1
+        for old in sorted(path.parent.glob(SNAPSHOT_GLOB), reverse=True)[self.config.snapshot.keep :]:
             old.unlink(missing_ok=True)
-        self._record_events([SnapshotEvent(stamp_s=time.time(), map_version=int(model.version_), path=str(path))])
+        if self.recorder is not None:
+            self.recorder.put(map_events_topic(self.keys), MAP_EVENT_SCHEMA,
+                              SnapshotEvent(stamp_s=time.time(), map_version=version, path=str(path)))
         log.info("snapshot %s", path)
 
     # ------------------------------------------------------------------ queries
@@ -431,7 +454,7 @@ class Service:
             observations_pooled=ref.pooled if ref else 0,
             refinement_batches=ref.batches if ref else 0,
             clusters_added=ref.clusters_added if ref else 0,
-            snapshots_written=self.counts["snapshots_written"],
+            snapshots_written=self.snapshots_written,
             last_snapshot=self.last_snapshot,
             recorder_file=rec.current_file if rec else None,
             recorder_dropped=rec.dropped if rec else 0,
@@ -441,7 +464,7 @@ class Service:
             sources=len(self.intake.sources),
             recorder_errors=rec.errors if rec else 0,
             recorder_error=rec.error if rec else None,
-            snapshot_errors=self.counts["snapshot_errors"],
+            snapshot_errors=self.snapshot_errors,
             snapshot_error=self.snapshot_error,
         )
 

@@ -91,45 +91,31 @@ class NotifyListener:
             self.name = str(path)
             self.sock.bind(self.name)
 
-    def wait_for(self, key: str, timeout_s: float) -> dict[str, str]:
-        """The first message holding ``key`` within the timeout (earlier ones are skipped)."""
+    def messages(self, timeout_s: float):
+        """The messages as they arrive, until ``timeout_s`` has passed (0: those already queued)."""
         deadline = time.monotonic() + timeout_s
-        while (left := deadline - time.monotonic()) > 0:
-            self.sock.settimeout(left)
+        while True:
+            self.sock.settimeout(max(0.0, deadline - time.monotonic()))  # 0: non-blocking
             try:
                 data = self.sock.recv(4096)
-            except TimeoutError:
-                break
-            message = dict(line.split("=", 1) for line in data.decode().split("\n"))
+            except (TimeoutError, BlockingIOError):
+                return
+            yield dict(line.split("=", 1) for line in data.decode().split("\n"))
+
+    def wait_for(self, key: str, timeout_s: float) -> dict[str, str]:
+        """The first message holding ``key`` within the timeout (earlier ones are skipped)."""
+        for message in self.messages(timeout_s):
             if key in message:
                 return message
         raise AssertionError(f"no {key} notification within {timeout_s} s")
 
     def collect(self, seconds: float) -> list[dict[str, str]]:
         """Every message that arrives within ``seconds`` (those already queued first)."""
-        got, deadline = [], time.monotonic() + seconds
-        while (left := deadline - time.monotonic()) > 0:
-            self.sock.settimeout(left)
-            try:
-                data = self.sock.recv(4096)
-            except TimeoutError:
-                break
-            got.append(dict(line.split("=", 1) for line in data.decode().split("\n")))
-        return got
+        return list(self.messages(seconds))
 
     def drain(self) -> list[dict[str, str]]:
         """The messages already queued, without waiting."""
-        got = []
-        self.sock.setblocking(False)
-        try:
-            while True:
-                try:
-                    data = self.sock.recv(4096)
-                except BlockingIOError:
-                    return got
-                got.append(dict(line.split("=", 1) for line in data.decode().split("\n")))
-        finally:
-            self.sock.setblocking(True)
+        return list(self.messages(0.0))
 
     def close(self) -> None:
         self.sock.close()

@@ -234,22 +234,25 @@ def test_recording_folder_read_only_from_the_start_leaves_serving_alone(tmp_path
         d.close()
 
 
-def test_recording_folder_made_unwritable_mid_run_then_writable_again(tmp_path):
-    # chattr +i: even root cannot write the open file or create the next one
-    d = Daemon(tmp_path, *rec_settings())
+def test_recording_and_state_folders_made_unwritable_mid_run_then_writable_again(tmp_path):
+    # chattr +i: even root cannot write the open file or create the next one (or a snapshot)
+    d = Daemon(tmp_path, *rec_settings(), "--snapshot-interval", "0.3")
     try:
         frames = walker_frames(seed=14, n_persons=8, duration_s=40)
         serving_on(d, frames[:100])
         (first,) = d.recordings()
-        with immutable(first, d.record_dir):
+        with immutable(first, d.record_dir, d.state_dir):
             serving_on(d, later(frames[100:200], frames[99].stamp_s))
+            assert wait_until(lambda: d.status().snapshot_errors > 0, 5)
             status = d.status()
             assert status.recorder_errors >= 1 and "Operation not permitted" in status.recorder_error
             assert status.recorder_file is None and status.recorder_dropped > 0
-        # writable again: within record.retry_s a new file is opened and recording goes on
-        assert wait_until(lambda: d.status().recorder_file is not None, 5)
+            assert "Operation not permitted" in status.snapshot_error
+        # writable again: within record.retry_s a new file is opened and recording goes on,
+        # and the next snapshot is written
+        assert wait_until(lambda: d.status().recorder_file is not None and d.status().snapshot_error is None, 5)
         serving_on(d, later(frames[200:260], frames[199].stamp_s + 100))
-        assert "recording resumed" in d.log_text()
+        assert "recording resumed" in d.log_text() and "snapshot failed" in d.log_text()
         assert d.terminate(signal.SIGTERM)[0] == 0
         old, new = d.recordings()
         assert old == first and ReplayLog.read([old]).frames and len(ReplayLog.read([new]).frames) == 60

@@ -103,3 +103,11 @@ def test_rejection_log_once_per_reason_per_interval(caplog):
 def test_decode_errors_get_a_reason_and_the_field(payload, reason, field):
     r = admit(Intake(Keys(), Limits()), payload)
     assert (r.reason, r.field) == (reason, field), r
+
+
+def test_every_reason_is_in_the_deploy_readme():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "deploy" / "README.md").read_text()
+    missing = [r for r in [*REASONS, *PERSON_REASONS] if f"| `{r}` |" not in text]
+    assert not missing, f"deploy/README.md lacks rows for {missing}"

@@ -86,7 +86,8 @@ def _pct(values, q) -> float | None:
     return round(float(np.percentile(values, q)), 1) if len(values) else None
 
 
-def soak(persons: int, rate_hz: float, minutes: float, interval_s: float, keep: Path | None, seed: int) -> dict:
+def soak(persons: int, rate_hz: float, minutes: float, interval_s: float, keep: Path | None, seed: int,
+         settings: list[str] = ()) -> dict:
     seconds = minutes * 60.0
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys()
@@ -96,7 +97,7 @@ def soak(persons: int, rate_hz: float, minutes: float, interval_s: float, keep: 
     log = open(tmp / "serve.log", "wb")
     daemon = subprocess.Popen(
         [sys.executable, "-m", "laced", "serve", "--listen", endpoint, "--learn", "--state-dir", str(tmp / "state"),
-         "--record", str(tmp / "rec")], stdout=log, stderr=subprocess.STDOUT)
+         "--record", str(tmp / "rec"), *(a for kv in settings for a in ("--set", kv))], stdout=log, stderr=subprocess.STDOUT)
     session = open_session(client_settings(endpoint), retry_s=30.0, alive=lambda: daemon.poll() is None)
     rows, e2e, lock = [], [], threading.Lock()
     received = [0]
@@ -161,6 +162,7 @@ def soak(persons: int, rate_hz: float, minutes: float, interval_s: float, keep: 
     result = {
         "setup": f"{persons} persons at {rate_hz:g} Hz for {minutes:g} min, laced serve (default map and method, learning "
                  "and recording on), publisher and subscriber in separate processes, loopback",
+        "settings": list(settings),
         "publisher": sent,
         "frames_in": final.frames_in, "frames_accepted": final.frames_accepted, "predictions_out": final.predictions_out,
         "predictions_received": received[0], "frames_dropped": final.frames_dropped, "rejected": final.rejected,
@@ -190,6 +192,8 @@ def main() -> int:
     ap.add_argument("--interval", type=float, default=30.0, help="seconds between report rows")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", type=Path, help="keep the daemon's log, snapshots and recordings here")
+    ap.add_argument("--set", dest="settings", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a setting of laced serve (repeatable), e.g. record.scene=false")
     ap.add_argument("--json", type=Path, help="write the figures here")
     ap.add_argument("--publisher", metavar="ENDPOINT", help=argparse.SUPPRESS)
     ap.add_argument("--seconds", type=float, help=argparse.SUPPRESS)
@@ -197,7 +201,7 @@ def main() -> int:
     if args.publisher:
         publish(args.publisher, args.persons, args.rate, args.seconds, args.seed)
         return 0
-    result = soak(args.persons, args.rate, args.minutes, args.interval, args.keep, args.seed)
+    result = soak(args.persons, args.rate, args.minutes, args.interval, args.keep, args.seed, args.settings)
     summary = {k: v for k, v in result.items() if k != "rows"}
     print(json.dumps(summary, indent=1))
     if args.json:
