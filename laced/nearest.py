@@ -81,10 +81,9 @@ class NearestCentre:
         if self._tree is None:
             return np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool)
         x, y = xy[:, 0], xy[:, 1]
-        nx, ny = self._shape
-        ix = np.clip(((x - self._lo[0]) * self._inv_cell).astype(np.int64), 0, nx - 1)
-        iy = np.clip(((y - self._lo[1]) * self._inv_cell).astype(np.int64), 0, ny - 1)
-        flat = ix * ny + iy
+        g = ((xy - self._lo) * self._inv_cell).astype(np.int64)
+        np.clip(g, 0, self._shape - 1, out=g)
+        flat = g[:, 0] * self._shape[1] + g[:, 1]
         # Most cells have a single possible nearest centre: a lookup; the others compare theirs.
         nearest = self._table[flat, 0].astype(np.int64)
         several = np.flatnonzero(self._several[flat])

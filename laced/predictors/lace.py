@@ -110,7 +110,10 @@ class LacePredictor:
             # searchsorted of (j + u) samples every (person, sample) from its own cluster.
             self._flat_cdf = (cdf + np.arange(len(usable))[:, None]).ravel()
             with np.errstate(divide="ignore"):
-                self._log_lam = np.log(lam)
+                self._flat_log_lam = np.log(lam).ravel()
+            # Per flat index (cluster, cell): the cell's direction, and each cluster's last index.
+            self._flat_direction = np.tile(m.grid.cell_direction(np.arange(m.grid.n_states)), len(usable))
+            self._block_last = (np.arange(1, len(usable) + 1) * m.grid.n_states - 1).astype(np.int64)
             self._beta = self.beta_scale * self.beta_base ** m.kl_[usable]
             # Refinement changes the tables at every batch but the centres only when clusters
             # are added or first get data: keep the (costly) lookup grid while they stay.
@@ -193,17 +196,18 @@ class LacePredictor:
                     flat[order] = np.searchsorted(t._flat_cdf, key[order], side="right")
                 else:
                     flat = np.searchsorted(t._flat_cdf, key, side="right")
-                cell = np.clip(flat - c * ns, 0, ns - 1)
-                delta = wrap_angle(t._grid.cell_direction(cell) - w_hit)
-                w_hit = w_hit + delta * np.exp(-t._beta[c] * delta**2)
+                # A draw of u within rounding of 1 could step into the next cluster's block.
+                np.minimum(flat, t._block_last[c], out=flat)
+                delta = wrap_angle(t._flat_direction[flat] - w_hit)
+                w_hit = w_hit + delta * np.exp(-t._beta[c] * (delta * delta))
                 if c is cl:
                     w = w_hit
-                    lp[:] = t._log_lam[c, cell]
+                    lp[:] = t._flat_log_lam[flat]
                 else:
                     w[hit] = w_hit
-                    lp[hit] = t._log_lam[c, cell]
+                    lp[hit] = t._flat_log_lam[flat]
                 if relax:
-                    v_cell = t._grid.cell_speed(cell)
+                    v_cell = t._grid.cell_speed(flat - c * ns)
                     if c is cl:
                         v = v + relax * (v_cell - v)
                     else:
