@@ -3,9 +3,10 @@
 Threads: Zenoh's callbacks only check a sample's size and put it into one bounded inbox (a full
 inbox drops the frame and counts it); one worker thread owns the maps and the pipeline (admit
 (`laced.intake`), ingest, predict, publish, refine, serialise snapshots, answer queries); the
-recorder writes MCAP on its own thread, and each snapshot is written to disk on one of its own. Shutdown (SIGTERM, SIGINT; a second one exits at once) runs in
-reverse order: stop intake, let the worker finish its frame, apply the queued learning batch,
-write the final snapshot, finish the MCAP file, close the Zenoh session.
+recorder writes MCAP on its own thread, and each snapshot goes to disk on a thread of its own.
+Shutdown (SIGTERM, SIGINT; a second one exits at once) runs in reverse order: stop intake, let
+the worker finish its frame, apply the queued learning batch, write the final snapshot, finish
+the MCAP file, close the Zenoh session.
 
 Under systemd (`laced.notify`): READY=1 once the map is loaded and every subscription and
 queryable is declared; STATUS= with live counters every few seconds; STOPPING=1 when shutdown
@@ -320,8 +321,8 @@ class Service:
             except Exception:
                 if self.rejections.add("internal_error", f"{getattr(item, 'key', 'query')}: see the traceback"):
                     log.exception("worker error")
-            # The pings come from here, after the work: a frame, query or snapshot that hangs
-            # stops them, and systemd restarts the daemon.
+            # The pings come from here, after the work: a frame or a query that hangs stops
+            # them, and systemd restarts the daemon.
             now = time.monotonic()
             if now >= next_ping and self.notifier.watchdog_interval_s is not None:
                 self.notifier.watchdog()
