@@ -104,7 +104,10 @@ class RecordSettings(Section):
     chunk_bytes: Annotated[int, _f("MCAP chunk size (bytes); a crash loses at most the open chunk", ge=1024)] = 65_536
     flush_interval_s: Annotated[float, _f("close the open chunk and flush at least this often (s)", gt=0)] = 0.5
     queue_messages: Annotated[int, _f("messages waiting for the writer; more are dropped and counted", ge=1)] = 8192
-    scene: Annotated[bool, _f("also record a foxglove.SceneUpdate channel (tracks and best predictions)")] = True
+    scene: Annotated[bool, _f("also record a foxglove.SceneUpdate channel (tracks and predicted paths)")] = True
+    scene_max_hz: Annotated[float, _f(
+        "at most this many scenes per second and source (Hz): building one costs about 25 us per person "
+        "of Python, shared with the worker; tracks and predictions are always recorded in full", gt=0)] = 2.0
     retry_s: Annotated[float, _f(
         "after a write error (disk full, read-only folder) recording stops; a new file is tried this often (s)",
         gt=0)] = 30.0

@@ -133,7 +133,8 @@ def scene_update(
     source: str, tracks: TrackFrame, predictions: PredictionFrame | None, history: np.ndarray | None
 ) -> SceneUpdate:
     """Entities of one frame: every tracked person, and for the predicted ones (in the order of
-    ``predictions.persons``, ``history`` (P, O + 1, 2)) their history and best trajectory."""
+    ``predictions.persons``, ``history`` (P, O + 1, 2)) their history and predicted path (the
+    method's single output, else the best trajectory)."""
     ts = stamp(tracks.stamp_s)
     predicted = {}
     if predictions is not None:
@@ -149,7 +150,7 @@ def scene_update(
             if hist is not None:
                 finite = hist[np.isfinite(hist).all(axis=1)]
                 lines.append(LinePrimitive(0, _ORIGIN, 0.05, False, _points(finite), _HISTORY))
-            best = p.trajectories[p.best].points
+            best = p.output if p.output is not None else p.trajectories[p.best].points
             lines.append(
                 LinePrimitive(0, _ORIGIN, 0.1, False, _points([(person.x_m, person.y_m), *best]), _BEST if p.on_map else _OFF_MAP)
             )

@@ -192,6 +192,8 @@ class LaceMap:
         self.has_running_sums_ = True
         self._stale = None
         self._derived = None
+        self._row_version = np.zeros(k, dtype=np.int64)
+        self._full_change = 0
         self.n_seen_ = 0
         self.t_min_ = float("nan")
         self.t_max_ = float("nan")
@@ -241,11 +243,25 @@ class LaceMap:
         only ``rows``; they are recomputed from the running sums when next read, so a stream of
         partial_fit batches pays for them once."""
         k = len(self.cluster_centers_)
+        # Every caller bumps version_ right after: the changed rows carry that version, so
+        # consumers of the tables (the predictor) can update just those (changed_clusters).
+        stamp = getattr(self, "version_", 0) + 1
         if rows is None or getattr(self, "_stale", None) is None or len(self._stale) != k:
             self._stale = np.ones(k, dtype=bool)
             self._derived = None
+            self._full_change = stamp
+            self._row_version = np.full(k, stamp, dtype=np.int64)
         else:
             self._stale[rows] = True
+            self._row_version[rows] = stamp
+
+    def changed_clusters(self, since_version: int) -> np.ndarray | None:
+        """Clusters whose laminar component or KL changed after map version ``since_version``;
+        None when all of them may have (fit, forgetting, growth, loading)."""
+        self._require_fitted()
+        if since_version < getattr(self, "_full_change", 0):
+            return None
+        return np.flatnonzero(self._row_version > since_version)
 
     def _fresh(self, name: str) -> np.ndarray:
         if self._stale is not None and self._stale.any():

@@ -168,6 +168,7 @@ class Service:
         self._entities: list[Any] = []
         self._token = None
         self._publishers: dict[str, Any] = {}
+        self._next_scene: dict[str, float] = {}  # data time of the next scene per source
         self._started = time.monotonic()
         self._stopped = False
 
@@ -382,7 +383,9 @@ class Service:
         if out.message is not None:
             rec.put(self.keys.predictions(source), PREDICTION_SCHEMA, out.encoded or out.message,
                     now, out.index, meta)
-        if self.config.record.scene:
+        rc = self.config.record
+        if rc.scene and frame.stamp_s >= self._next_scene.get(source, 0.0):
+            self._next_scene[source] = frame.stamp_s + 1.0 / rc.scene_max_hz
             msg, hist = out.message, out.history
             rec.put(scene_topic(self.keys), SCENE_SCHEMA, lambda: foxglove.scene_update(source, frame, msg, hist), now, out.index)
 

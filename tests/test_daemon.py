@@ -13,6 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from laced import mapfile
+from laced.config import Config
 from laced.cli import app
 from laced.mcaplog import LogContents, read_log
 from laced.messages import MapSummary, PredictionFrame
@@ -101,7 +102,16 @@ def test_sigterm_leaves_a_readable_mcap_and_a_loadable_snapshot(served):
     assert not contents.truncated
     assert kinds["laced.TrackFrame"] == sum(len(f) for f, _ in served["feeds"].values())
     assert kinds["laced.PredictionFrame"] == served["status"].predictions_out
-    assert kinds["foxglove.SceneUpdate"] == kinds["laced.TrackFrame"] and kinds["laced.MapEvent"] == 1  # the snapshot
+    # One scene per source every 1 / record.scene_max_hz of data time (the frames' stamps).
+    hz = Config().record.scene_max_hz
+    expected = 0
+    for frames, _ in served["feeds"].values():
+        stamps, due = [f.stamp_s for f in frames], 0.0
+        for t in stamps:
+            if t >= due:
+                expected, due = expected + 1, t + 1.0 / hz
+    assert kinds["foxglove.SceneUpdate"] == expected < kinds["laced.TrackFrame"]
+    assert kinds["laced.MapEvent"] == 1  # the snapshot
     (snap,) = d.state_dir.glob("snapshot-*.lace")
     assert mapfile.load(snap).n_clusters_ == 500
     assert "snapshot" in d.log_text() and "stopped" in d.log_text()

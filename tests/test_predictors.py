@@ -134,3 +134,23 @@ def test_weighted_median_and_mode_selection_known_answers():
     np.testing.assert_allclose(select(pred, "mode")[0][0, 0], [0.0, 0.0])
     with pytest.raises(ValueError, match="full protocol"):
         select(pred, "mode", valid=np.zeros((1, 4, 1), dtype=bool))
+
+
+def test_tables_follow_partial_fit_row_by_row(corridor_tracks):
+    """After refinement the predictor updates only the changed clusters' tables; it must sample
+    exactly as a predictor built from scratch on the refined map."""
+    obs = Observations.from_segments(resample(corridor_tracks))
+    model = LaceMap(40, random_state=0).fit(obs[: len(obs) // 2])
+    seg = resample(l_corridor_tracks(n_persons=6, seed=9, t0=3e9))
+    h = History(cut_windows(seg, 3, 10).history, 1.0)
+    kept = LacePredictor(model)
+    kept.predict(h, 10, 4, np.random.default_rng(0))  # tables built
+    later = obs[len(obs) // 2 :]
+    model.partial_fit(later[:50])  # a few clusters change
+    assert 0 < len(model.changed_clusters(model.version_ - 1)) < model.n_clusters_
+    a = kept.predict(h, 10, 4, np.random.default_rng(1))
+    b = LacePredictor(model).predict(h, 10, 4, np.random.default_rng(1))
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.step_log_prob, b.step_log_prob)
+    model.add_clusters([[200.0, 200.0]])
+    assert model.changed_clusters(model.version_ - 1) is None

@@ -98,34 +98,61 @@ class LacePredictor:
                 raise ValueError(f"{name} must be positive or None, got {value}")
 
     def _tables(self):
-        """Sampling tables of the map, rebuilt only when the map changes (online refinement)."""
+        """Sampling tables of the map, kept in step with it: online refinement changes a few
+        clusters per batch, and only their rows are recomputed."""
         m = self.lace_map
-        key = (id(m), m.version_, self.beta_base, self.beta_scale, self.radius_m)
-        if self._tables_version != key:
-            usable = np.flatnonzero(m.usable_)
-            lam = m.laminar_[usable].reshape(len(usable), m.grid.n_states)
-            cdf = np.cumsum(lam, axis=1)
-            cdf /= cdf[:, -1:]
-            # One flat, increasing array: cluster j's CDF is shifted by j, so a single
-            # searchsorted of (j + u) samples every (person, sample) from its own cluster.
-            self._flat_cdf = (cdf + np.arange(len(usable))[:, None]).ravel()
-            with np.errstate(divide="ignore"):
-                self._flat_log_lam = np.log(lam).ravel()
-            # Per flat index (cluster, cell): the cell's direction, and each cluster's last index.
-            self._flat_direction = np.tile(m.grid.cell_direction(np.arange(m.grid.n_states)), len(usable))
-            self._block_last = (np.arange(1, len(usable) + 1) * m.grid.n_states - 1).astype(np.int64)
-            self._beta = self.beta_scale * self.beta_base ** m.kl_[usable]
-            # Refinement changes the tables at every batch but the centres only when clusters
-            # are added or first get data: keep the (costly) lookup grid while they stay.
-            centres_key = (id(m), self.radius_m, len(m.cluster_centers_), usable.tobytes())
-            if getattr(self, "_nearest_key", None) != centres_key:
-                self._nearest = NearestCentre(m.cluster_centers_[usable].reshape(-1, 2), self.radius_m)
-                self._nearest_key = centres_key
-            self._n_states = m.grid.n_states
-            self._label_dtype = np.int16 if len(usable) < 2**15 else np.int64
-            self._grid = m.grid
-            self._tables_version = key
+        static = (id(m), self.beta_base, self.beta_scale, self.radius_m)
+        if self._tables_version == (static, m.version_):
+            return self
+        if self._tables_version is not None and self._tables_version[0] == static:
+            changed = m.changed_clusters(self._tables_version[1])
+            if changed is not None and np.array_equal(m.usable_, self._usable_mask):
+                self._update_rows(self._usable_pos[changed])
+                self._tables_version = (static, m.version_)
+                return self
+        usable = np.flatnonzero(m.usable_)
+        ns = m.grid.n_states
+        self._usable_mask = m.usable_.copy()
+        self._usable_pos = np.full(len(self._usable_mask), -1, dtype=np.int64)
+        self._usable_pos[usable] = np.arange(len(usable))
+        self._usable = usable
+        # One flat, increasing array: cluster j's CDF is shifted by j, so a single
+        # searchsorted of (j + u) samples every (person, sample) from its own cluster.
+        self._flat_cdf = np.empty(len(usable) * ns)
+        self._flat_log_lam = np.empty(len(usable) * ns)
+        self._beta = np.empty(len(usable))
+        self._update_rows(np.arange(len(usable)))
+        # Per flat index (cluster, cell): the cell's direction, and each cluster's last index.
+        self._flat_direction = np.tile(m.grid.cell_direction(np.arange(ns)), len(usable))
+        self._block_last = (np.arange(1, len(usable) + 1) * ns - 1).astype(np.int64)
+        # The centres change only when clusters are added or first get data: keep the (costly)
+        # lookup grid while they stay.
+        centres_key = (id(m), self.radius_m, len(m.cluster_centers_), usable.tobytes())
+        if getattr(self, "_nearest_key", None) != centres_key:
+            self._nearest = NearestCentre(m.cluster_centers_[usable].reshape(-1, 2), self.radius_m)
+            self._nearest_key = centres_key
+        self._n_states = ns
+        self._label_dtype = np.int16 if len(usable) < 2**15 else np.int64
+        self._grid = m.grid
+        self._tables_version = (static, m.version_)
         return self
+
+    def _update_rows(self, rows: np.ndarray) -> None:
+        """Recompute the tables of usable clusters ``rows`` (positions among the usable ones)."""
+        rows = rows[rows >= 0]
+        if rows.size == 0:
+            return
+        m = self.lace_map
+        ns = m.grid.n_states
+        clusters = self._usable[rows]
+        lam = m.laminar_[clusters].reshape(len(rows), ns)
+        cdf = np.cumsum(lam, axis=1)
+        cdf /= cdf[:, -1:]
+        flat = (rows[:, None] * ns + np.arange(ns)[None, :]).ravel()
+        self._flat_cdf[flat] = (cdf + rows[:, None]).ravel()
+        with np.errstate(divide="ignore"):
+            self._flat_log_lam[flat] = np.log(lam).ravel()
+        self._beta[rows] = self.beta_scale * self.beta_base ** m.kl_[clusters]
 
     def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator) -> Prediction:
         check_request(history, horizon_steps, n_samples)
