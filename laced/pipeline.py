@@ -179,7 +179,7 @@ class Pipeline:
         finite = np.where(np.isfinite(score), score, -1e300)
         w = np.exp(finite - finite[:, :1])
         prob = w / w.sum(axis=1, keepdims=True)
-        points = np.round(np.take_along_axis(pred.positions[:, :k], rank[:, :, None, None], axis=1), POINT_DECIMALS).tolist()
+        points = np.round(pred.positions[np.arange(len(rank))[:, None], rank], POINT_DECIMALS).tolist()
         score_l = np.round(finite, 6).tolist()
         prob_l = np.round(prob, 6).tolist()
         kl_l = [None if not np.isfinite(v) else round(float(v), 6) for v in kl]

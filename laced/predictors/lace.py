@@ -30,7 +30,7 @@ PAPER_SETTINGS = {
 
 
 # Walkers per step from which sorting the sampling keys by cluster pays off (measured on ATC).
-SORT_FROM = 1024
+SORT_FROM = 4096
 
 
 class LacePredictor:
