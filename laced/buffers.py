@@ -209,20 +209,22 @@ class TrackBuffers:
         if p == 0:
             return np.zeros((0, self.obs_steps + 1, 2))
         n = self._ring_n[s]
-        order = (self._ring_head[s][:, None] - n[:, None] + np.arange(r)[None, :]) % r
-        valid = np.arange(r)[None, :] < n[:, None]
-        ts = np.where(valid, np.take_along_axis(self._ring_t[s], order, axis=1), np.inf)  # (P, R) ascending
-        xs = np.take_along_axis(self._ring_xy[s], order[..., None], axis=1)
+        # Only the newest max(n) ring entries hold samples: a tracker slower than the highest
+        # accepted rate leaves the rest of the ring unused, and it is not searched.
+        m = np.arange(int(n.max()))
+        order = (self._ring_head[s][:, None] - n[:, None] + m[None, :]) % r
+        valid = m[None, :] < n[:, None]
+        rows = np.arange(p)[:, None]
+        ts = np.where(valid, self._ring_t[s[:, None], order], np.inf)  # (P, M) ascending
+        xs = self._ring_xy[s[:, None], order]
         # Samples at or before each query time; 0 means the query is before the kept track.
         i = (ts[:, None, :] <= q[None, :, None]).sum(axis=2)  # (P, Q)
         known = i > 0
         a = np.maximum(i - 1, 0)
         b = np.minimum(i, n[:, None] - 1)
-        ta = np.take_along_axis(ts, a, axis=1)
-        tb = np.take_along_axis(ts, b, axis=1)
+        ta, tb = ts[rows, a], ts[rows, b]
         span = tb - ta
         frac = np.divide(q[None, :] - ta, span, out=np.zeros_like(span), where=span > 0)
-        rows = np.arange(p)[:, None]
         xa, xb = xs[rows, a], xs[rows, b]
         out = xa + frac[..., None] * (xb - xa)
         out[~known] = np.nan

@@ -29,6 +29,7 @@ class NearestCentre:
         self._cx = np.append(centres[:, 0], np.inf)
         self._cy = np.append(centres[:, 1], np.inf)
         self.radius_m = float(radius_m)
+        self._reach2 = _largest_square_within(self.radius_m)
         self._tree = cKDTree(centres) if len(centres) else None
         if self._tree is None:
             return
@@ -62,6 +63,7 @@ class NearestCentre:
         count = np.where(off, 1, possible[:, :CANDIDATES].sum(axis=1))
         # Keep only as many columns as the busiest cell needs: fewer gathers per query.
         self._table = np.ascontiguousarray(table[:, : max(int(count.max()), 1)], dtype=np.int32)
+        self._first = self._table[:, 0].astype(np.int64)  # the answer in most cells, contiguous
         self._several = count > 1
         self._fallback = (possible[:, CANDIDATES] & ~off) if k > CANDIDATES else np.zeros(len(grid), dtype=bool)
         self._any_fallback = bool(self._fallback.any())
@@ -75,26 +77,37 @@ class NearestCentre:
         No validation (hot path); the index is meaningless where the second array is False.
         Points off the grid are clamped to its border cells: those lie beyond the reach of every
         centre, and the exact distance test below turns such points away whatever the cell's
-        candidates. Column-wise arithmetic: reductions over a length-2 axis are slow in numpy.
+        candidates. Column-wise arithmetic: reductions over a length-2 axis are slow in numpy;
+        array methods rather than numpy functions: their wrappers cost as much as the work here.
         """
         n = len(xy)
         if self._tree is None:
             return np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool)
         x, y = xy[:, 0], xy[:, 1]
         g = ((xy - self._lo) * self._inv_cell).astype(np.int64)
-        np.clip(g, 0, self._shape - 1, out=g)
+        np.minimum(np.maximum(g, 0, out=g), self._shape - 1, out=g)  # np.clip is slower here
         flat = g[:, 0] * self._shape[1] + g[:, 1]
         # Most cells have a single possible nearest centre: a lookup; the others compare theirs.
-        nearest = self._table[flat, 0].astype(np.int64)
-        several = np.flatnonzero(self._several[flat])
+        nearest = self._first[flat]
+        several = self._several[flat].nonzero()[0]
         if several.size:
             cand = self._table[flat[several]]  # (M, C)
             d2 = (self._cx[cand] - x[several, None]) ** 2 + (self._cy[cand] - y[several, None]) ** 2
-            nearest[several] = cand[np.arange(len(several)), np.argmin(d2, axis=1)]
+            nearest[several] = cand[np.arange(len(several)), d2.argmin(axis=1)]
         if self._any_fallback:
-            slow = np.flatnonzero(self._fallback[flat])
+            slow = self._fallback[flat].nonzero()[0]
             if slow.size:
                 nearest[slow] = self._tree.query(xy[slow], k=1)[1]
-        # The distance itself, not its square, is compared: the same rounding as the tree's.
-        dist = np.sqrt((self._cx[nearest] - x) ** 2 + (self._cy[nearest] - y) ** 2)
-        return nearest, dist <= self.radius_m
+        d2 = (self._cx[nearest] - x) ** 2 + (self._cy[nearest] - y) ** 2
+        return nearest, d2 <= self._reach2
+
+
+def _largest_square_within(r: float) -> float:
+    """The largest double d2 with sqrt(d2) <= r. sqrt is correctly rounded and monotone, so
+    ``d2 <= this`` decides exactly as ``sqrt(d2) <= r`` (the tree's rounding) without the sqrt."""
+    d2 = r * r
+    while np.sqrt(np.nextafter(d2, np.inf)) <= r:
+        d2 = np.nextafter(d2, np.inf)
+    while np.sqrt(d2) > r:
+        d2 = np.nextafter(d2, -np.inf)
+    return float(d2)

@@ -175,18 +175,20 @@ class Pipeline:
         k = min(self.config.predict.samples, pred.n_samples)
         score = pred.log_prob[:, :k]  # (P, k)
         rank = np.argsort(-score, axis=1, kind="stable")
-        score = np.take_along_axis(score, rank, axis=1)
+        rows = np.arange(len(rank))[:, None]
+        score = score[rows, rank]
         finite = np.where(np.isfinite(score), score, -1e300)
         w = np.exp(finite - finite[:, :1])
         prob = w / w.sum(axis=1, keepdims=True)
-        points = np.round(pred.positions[np.arange(len(rank))[:, None], rank], POINT_DECIMALS).tolist()
+        points = np.round(pred.positions[rows, rank], POINT_DECIMALS).tolist()
         score_l = np.round(finite, 6).tolist()
         prob_l = np.round(prob, 6).tolist()
-        kl_l = [None if not np.isfinite(v) else round(float(v), 6) for v in kl]
+        kl_l = [v if ok else None for v, ok in zip(np.round(kl, 6).tolist(), np.isfinite(kl).tolist())]
+        on_l = on_map.tolist()
         persons = [
             PersonPrediction(
                 id=pid,
-                on_map=bool(on_map[i]),
+                on_map=on_l[i],
                 laminar_dominance=kl_l[i],
                 best=0,
                 trajectories=[

@@ -46,6 +46,12 @@ def select(
         raise ValueError(f"temperature must be positive, got {temperature}")
     pos = pred.positions
     p, s, t, _ = pos.shape
+    if mode == "weighted" and valid is None:
+        # The general branch below with every sample valid, minus the masking (the daemon's
+        # path; the same arithmetic, so the same numbers).
+        score = pred.log_prob
+        weight = np.exp((score - score.max(axis=1, keepdims=True)) / temperature)[:, :, None]  # (P, S, 1)
+        return (weight[..., None] * pos).sum(axis=1) / weight.sum(axis=1)[..., None], np.ones((p, t), dtype=bool)
     if valid is None:
         valid = np.ones((p, s, t), dtype=bool)
     rows = np.arange(p)

@@ -26,6 +26,7 @@ import tempfile
 import threading
 import time
 from collections import Counter, deque
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -128,6 +129,19 @@ def _name_native_thread(name: str) -> None:
             ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
         except (OSError, AttributeError):
             pass
+
+
+@contextmanager
+def _collector_paused():
+    """No cyclic collection while a frame is handled. A frame's prediction message is thousands
+    of small lists, alive until it is published; young collections among them cost about a
+    millisecond a frame at 50 persons (a fifth of the latency). Reference counting frees them
+    when the frame is done, so they never reach the collector."""
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
 
 
 def _percentiles(values) -> LatencyStats:
@@ -309,7 +323,8 @@ class Service:
                 return
             try:
                 if isinstance(item, _Frame):
-                    self._handle_frame(item)
+                    with _collector_paused():
+                        self._handle_frame(item)
                 elif isinstance(item, _Query):
                     self._answer(item)
                 now = time.monotonic()

@@ -22,3 +22,14 @@ def test_nearest_centre_without_centres_is_off_the_map():
     assert not hit.any() and nearest.shape == (4,)
     with pytest.raises(ValueError, match="radius_m"):
         NearestCentre(np.zeros((1, 2)), 0.0)
+
+
+@pytest.mark.parametrize("r", [1.0, 0.3, 2.0, 1e-3, 7.77])
+def test_reach_is_decided_exactly_as_the_distance_would_be(r):
+    """Points at, just inside and just outside the reach along awkward directions."""
+    rng = np.random.default_rng(1)
+    angle = rng.uniform(0, 2 * np.pi, 2000)
+    d = r * np.array([1.0, np.nextafter(1.0, 0), np.nextafter(1.0, 2)])[rng.integers(0, 3, 2000)]
+    xy = np.column_stack([d * np.cos(angle), d * np.sin(angle)])
+    nearest, hit = NearestCentre(np.zeros((1, 2)), r).query(xy)
+    np.testing.assert_array_equal(hit, np.sqrt(xy[:, 0] ** 2 + xy[:, 1] ** 2) <= r)

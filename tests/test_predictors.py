@@ -4,7 +4,7 @@ import pytest
 from laced.evaluation import EvalConfig, evaluate, prepare_windows
 from laced.lace_map import LaceMap
 from laced.observations import Observations
-from laced.predictors import OFF_MAP_LOG_PROB, CvmPredictor, History, LacePredictor
+from laced.predictors import OFF_MAP_LOG_PROB, CvmPredictor, History, LacePredictor, Prediction
 from laced.selection import select
 from laced.tracks import resample
 from laced.windows import cut_windows
@@ -154,3 +154,28 @@ def test_tables_follow_partial_fit_row_by_row(corridor_tracks):
     np.testing.assert_array_equal(a.step_log_prob, b.step_log_prob)
     model.add_clusters([[200.0, 200.0]])
     assert model.changed_clusters(model.version_ - 1) is None
+
+
+@pytest.mark.parametrize("n", [300, 20_000])  # the daemon's batches and the sorted large ones
+def test_guide_table_draws_exactly_what_the_binary_search_draws(corridor_map, n):
+    """The guide table is a shortcut, not an approximation: every draw, including u within
+    rounding of 1 and cells of zero mass, is the cell the search over the flat CDF gives."""
+    p = LacePredictor(corridor_map)
+    p.predict(History(np.array([[[0.0, 0.0], [1.0, 0.0]]]), 1.0), 1, 1, np.random.default_rng(0))
+    t = p._tables()
+    rng = np.random.default_rng(3)
+    c = rng.integers(0, len(t._usable), n)
+    u = rng.random(n)
+    u[:5] = [0.0, 1.0 - 2.0**-53, 1.0 - 2.0**-40, 0.5, 2.0**-30]
+    expected = np.minimum(np.searchsorted(t._flat_cdf, c + u, side="right"), t._block_last[c])
+    np.testing.assert_array_equal(t._draw_cells(c, u), expected)
+
+
+def test_weighted_selection_without_a_mask_is_the_masked_one_with_all_valid():
+    rng = np.random.default_rng(0)
+    pred = Prediction(positions=rng.normal(size=(30, 7, 20, 2)), step_log_prob=rng.normal(size=(30, 7, 20)) * 3,
+                      on_map=np.ones((30, 7, 20), dtype=bool))
+    fast = select(pred, "weighted", None, 30.0)
+    masked = select(pred, "weighted", np.ones((30, 7, 20), dtype=bool), 30.0)
+    np.testing.assert_array_equal(fast[0], masked[0])
+    np.testing.assert_array_equal(fast[1], masked[1])

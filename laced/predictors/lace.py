@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from laced.geometry import wrap_angle
+from laced.geometry import TWO_PI
 from laced.lace_map import LaceMap
 from laced.nearest import NearestCentre
 from laced.observations import SPEED_ESTIMATES, observed_motion, observed_turn_rate
@@ -31,6 +31,9 @@ PAPER_SETTINGS = {
 
 # Walkers per step from which sorting the sampling keys by cluster pays off (measured on ATC).
 SORT_FROM = 4096
+# Buckets of the guide table per cluster (a power of two, so bucket edges are exact): on ATC
+# about 6 % of draws fall in a bucket that spans a cell boundary and need the binary search.
+GUIDE_BUCKETS = 4096
 
 
 class LacePredictor:
@@ -120,10 +123,14 @@ class LacePredictor:
         # searchsorted of (j + u) samples every (person, sample) from its own cluster.
         self._flat_cdf = np.empty(len(usable) * ns)
         self._flat_log_lam = np.empty(len(usable) * ns)
-        self._beta = np.empty(len(usable))
+        self._guide = np.empty(len(usable) * GUIDE_BUCKETS, dtype=np.int32 if len(usable) * ns < 2**31 else np.int64)
+        self._neg_beta = np.empty(len(usable))
         self._update_rows(np.arange(len(usable)))
-        # Per flat index (cluster, cell): the cell's direction, and each cluster's last index.
-        self._flat_direction = np.tile(m.grid.cell_direction(np.arange(ns)), len(usable))
+        # A cell's direction depends on the cell alone: one small table that stays in cache,
+        # indexed by flat - c * ns (a lookup in a per-flat-index copy misses the cache once per
+        # walker and step when the daemon wakes up for a frame).
+        self._cell_direction = m.grid.cell_direction(np.arange(ns))
+        # Each cluster's last flat index.
         self._block_last = (np.arange(1, len(usable) + 1) * ns - 1).astype(np.int64)
         # The centres change only when clusters are added or first get data: keep the (costly)
         # lookup grid while they stay.
@@ -152,7 +159,15 @@ class LacePredictor:
         self._flat_cdf[flat] = (cdf + rows[:, None]).ravel()
         with np.errstate(divide="ignore"):
             self._flat_log_lam[flat] = np.log(lam).ravel()
-        self._beta[rows] = self.beta_scale * self.beta_base ** m.kl_[clusters]
+        self._neg_beta[rows] = -self.beta_scale * self.beta_base ** m.kl_[clusters]
+        # Guide table: the flat index the search gives at each bucket edge c + b / B. A draw
+        # c + u with u in bucket b lands between the indices of its two edges (rounding is
+        # monotone and the edges are exact), so where they agree that index is the answer;
+        # buckets whose edges disagree hold -1 and are searched.
+        edges = rows[:, None] + np.arange(GUIDE_BUCKETS + 1)[None, :] / GUIDE_BUCKETS
+        found = np.searchsorted(self._flat_cdf, edges.ravel(), side="right").reshape(edges.shape)
+        at = (rows[:, None] * GUIDE_BUCKETS + np.arange(GUIDE_BUCKETS)[None, :]).ravel()
+        self._guide[at] = np.where(found[:, 1:] == found[:, :-1], found[:, :-1], -1).ravel()
 
     def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator) -> Prediction:
         check_request(history, horizon_steps, n_samples)
@@ -168,7 +183,7 @@ class LacePredictor:
         walker = np.flatnonzero(~(speed < self.stand_speed_m_s))
         positions = np.broadcast_to(history.current[:, None, None, :], (p, s, h, 2)).copy()
         step_log_prob = np.zeros((p, s, h))
-        _, here = t._nearest.query(history.current)
+        near, here = t._nearest.query(history.current)
         on_map = np.broadcast_to(here[:, None, None], (p, s, h)).copy()
         if walker.size:
             pw = len(walker)
@@ -181,16 +196,39 @@ class LacePredictor:
                 h,
                 dt,
                 rng,
+                (np.repeat(near[walker], s), np.repeat(here[walker], s)),
             )
             positions[walker] = out.transpose(1, 0, 2).reshape(pw, s, h, 2)
             step_log_prob[walker] = logp.T.reshape(pw, s, h)
             on_map[walker] = on.T.reshape(pw, s, h)
         return Prediction(positions=positions, step_log_prob=step_log_prob, on_map=on_map)
 
-    def _walk(self, t, pos, w, v, turn, h, dt, rng):
+    def _draw_cells(self, c: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Flat index of the cell drawn by u (N,) in [0, 1) from each cluster c's CDF: exactly
+        searchsorted(flat_cdf, c + u), by the guide table where it decides alone."""
+        at = c * GUIDE_BUCKETS
+        at += (u * GUIDE_BUCKETS).astype(np.int64)
+        flat = self._guide[at]
+        open_ = (flat < 0).nonzero()[0]  # methods, not np functions: small arrays, hot path
+        if open_.size:
+            co = c[open_]
+            key = co + u[open_]
+            if co.size >= SORT_FROM:
+                # searchsorted is several times faster on keys grouped by cluster (each group
+                # then searches its own, cached, CDF); a stable sort of small ints is a radix sort.
+                order = np.argsort(co.astype(self._label_dtype), kind="stable")
+                found = np.empty_like(co)
+                found[order] = self._flat_cdf.searchsorted(key[order], side="right")
+            else:
+                found = self._flat_cdf.searchsorted(key, side="right")
+            # A draw of u within rounding of 1 could step into the next cluster's block.
+            flat[open_] = np.minimum(found, self._block_last[co])
+        return flat
+
+    def _walk(self, t, pos, w, v, turn, h, dt, rng, start):
         """Simulate N walking samples for h steps: positions (h, N, 2), step log-probabilities
         (h, N), on-map flags (h, N). No validation (hot path); pos (N, 2), w, v, turn (N,) (turn
-        in rad per step, or None)."""
+        in rad per step, or None); start: the nearest-centre answer for pos, known already."""
         n = len(pos)
         relax = 0.0 if self.speed_relax_s is None else 1.0 - np.exp(-dt / self.speed_relax_s)
         fade = 0.0 if self.turn_half_life_s is None else 0.5 ** (dt / self.turn_half_life_s)
@@ -198,11 +236,12 @@ class LacePredictor:
         logp = np.empty((h, n))
         on = np.empty((h, n), dtype=bool)
         ns = t._n_states
+        step_m = (v * dt)[:, None]
         for k in range(h):
             if turn is not None:
                 turn = turn * fade
                 w = w + turn
-            cl, hit = t._nearest.query(pos)
+            cl, hit = start if k == 0 else t._nearest.query(pos)
             on[k] = hit
             lp = logp[k]
             if hit.all():
@@ -213,36 +252,32 @@ class LacePredictor:
                 c = cl[hit]
                 w_hit = w[hit]
             if c.size:
-                key = c + rng.random(c.size)
-                if c.size >= SORT_FROM:
-                    # searchsorted is several times faster on keys grouped by cluster (each group
-                    # then searches its own, cached, CDF); a stable sort of small ints is a radix
-                    # sort. Small batches (the daemon's frames) are faster unsorted.
-                    order = np.argsort(c.astype(t._label_dtype), kind="stable")
-                    flat = np.empty_like(c)
-                    flat[order] = np.searchsorted(t._flat_cdf, key[order], side="right")
-                else:
-                    flat = np.searchsorted(t._flat_cdf, key, side="right")
-                # A draw of u within rounding of 1 could step into the next cluster's block.
-                np.minimum(flat, t._block_last[c], out=flat)
-                delta = wrap_angle(t._flat_direction[flat] - w_hit)
-                w_hit = w_hit + delta * np.exp(-t._beta[c] * (delta * delta))
+                flat = t._draw_cells(c, rng.random(c.size))
+                cell = flat - c * ns
+                # wrap_angle, in place: every array operation counts at the daemon's batch sizes
+                delta = t._cell_direction[cell]
+                delta -= w_hit
+                delta += np.pi
+                np.remainder(delta, TWO_PI, out=delta)
+                delta -= np.pi
+                w_hit = w_hit + delta * np.exp(t._neg_beta[c] * (delta * delta))
                 if c is cl:
                     w = w_hit
-                    lp[:] = t._flat_log_lam[flat]
+                    np.take(t._flat_log_lam, flat, out=lp)
                 else:
                     w[hit] = w_hit
                     lp[hit] = t._flat_log_lam[flat]
                 if relax:
-                    v_cell = t._grid.cell_speed(flat - c * ns)
+                    v_cell = t._grid.cell_speed(cell)
                     if c is cl:
                         v = v + relax * (v_cell - v)
                     else:
                         v[hit] += relax * (v_cell - v[hit])
+                    step_m = (v * dt)[:, None]
             step = out[k]
             np.cos(w, out=step[:, 0])
             np.sin(w, out=step[:, 1])
-            step *= (v * dt)[:, None]
+            step *= step_m
             step += pos
             pos = step
         return out, logp, on
