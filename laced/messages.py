@@ -28,7 +28,12 @@ class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """Base of every wire message."""
 
 
-class PersonObservation(Message):
+# The per-person messages (hundreds per frame) are not tracked by the cyclic collector
+# (``gc=False``): they hold only scalars, strings and lists of numbers, so they can never be
+# part of a reference cycle.
+
+
+class PersonObservation(Message, gc=False):
     """One tracked person in a TrackFrame. ``id`` may be sent as an integer; it is normalised
     to its decimal string, so 7 and "7" are the same person."""
 
@@ -51,7 +56,7 @@ class TrackFrame(Message):
     frame_id: FrameId = "map"
 
 
-class Trajectory(Message):
+class Trajectory(Message, gc=False):
     """One sampled future: points at stamp_s + k dt for k = 1..horizon."""
 
     points: list[tuple[float, float]]
@@ -59,7 +64,7 @@ class Trajectory(Message):
     probability: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 
 
-class PersonPrediction(Message):
+class PersonPrediction(Message, gc=False):
     """One person's futures: ``trajectories`` ranked by score (``best`` is the index of the most
     likely, always 0 from laced), and ``output``, the method's single trajectory (the frame's
     ``select`` rule, e.g. the score-weighted mean of the samples: what `laced eval` scores as

@@ -26,7 +26,6 @@ import tempfile
 import threading
 import time
 from collections import Counter, deque
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,8 +51,9 @@ log = logging.getLogger(__name__)
 
 SNAPSHOT_GLOB = "snapshot-*.lace"
 GIL_SWITCH_S = 0.0005
-# A prediction frame allocates thousands of small lists; collect young objects less often.
-GC_YOUNG_THRESHOLD = 20_000
+# The worker runs the cyclic collector itself, between frames (see Service.start).
+COLLECT_S = 1.0  # young and middle generations
+COLLECT_FULL_S = 60.0  # everything not frozen at start
 STOP_TIMEOUT_S = 1.5  # of the 2 s a service manager waits after SIGTERM
 _QUERY_SLOTS = 64  # inbox room kept for queries beyond limits.queue_frames
 WAKE_S = 0.2  # the worker's longest sleep on an empty inbox (shorter under a short watchdog)
@@ -129,19 +129,6 @@ def _name_native_thread(name: str) -> None:
             ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
         except (OSError, AttributeError):
             pass
-
-
-@contextmanager
-def _collector_paused():
-    """No cyclic collection while a frame is handled. A frame's prediction message is thousands
-    of small lists, alive until it is published; young collections among them cost about a
-    millisecond a frame at 50 persons (a fifth of the latency). Reference counting frees them
-    when the frame is done, so they never reach the collector."""
-    gc.disable()
-    try:
-        yield
-    finally:
-        gc.enable()
 
 
 def _percentiles(values) -> LatencyStats:
@@ -229,11 +216,16 @@ class Service:
             k.predictions_all, "on" if self.pipeline.learning else "off", self.pipeline.method,
         )
         self._next_snapshot = time.monotonic() + cfg.snapshot.interval_s
-        # Long-lived objects (modules, the maps) leave the collector's view: a full collection
-        # over them would stall a frame by tens of milliseconds. Threads hand over the GIL more
-        # often than the 5 ms default so the recorder never holds up a frame for long.
+        # The cyclic collector runs only when the worker calls it, between frames. A prediction
+        # message is thousands of small lists (60,000 at 500 persons), alive until published or,
+        # for the recorder, written; automatic young collections among them cost a millisecond a
+        # frame at 50 persons and several at 500, from whichever thread allocated. Reference
+        # counting frees nearly all garbage here anyway. Long-lived objects (modules, the maps)
+        # leave the collector's view: a full collection over them would take tens of ms.
+        # Threads hand over the GIL more often than the 5 ms default so the recorder never
+        # holds up a frame for long.
+        gc.disable()
         gc.freeze()
-        gc.set_threshold(GC_YOUNG_THRESHOLD, *gc.get_threshold()[1:])
         sys.setswitchinterval(GIL_SWITCH_S)
         self.notifier.ready(self.status_line())
         return self
@@ -314,6 +306,7 @@ class Service:
     def _work(self) -> None:
         _name_native_thread("laced-worker")
         next_ping = next_status = next_idle = 0.0
+        next_collect, next_full = time.monotonic() + COLLECT_S, time.monotonic() + COLLECT_FULL_S
         while True:
             try:
                 item = self._inbox.get(timeout=self._wake_s)
@@ -323,8 +316,7 @@ class Service:
                 return
             try:
                 if isinstance(item, _Frame):
-                    with _collector_paused():
-                        self._handle_frame(item)
+                    self._handle_frame(item)
                 elif isinstance(item, _Query):
                     self._answer(item)
                 now = time.monotonic()
@@ -334,6 +326,11 @@ class Service:
                 if now >= next_idle:
                     self._forget_idle_sources()
                     next_idle = now + IDLE_CHECK_S
+                if now >= next_collect and self._inbox.empty():
+                    full = now >= next_full
+                    gc.collect(2 if full else 1)
+                    next_collect = now + COLLECT_S
+                    next_full = now + COLLECT_FULL_S if full else next_full
             except Exception:
                 if self.rejections.add("internal_error", f"{getattr(item, 'key', 'query')}: see the traceback"):
                     log.exception("worker error")

@@ -179,3 +179,20 @@ def test_weighted_selection_without_a_mask_is_the_masked_one_with_all_valid():
     masked = select(pred, "weighted", np.ones((30, 7, 20), dtype=bool), 30.0)
     np.testing.assert_array_equal(fast[0], masked[0])
     np.testing.assert_array_equal(fast[1], masked[1])
+
+
+def test_guide_table_is_the_search_at_every_bucket_edge(corridor_map):
+    """Built by counting, not searching: every bucket the search at its two edges decides holds
+    that answer, every other bucket is marked open."""
+    from laced.predictors.lace import GUIDE_BUCKETS
+
+    p = LacePredictor(corridor_map)
+    p.predict(History(np.array([[[0.0, 0.0], [1.0, 0.0]]]), 1.0), 1, 1, np.random.default_rng(0))
+    t = p._tables()
+    k = len(t._usable)
+    edges = np.arange(k)[:, None] + np.arange(GUIDE_BUCKETS + 1)[None, :] / GUIDE_BUCKETS
+    found = np.searchsorted(t._flat_cdf, edges.ravel(), side="right").reshape(edges.shape)
+    decided = found[:, 1:] == found[:, :-1]
+    guide = t._guide
+    np.testing.assert_array_equal(guide >= 0, decided)
+    np.testing.assert_array_equal(guide[decided], found[:, :-1][decided])

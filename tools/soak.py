@@ -45,7 +45,7 @@ class _Stamp(msgspec.Struct):
 
 
 # ---------------------------------------------------------------------------- publisher process
-def publish(endpoint: str, persons: int, rate_hz: float, seconds: float, seed: int) -> None:
+def publish(endpoint: str, persons: int, rate_hz: float, seconds: float, seed: int, msgpack: bool = False) -> None:
     """The tracker: frames at rate_hz until ``seconds`` pass; prints what it sent as JSON."""
     rng = np.random.default_rng(seed)
     walkers = Walkers(persons, seed)
@@ -56,7 +56,8 @@ def publish(endpoint: str, persons: int, rate_hz: float, seconds: float, seed: i
     while not pub.matching_status.matching:
         time.sleep(0.05)
     time.sleep(0.5)
-    enc = msgspec.json.Encoder()
+    enc = msgspec.msgpack.Encoder() if msgpack else msgspec.json.Encoder()
+    encoding = "application/msgpack" if msgpack else "application/json"
     dt = 1.0 / rate_hz
     start = time.monotonic()
     n, late = 0, []
@@ -74,7 +75,7 @@ def publish(endpoint: str, persons: int, rate_hz: float, seconds: float, seed: i
             xy[i] = rng.uniform(AREA[0], AREA[1]), rng.uniform(AREA[2], AREA[3])
             leave_at[i] = k_t + rng.uniform(10, 40)
         persons_ = [{"id": pid, "x_m": round(float(x), 3), "y_m": round(float(y), 3)} for pid, (x, y) in zip(walkers.ids, xy)]
-        pub.put(enc.encode({"stamp_s": time.time(), "persons": persons_}), encoding="application/json")
+        pub.put(enc.encode({"stamp_s": time.time(), "persons": persons_}), encoding=encoding)
         n += 1
     session.close()
     print(json.dumps({"frames_sent": n, "distinct_ids": next_id, "late_frames": len(late),
@@ -87,7 +88,7 @@ def _pct(values, q) -> float | None:
 
 
 def soak(persons: int, rate_hz: float, minutes: float, interval_s: float, keep: Path | None, seed: int,
-         settings: list[str] = ()) -> dict:
+         settings: list[str] = (), msgpack: bool = False) -> dict:
     seconds = minutes * 60.0
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys()
@@ -100,11 +101,13 @@ def soak(persons: int, rate_hz: float, minutes: float, interval_s: float, keep: 
          "--record", str(tmp / "rec"), *(a for kv in settings for a in ("--set", kv))], stdout=log, stderr=subprocess.STDOUT)
     session = open_session(client_settings(endpoint), retry_s=30.0, alive=lambda: daemon.poll() is None)
     rows, e2e, lock = [], [], threading.Lock()
+    # The daemon answers in the encoding of the tracks (predict.encoding = auto).
+    decode = (msgspec.msgpack.Decoder if msgpack else msgspec.json.Decoder)(_Stamp).decode
     received = [0]
 
     def on_prediction(sample) -> None:
         now = time.time()
-        stamp = msgspec.json.decode(sample.payload.to_bytes(), type=_Stamp).stamp_s
+        stamp = decode(sample.payload.to_bytes()).stamp_s
         with lock:
             e2e.append((now - stamp) * 1e3)
             received[0] += 1
@@ -115,7 +118,8 @@ def soak(persons: int, rate_hz: float, minutes: float, interval_s: float, keep: 
         proc = psutil.Process(daemon.pid)
         sub = session.declare_subscriber(keys.predictions(SOURCE), on_prediction)
         publisher = subprocess.Popen([sys.executable, __file__, "--publisher", endpoint, "--persons", str(persons),
-                                      "--rate", str(rate_hz), "--seconds", str(seconds), "--seed", str(seed)],
+                                      "--rate", str(rate_hz), "--seconds", str(seconds), "--seed", str(seed),
+                                      *(["--msgpack"] if msgpack else [])],
                                      stdout=subprocess.PIPE, text=True)
         print(f"soak: {persons} persons at {rate_hz:g} Hz for {minutes:g} min; daemon log {tmp / 'serve.log'}", flush=True)
         print(f"{'t_s':>6} {'in':>7} {'out':>7} {'drop':>5} {'rej':>5} {'e2e p50':>8} {'p90':>6} {'p99':>6} {'max':>6}"
@@ -161,7 +165,8 @@ def soak(persons: int, rate_hz: float, minutes: float, interval_s: float, keep: 
     base = next((r["rss_mb"] for r in rows if r["t_s"] >= WARMUP_S), rows[-1]["rss_mb"])
     result = {
         "setup": f"{persons} persons at {rate_hz:g} Hz for {minutes:g} min, laced serve (default map and method, learning "
-                 "and recording on), publisher and subscriber in separate processes, loopback",
+                 f"and recording on), publisher and subscriber in separate processes, loopback, "
+                 f"{'msgpack' if msgpack else 'JSON'} on the wire",
         "settings": list(settings),
         "publisher": sent,
         "frames_in": final.frames_in, "frames_accepted": final.frames_accepted, "predictions_out": final.predictions_out,
@@ -194,14 +199,15 @@ def main() -> int:
     ap.add_argument("--keep", type=Path, help="keep the daemon's log, snapshots and recordings here")
     ap.add_argument("--set", dest="settings", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a setting of laced serve (repeatable), e.g. record.scene=false")
+    ap.add_argument("--msgpack", action="store_true", help="tracks and predictions in msgpack instead of JSON")
     ap.add_argument("--json", type=Path, help="write the figures here")
     ap.add_argument("--publisher", metavar="ENDPOINT", help=argparse.SUPPRESS)
     ap.add_argument("--seconds", type=float, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.publisher:
-        publish(args.publisher, args.persons, args.rate, args.seconds, args.seed)
+        publish(args.publisher, args.persons, args.rate, args.seconds, args.seed, args.msgpack)
         return 0
-    result = soak(args.persons, args.rate, args.minutes, args.interval, args.keep, args.seed, args.settings)
+    result = soak(args.persons, args.rate, args.minutes, args.interval, args.keep, args.seed, args.settings, args.msgpack)
     summary = {k: v for k, v in result.items() if k != "rows"}
     print(json.dumps(summary, indent=1))
     if args.json:

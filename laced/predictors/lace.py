@@ -32,8 +32,9 @@ PAPER_SETTINGS = {
 # Walkers per step from which sorting the sampling keys by cluster pays off (measured on ATC).
 SORT_FROM = 4096
 # Buckets of the guide table per cluster (a power of two, so bucket edges are exact): on ATC
-# about 6 % of draws fall in a bucket that spans a cell boundary and need the binary search.
-GUIDE_BUCKETS = 4096
+# about 12 % of draws fall in a bucket that spans a cell boundary and need the binary search.
+# More buckets: fewer searches, but a larger table to rebuild rows of after each refinement.
+GUIDE_BUCKETS = 2048
 
 
 class LacePredictor:
@@ -123,7 +124,7 @@ class LacePredictor:
         # searchsorted of (j + u) samples every (person, sample) from its own cluster.
         self._flat_cdf = np.empty(len(usable) * ns)
         self._flat_log_lam = np.empty(len(usable) * ns)
-        self._guide = np.empty(len(usable) * GUIDE_BUCKETS, dtype=np.int32 if len(usable) * ns < 2**31 else np.int64)
+        self._guide = np.empty((len(usable), GUIDE_BUCKETS), dtype=np.int32 if len(usable) * ns < 2**31 else np.int64)
         self._neg_beta = np.empty(len(usable))
         self._update_rows(np.arange(len(usable)))
         # A cell's direction depends on the cell alone: one small table that stays in cache,
@@ -160,14 +161,20 @@ class LacePredictor:
         with np.errstate(divide="ignore"):
             self._flat_log_lam[flat] = np.log(lam).ravel()
         self._neg_beta[rows] = -self.beta_scale * self.beta_base ** m.kl_[clusters]
-        # Guide table: the flat index the search gives at each bucket edge c + b / B. A draw
-        # c + u with u in bucket b lands between the indices of its two edges (rounding is
+        # Guide table: the flat index the search gives at each bucket edge c + b / B, b < B. A
+        # draw c + u with u in bucket b lands between the indices of its two edges (rounding is
         # monotone and the edges are exact), so where they agree that index is the answer;
-        # buckets whose edges disagree hold -1 and are searched.
-        edges = rows[:, None] + np.arange(GUIDE_BUCKETS + 1)[None, :] / GUIDE_BUCKETS
-        found = np.searchsorted(self._flat_cdf, edges.ravel(), side="right").reshape(edges.shape)
-        at = (rows[:, None] * GUIDE_BUCKETS + np.arange(GUIDE_BUCKETS)[None, :]).ravel()
-        self._guide[at] = np.where(found[:, 1:] == found[:, :-1], found[:, :-1], -1).ravel()
+        # buckets whose edges disagree hold -1 and are searched. The search at an edge counts
+        # cluster c's shifted CDF values x <= c + b / B; x - c is exact (x is in [c, c + 1]), so
+        # ceil((x - c) B) is the first edge that counts x, and a histogram of those counts them
+        # all at once. (The last bucket is always open: x = c + 1 ends every cluster.)
+        b = GUIDE_BUCKETS
+        first = np.ceil((self._flat_cdf[flat].reshape(len(rows), ns) - rows[:, None]) * b).astype(np.int64)
+        first += np.arange(len(rows))[:, None] * (b + 1)
+        found = np.bincount(first.ravel(), minlength=len(rows) * (b + 1)).reshape(len(rows), b + 1)
+        np.cumsum(found, axis=1, out=found)
+        found += rows[:, None] * ns  # (R, B + 1)
+        self._guide[rows] = np.where(found[:, 1:] == found[:, :-1], found[:, :-1], -1)
 
     def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator) -> Prediction:
         check_request(history, horizon_steps, n_samples)
@@ -208,7 +215,7 @@ class LacePredictor:
         searchsorted(flat_cdf, c + u), by the guide table where it decides alone."""
         at = c * GUIDE_BUCKETS
         at += (u * GUIDE_BUCKETS).astype(np.int64)
-        flat = self._guide[at]
+        flat = self._guide.ravel()[at]  # a view: the table is contiguous
         open_ = (flat < 0).nonzero()[0]  # methods, not np functions: small arrays, hot path
         if open_.size:
             co = c[open_]
