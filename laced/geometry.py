@@ -9,9 +9,15 @@ import numpy as np
 TWO_PI = 2.0 * np.pi
 
 
-def wrap_angle(a: np.ndarray | float) -> np.ndarray:
-    """Map angles (radians) into [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % TWO_PI - np.pi
+def wrap_angle(a: np.ndarray | float, out: np.ndarray | None = None) -> np.ndarray:
+    """Map angles (radians) into [-pi, pi). With ``out`` (may be ``a`` itself) the result is
+    written there, without temporaries: hot paths on small arrays count every operation."""
+    if out is None:
+        return (np.asarray(a) + np.pi) % TWO_PI - np.pi
+    np.add(a, np.pi, out=out)
+    np.remainder(out, TWO_PI, out=out)
+    out -= np.pi
+    return out
 
 
 class Bounds(NamedTuple):

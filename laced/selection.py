@@ -46,13 +46,10 @@ def select(
         raise ValueError(f"temperature must be positive, got {temperature}")
     pos = pred.positions
     p, s, t, _ = pos.shape
-    if mode == "weighted" and valid is None:
-        # The general branch below with every sample valid, minus the masking (the daemon's
-        # path; the same arithmetic, so the same numbers).
-        score = pred.log_prob
-        weight = np.exp((score - score.max(axis=1, keepdims=True)) / temperature)[:, :, None]  # (P, S, 1)
-        return (weight[..., None] * pos).sum(axis=1) / weight.sum(axis=1)[..., None], np.ones((p, t), dtype=bool)
-    if valid is None:
+    # Without a mask (the full protocol, the daemon) the averaging modes skip the masking: the
+    # same arithmetic, so the same numbers, with fewer full-size temporaries.
+    unmasked = valid is None
+    if unmasked:
         valid = np.ones((p, s, t), dtype=bool)
     rows = np.arange(p)
     if mode == "most-likely":
@@ -71,11 +68,13 @@ def select(
         b = np.exp(-0.5 * d2 / MODE_BANDWIDTH_M**2).sum(axis=2).argmax(axis=1)
         return pos[rows, b], valid[rows, b]
     n = valid.sum(axis=1)  # (P, T)
-    kept = np.where(valid[..., None], pos, 0.0)
+    kept = pos if unmasked else np.where(valid[..., None], pos, 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         if mode == "weighted":
             score = pred.log_prob
-            weight = np.exp((score - score.max(axis=1, keepdims=True)) / temperature)[:, :, None] * valid  # (P, S, T)
+            weight = np.exp((score - score.max(axis=1, keepdims=True)) / temperature)[:, :, None]  # (P, S, 1)
+            if not unmasked:
+                weight = weight * valid  # (P, S, T)
             return (weight[..., None] * kept).sum(axis=1) / weight.sum(axis=1)[..., None], n > 0
         centre = kept.sum(axis=1) / n[..., None]
         if mode == "median":

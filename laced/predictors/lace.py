@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from laced.geometry import TWO_PI
+from laced.geometry import wrap_angle
 from laced.lace_map import LaceMap
 from laced.nearest import NearestCentre
 from laced.observations import SPEED_ESTIMATES, observed_motion, observed_turn_rate
@@ -261,12 +261,9 @@ class LacePredictor:
             if c.size:
                 flat = t._draw_cells(c, rng.random(c.size))
                 cell = flat - c * ns
-                # wrap_angle, in place: every array operation counts at the daemon's batch sizes
                 delta = t._cell_direction[cell]
                 delta -= w_hit
-                delta += np.pi
-                np.remainder(delta, TWO_PI, out=delta)
-                delta -= np.pi
+                wrap_angle(delta, out=delta)
                 w_hit = w_hit + delta * np.exp(t._neg_beta[c] * (delta * delta))
                 if c is cl:
                     w = w_hit
