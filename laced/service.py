@@ -326,7 +326,9 @@ class Service:
                 if now >= next_idle:
                     self._forget_idle_sources()
                     next_idle = now + IDLE_CHECK_S
-                if now >= next_collect and self._inbox.empty():
+                # Between frames when the inbox is empty; under an overload that never empties
+                # it, once a full period late, so cyclic garbage stays bounded.
+                if now >= next_collect and (self._inbox.empty() or now >= next_collect + COLLECT_FULL_S):
                     full = now >= next_full
                     gc.collect(2 if full else 1)
                     next_collect = now + COLLECT_S
