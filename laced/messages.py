@@ -29,8 +29,8 @@ class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 
 # The per-person messages (hundreds per frame) are not tracked by the cyclic collector
-# (``gc=False``): they hold only scalars, strings and lists of numbers, so they can never be
-# part of a reference cycle.
+# (``gc=False``): they hold only scalars, strings, lists of numbers and (PersonPrediction) its
+# own Trajectories, so they can never be part of a reference cycle.
 
 
 class PersonObservation(Message, gc=False):
