@@ -92,23 +92,26 @@ def near(frame: PredictionFrame, robot: np.ndarray, radius_m: float, within_s: f
 
 
 class TrackPositions:
-    """Where each person was at the recent frame stamps of each source (from the track frames,
-    which reach us before the predictions made from them)."""
+    """Where each person was at the recent frame stamps of each source, from the track frames.
+    A prediction is made from a track frame already on the wire, but the two come from different
+    publishers, so the prediction can arrive first: ``at`` waits a little for its frame."""
 
     def __init__(self, keep: int = 64) -> None:
         self.keep = keep
         self._frames: dict[str, dict[float, dict[str, tuple[float, float]]]] = {}
-        self._lock = threading.Lock()
+        self._arrived = threading.Condition()
 
     def add(self, source: str, frame: TrackFrame) -> None:
-        with self._lock:
+        with self._arrived:
             frames = self._frames.setdefault(source, {})
             frames[frame.stamp_s] = {p.id: (p.x_m, p.y_m) for p in frame.persons}
             while len(frames) > self.keep:
                 del frames[next(iter(frames))]
+            self._arrived.notify_all()
 
-    def at(self, source: str, stamp_s: float) -> dict[str, tuple[float, float]] | None:
-        with self._lock:
+    def at(self, source: str, stamp_s: float, wait_s: float = 0.1) -> dict[str, tuple[float, float]] | None:
+        with self._arrived:
+            self._arrived.wait_for(lambda: stamp_s in self._frames.get(source, {}), wait_s)
             return self._frames.get(source, {}).get(stamp_s)
 
 
