@@ -209,14 +209,12 @@ class TrackBuffers:
         if p == 0:
             return np.zeros((0, self.obs_steps + 1, 2))
         n = self._ring_n[s]
-        # Only the newest max(n) ring entries hold samples: a tracker slower than the highest
-        # accepted rate leaves the rest of the ring unused, and it is not searched.
+        # Only the newest n ring entries hold samples (older ones are dropped below).
         m = np.arange(int(n.max()))
         order = (self._ring_head[s][:, None] - n[:, None] + m[None, :]) % r
         valid = m[None, :] < n[:, None]
         rows = np.arange(p)[:, None]
         ts = np.where(valid, self._ring_t[s[:, None], order], np.inf)  # (P, M) ascending
-        xs = self._ring_xy[s[:, None], order]
         # Samples at or before each query time; 0 means the query is before the kept track.
         i = (ts[:, None, :] <= q[None, :, None]).sum(axis=2)  # (P, Q)
         known = i > 0
@@ -225,7 +223,11 @@ class TrackBuffers:
         ta, tb = ts[rows, a], ts[rows, b]
         span = tb - ta
         frac = np.divide(q[None, :] - ta, span, out=np.zeros_like(span), where=span > 0)
-        xa, xb = xs[rows, a], xs[rows, b]
+        xa = self._ring_xy[s[:, None], order[rows, a]]
+        xb = self._ring_xy[s[:, None], order[rows, b]]
         out = xa + frac[..., None] * (xb - xa)
         out[~known] = np.nan
+        # Query times only move forward, so samples older than the oldest one used now are never
+        # used again: dropping them keeps the search at O dt of samples whatever the ring size.
+        self._ring_n[s] = n - a[:, 0]
         return out

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import msgspec
 
-from laced.messages import PredictionFrame, TrackFrame
+from laced.messages import TrackFrame
 
 
 class _F(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -130,30 +130,26 @@ def _points(xy) -> list[Point3]:
 
 
 def scene_update(
-    source: str, tracks: TrackFrame, predictions: PredictionFrame | None, history: np.ndarray | None
+    source: str, tracks: TrackFrame, ids: list[str] = (), paths: np.ndarray | None = None,
+    on_map: list[bool] = (), history: np.ndarray | None = None,
 ) -> SceneUpdate:
-    """Entities of one frame: every tracked person, and for the predicted ones (in the order of
-    ``predictions.persons``, ``history`` (P, O + 1, 2)) their history and predicted path (the
-    method's single output, else the best trajectory)."""
+    """Entities of one frame: every tracked person, and for the predicted ones (``ids`` (P,),
+    with ``paths`` (P, T, 2) m, the method's single predicted path, ``on_map`` (P,) and
+    ``history`` (P, O + 1, 2) m) their history and predicted path."""
     ts = stamp(tracks.stamp_s)
-    predicted = {}
-    if predictions is not None:
-        for i, p in enumerate(predictions.persons):
-            predicted[p.id] = (p, None if history is None else history[i])
+    predicted = {pid: i for i, pid in enumerate(ids)} if paths is not None else {}
     entities = []
     for person in tracks.persons:
         here = Pose(Vector3(person.x_m, person.y_m, 0.0))
         spheres = [SpherePrimitive(here, Vector3(0.4, 0.4, 1.7), _PERSON)]
         lines = []
-        if person.id in predicted:
-            p, hist = predicted[person.id]
-            if hist is not None:
-                finite = hist[np.isfinite(hist).all(axis=1)]
-                lines.append(LinePrimitive(0, _ORIGIN, 0.05, False, _points(finite), _HISTORY))
-            best = p.output if p.output is not None else p.trajectories[p.best].points
-            lines.append(
-                LinePrimitive(0, _ORIGIN, 0.1, False, _points([(person.x_m, person.y_m), *best]), _BEST if p.on_map else _OFF_MAP)
-            )
+        i = predicted.get(person.id)
+        if i is not None:
+            if history is not None:
+                finite = history[i][np.isfinite(history[i]).all(axis=1)]
+                lines.append(LinePrimitive(0, _ORIGIN, 0.05, False, _points(finite.tolist()), _HISTORY))
+            path = [(person.x_m, person.y_m), *paths[i].tolist()]
+            lines.append(LinePrimitive(0, _ORIGIN, 0.1, False, _points(path), _BEST if on_map[i] else _OFF_MAP))
         entities.append(
             SceneEntity(
                 timestamp=ts, frame_id=tracks.frame_id, id=f"{source}/{person.id}", lifetime=LIFETIME,

@@ -19,9 +19,10 @@ from laced.commands import common_dt
 from laced.config import Config
 from laced.errors import LacedError
 from laced.lace_map import LaceMap
-from laced.messages import MapEvent, PersonPrediction, PredictionFrame, TrackFrame, Trajectory
+from laced.messages import MapEvent, PredictionFrame, TrackFrame
 from laced.methods import make_predictors, preset
 from laced.observations import Observations
+from laced.outgoing import Outgoing
 from laced.predictors.base import History, Prediction
 from laced.refine import OnlineRefiner, RefineSettings
 from laced.selection import select
@@ -35,8 +36,8 @@ POINT_DECIMALS = 4
 @dataclass
 class FrameOutput:
     """What one frame produced. ids, history (P, O + 1, 2) and prediction cover the persons
-    predicted, in the order of ``message.persons``; observations are the new learning-grid
-    points of the frame."""
+    predicted, in the order of the message's persons; outgoing is that message (None when no
+    person was predictable); observations are the new learning-grid points of the frame."""
 
     source: str
     index: int
@@ -44,10 +45,13 @@ class FrameOutput:
     ids: list[str]
     history: np.ndarray
     prediction: Prediction | None
-    message: PredictionFrame | None
+    outgoing: Outgoing | None
     observations: Observations
     rejected: Counter = field(default_factory=Counter)
-    encoded: bytes | None = None  # the JSON the daemon published, reused by the recorder
+
+    @property
+    def message(self) -> PredictionFrame | None:
+        return None if self.outgoing is None else self.outgoing.frame
 
 
 class Pipeline:
@@ -123,7 +127,7 @@ class Pipeline:
         keep = np.flatnonzero(ing.predictable)
         out = FrameOutput(
             source=source, index=index, stamp_s=frame.stamp_s, ids=[ing.ids[i] for i in keep],
-            history=ing.history[keep], prediction=None, message=None, observations=ing.observations,
+            history=ing.history[keep], prediction=None, outgoing=None, observations=ing.observations,
             rejected=ing.rejected,
         )
         if len(keep) == 0:
@@ -131,7 +135,7 @@ class Pipeline:
         rng = np.random.default_rng((self.config.predict.seed, index))
         pred = self.predictor.predict(History(out.history, self.dt_s), self.horizon_steps, self.drawn_samples, rng)
         out.prediction = pred
-        out.message = self._message(source, frame, out.ids, out.history[:, -1], pred)
+        out.outgoing = self._outgoing(source, frame, out.ids, out.history[:, -1], pred)
         return out
 
     @property
@@ -168,9 +172,8 @@ class Pipeline:
     def map_version(self) -> int:
         return int(getattr(self.lace_map, "version_", 0)) if self.lace_map is not None else 0
 
-    def _message(self, source: str, frame: TrackFrame, ids: list[str], current: np.ndarray, pred: Prediction) -> PredictionFrame:
+    def _outgoing(self, source: str, frame: TrackFrame, ids: list[str], current: np.ndarray, pred: Prediction) -> Outgoing:
         on_map, kl = self._dominance(current, pred)
-        output = np.round(self.single_output(pred), POINT_DECIMALS).tolist()
         # The published samples are the first k drawn (as top-k is scored), ranked by score.
         k = min(self.config.predict.samples, pred.n_samples)
         score = pred.log_prob[:, :k]  # (P, k)
@@ -180,29 +183,16 @@ class Pipeline:
         finite = np.where(np.isfinite(score), score, -1e300)
         w = np.exp(finite - finite[:, :1])
         prob = w / w.sum(axis=1, keepdims=True)
-        points = np.round(pred.positions[rows, rank], POINT_DECIMALS).tolist()
-        score_l = np.round(finite, 6).tolist()
-        prob_l = np.round(prob, 6).tolist()
-        kl_l = [v if ok else None for v, ok in zip(np.round(kl, 6).tolist(), np.isfinite(kl).tolist())]
-        on_l = on_map.tolist()
-        persons = [
-            PersonPrediction(
-                id=pid,
-                on_map=on_l[i],
-                laminar_dominance=kl_l[i],
-                best=0,
-                trajectories=[
-                    Trajectory(points=pts, log_prob=lp, probability=pr)
-                    for pts, lp, pr in zip(points[i], score_l[i], prob_l[i])
-                ],
-                output=output[i],
-            )
-            for i, pid in enumerate(ids)
-        ]
-        return PredictionFrame(
+        header = dict(
             stamp_s=frame.stamp_s, frame_id=frame.frame_id, map_version=self.map_version, dt_s=self.dt_s,
-            horizon_s=self.horizon_steps * self.dt_s, persons=persons, method=self.method, source=source,
+            horizon_s=self.horizon_steps * self.dt_s, method=self.method, source=source,
             select="constant-velocity" if self.predictor.deterministic else self.options.select,
+        )
+        return Outgoing(
+            header=header, ids=ids, on_map=on_map.tolist(),
+            laminar_dominance=[v if ok else None for v, ok in zip(np.round(kl, 6).tolist(), np.isfinite(kl).tolist())],
+            points=pred.positions[rows, rank], log_prob=np.round(finite, 6).tolist(), probability=np.round(prob, 6).tolist(),
+            output=self.single_output(pred), decimals=POINT_DECIMALS,
         )
 
     def _dominance(self, current: np.ndarray, pred: Prediction) -> tuple[np.ndarray, np.ndarray]:

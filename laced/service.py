@@ -359,7 +359,7 @@ class Service:
         out = self.pipeline.process(source, frame, index)
         for reason, n in out.rejected.items():
             self.rejections.add(f"person_{reason}", f"{item.key}: $.persons: {n} in the frame at {frame.stamp_s!r}", n)
-        if out.message is not None:
+        if out.outgoing is not None:
             self._publish(source, out, item.encoding)
         self.latency_ms.append((time.perf_counter() - item.t_recv) * 1e3)
         self._record_frame(item.key, source, frame, out)
@@ -378,14 +378,13 @@ class Service:
     def _publish(self, source: str, out: FrameOutput, in_encoding: str) -> None:
         want = self.config.predict.encoding
         msgpack = want == "msgpack" or (want == "auto" and in_encoding == transport.MSGPACK)
-        data, enc = transport.encode(out.message, msgpack)
+        data, enc = transport.encode(out.message, True) if msgpack else (out.outgoing.json, transport.JSON)
         pub = self._publishers.get(source)
         if pub is None:
             pub = self._publishers[source] = self.session.declare_publisher(self.keys.predictions(source))
         pub.put(data, encoding=enc)
         self.counts["predictions_out"] += 1
         self.counts["persons_predicted"] += len(out.ids)
-        out.encoded = data if enc == transport.JSON else None
 
     def _record_frame(self, key: str, source: str, frame: TrackFrame, out: FrameOutput) -> None:
         rec = self.recorder
@@ -394,14 +393,15 @@ class Service:
         meta = {"source": source}
         now = time.time_ns()
         rec.put(key, TRACK_SCHEMA, frame, now, out.index, meta)
-        if out.message is not None:
-            rec.put(self.keys.predictions(source), PREDICTION_SCHEMA, out.encoded or out.message,
-                    now, out.index, meta)
+        if out.outgoing is not None:
+            rec.put(self.keys.predictions(source), PREDICTION_SCHEMA, out.outgoing.json, now, out.index, meta)
         rc = self.config.record
         if rc.scene and frame.stamp_s >= self._next_scene.get(source, 0.0):
             self._next_scene[source] = frame.stamp_s + 1.0 / rc.scene_max_hz
-            msg, hist = out.message, out.history
-            rec.put(scene_topic(self.keys), SCENE_SCHEMA, lambda: foxglove.scene_update(source, frame, msg, hist), now, out.index)
+            o, hist = out.outgoing, out.history
+            scene = (lambda: foxglove.scene_update(source, frame)) if o is None else (
+                lambda: foxglove.scene_update(source, frame, o.ids, o.output, o.on_map, hist))
+            rec.put(scene_topic(self.keys), SCENE_SCHEMA, scene, now, out.index)
 
     def _record_events(self, events) -> None:
         for e in events:

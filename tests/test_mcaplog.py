@@ -83,18 +83,12 @@ def test_eval_accepts_an_mcap_track_log():
 
 
 def test_scene_update_is_valid_foxglove_json():
-    from laced.messages import PersonPrediction, PredictionFrame, Trajectory
-
     frames = list(frames_from_tracks(l_corridor_tracks(n_persons=2, seed=1), rate_hz=1.0))
     tf = frames[5]
-    pf = PredictionFrame(
-        stamp_s=tf.stamp_s, frame_id="map", map_version=1, dt_s=1.0, horizon_s=2.0,
-        persons=[PersonPrediction(id=tf.persons[0].id, on_map=True, laminar_dominance=0.5, best=0,
-                                  trajectories=[Trajectory(points=[(1.0, 2.0), (2.0, 3.0)], log_prob=-1.0, probability=1.0)])],
-    )
     import msgspec
 
-    doc = json.loads(msgspec.json.encode(scene_update("cam", tf, pf, np.zeros((1, 4, 2)))))
+    paths = np.array([[(1.0, 2.0), (2.0, 3.0)]])
+    doc = json.loads(msgspec.json.encode(scene_update("cam", tf, [tf.persons[0].id], paths, [True], np.zeros((1, 4, 2)))))
     jsonschema.validate(doc, schemas.generate_one("foxglove.SceneUpdate"))
     entity = doc["entities"][0]
     assert entity["id"] == f"cam/{tf.persons[0].id}" and len(entity["lines"]) == 2

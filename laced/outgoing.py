@@ -1,0 +1,71 @@
+"""A frame's predictions as they are published: ranked, rounded arrays, turned into a
+PredictionFrame Struct (for msgpack and for code that reads it) or written straight to JSON.
+
+The JSON path formats the coordinates with numpy (`laced.pointjson`) instead of building tens of
+thousands of small lists for the encoder, and gives the same bytes as encoding the Struct (a
+test checks it), so the daemon, the recorder and `laced replay` agree byte for byte whichever
+path produced a message.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from laced.messages import PersonPrediction, PredictionFrame, Trajectory
+from laced.pointjson import formattable, point_lists
+
+_json = msgspec.json.Encoder()
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """header: the PredictionFrame fields other than ``persons``; per person (P) ids, on_map,
+    laminar_dominance (None off the map); points float64 (P, k, T, 2) ranked by score, log_prob
+    and probability (P, k) as lists; output float64 (P, T, 2), the single trajectory. Points are
+    published rounded to ``decimals``."""
+
+    header: dict[str, Any]
+    ids: list[str]
+    on_map: list[bool]
+    laminar_dominance: list[float | None]
+    points: np.ndarray
+    log_prob: list[list[float]]
+    probability: list[list[float]]
+    output: np.ndarray
+    decimals: int
+
+    @cached_property
+    def frame(self) -> PredictionFrame:
+        """The message as a Struct, its paths as lists."""
+        return self._build(np.round(self.points, self.decimals).tolist(), np.round(self.output, self.decimals).tolist())
+
+    @cached_property
+    def json(self) -> bytes:
+        """``msgspec.json.encode(self.frame)``, without building the lists."""
+        if not (formattable(self.points) and formattable(self.output)):
+            return _json.encode(self.frame)
+        p, k, t = self.points.shape[:3]
+        rows = point_lists(np.concatenate([self.points.reshape(p * k, t, 2), self.output]), self.decimals)
+        return _json.encode(self._build([rows[i * k : (i + 1) * k] for i in range(p)], rows[p * k :]))
+
+    def _build(self, points: list, output: list) -> PredictionFrame:
+        persons = [
+            PersonPrediction(
+                id=pid,
+                on_map=self.on_map[i],
+                laminar_dominance=self.laminar_dominance[i],
+                best=0,
+                trajectories=[
+                    Trajectory(points=pts, log_prob=lp, probability=pr)
+                    for pts, lp, pr in zip(points[i], self.log_prob[i], self.probability[i])
+                ],
+                output=output[i],
+            )
+            for i, pid in enumerate(self.ids)
+        ]
+        return PredictionFrame(persons=persons, **self.header)

@@ -1,0 +1,117 @@
+"""JSON text of point lists, written by numpy: the bulk of a prediction message.
+
+A PredictionFrame is mostly coordinates (12,000 numbers at 50 persons x 6 paths x 20 steps).
+Turning them into Python lists for the encoder costs more than predicting them, so the paths
+are formatted here in a few array operations and handed to msgspec as ``msgspec.Raw``. The text
+is byte for byte what ``msgspec.json.encode(np.round(xy, decimals).tolist())`` writes (a test
+checks it): below ``MAX_ABS`` the shortest decimal that reads back as the rounded double is its
+fixed-point form, trailing zeros dropped but one fraction digit kept, and msgspec writes that.
+
+Every number is written at a fixed width (sign, integer digits in groups of four, point, four
+fraction digits) straight into its place in the row, with a mask of the characters to keep
+(no padding zeros, no plus sign); one masked copy then packs all rows. Digits and masks of each
+four-digit group come from 10,000-entry tables, a single 32-bit gather per group.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import msgspec
+import numpy as np
+
+# Values below 10 ** 8: doubles there are finer than 1e-8, so the fixed-point decimal with up
+# to four fraction digits is the shortest one that reads back (and msgspec uses no exponent).
+MAX_ABS = 1.0e8
+MAX_DECIMALS = 4
+
+_ZERO, _MINUS, _DOT, _COMMA, _OPEN, _CLOSE = b"0-.,[]"
+_DIGITS = (np.arange(10_000)[:, None] // np.array([1000, 100, 10, 1])) % 10  # (10000, 4)
+
+
+def _as32(table: np.ndarray) -> np.ndarray:
+    """(10000, 4) bytes -> (10000,) uint32: a row in one gather."""
+    return np.ascontiguousarray(table, dtype=np.uint8).view(np.uint32).ravel()
+
+
+_CHARS = _as32(_DIGITS + _ZERO)
+_ALL = _as32(np.ones((1, 4)))[0]
+# Integer groups: digits from the first nonzero one on; the group ending the number keeps its
+# units digit even when zero ("0.5"), a zero group before it keeps nothing.
+_LEAD = np.logical_or.accumulate(_DIGITS != 0, axis=1)
+_LEAD_LAST = _LEAD.copy()
+_LEAD_LAST[:, 3] = True
+_LEAD, _LEAD_LAST = _as32(_LEAD), _as32(_LEAD_LAST)
+
+
+@lru_cache(maxsize=MAX_DECIMALS)
+def _fraction_mask(decimals: int) -> np.ndarray:
+    """Fractions f < 10**decimals as four digits ("0007" for .07 at 2 decimals): the leading
+    4 - decimals are padding; the rest are kept up to the last nonzero one, the first always."""
+    nz = _DIGITS[: 10**decimals] != 0
+    keep = np.logical_or.accumulate(nz[:, ::-1], axis=1)[:, ::-1].copy()
+    keep[:, 4 - decimals] = True
+    keep[:, : 4 - decimals] = False
+    return _as32(keep)
+
+
+def formattable(xy: np.ndarray) -> bool:
+    """Whether ``point_lists`` can write xy: finite and every |value| below MAX_ABS."""
+    return bool(xy.size == 0 or (np.abs(xy) < MAX_ABS).all())  # NaN compares False
+
+
+def point_lists(xy: np.ndarray, decimals: int) -> list[msgspec.Raw]:
+    """The JSON of each row of xy (B, T, 2), ``[[x, y], ...]`` rounded to ``decimals`` (1..4),
+    as B Raw values. No validation beyond shapes (hot path): check ``formattable`` first."""
+    if not 1 <= decimals <= MAX_DECIMALS:
+        raise ValueError(f"decimals must be 1..{MAX_DECIMALS}, got {decimals}")
+    b, t = xy.shape[0], xy.shape[1]
+    if b == 0:
+        return []
+    if t == 0:
+        return [msgspec.Raw(b"[]")] * b
+    # The rounded value is k / 10**d with k = rint(x 10**d), exactly as np.round computes it.
+    k = np.rint(xy * 10.0**decimals)
+    negative = np.signbit(k)  # -0.0 is written "-0.0", as msgspec does
+    whole, frac = np.divmod(np.abs(k).astype(np.int64), 10**decimals)
+    groups = max(1, -(-len(str(int(whole.max()))) // 4))
+    n = 1 + 4 * groups + 1 + 4  # sign, integer groups, point, fraction
+    width = 2 * n + 4  # "[x,y],"
+    text = np.empty((b, 1 + t * width), dtype=np.uint8)
+    keep = np.ones(text.shape, dtype=bool)
+    text[:, 0] = _OPEN
+    pts = text[:, 1:].reshape(b, t, width)
+    kept = keep[:, 1:].reshape(b, t, width).view(np.uint8)
+    pts[..., 0] = _OPEN
+    pts[..., 1 + n] = _COMMA
+    pts[..., -2] = _CLOSE
+    pts[..., -1] = _COMMA
+    pts[:, -1, -1] = _CLOSE
+    fraction_mask = _fraction_mask(decimals)
+    for c in (0, 1):
+        at = 1 + c * (n + 1)  # this coordinate's first character in the point
+        pts[..., at] = _MINUS
+        kept[..., at] = negative[..., c]
+        rest, started = whole[..., c], None
+        for g in range(groups):
+            low = rest
+            if g < groups - 1:
+                scale = 10_000 ** (groups - 1 - g)
+                low, rest = np.divmod(rest, scale)
+            col = at + 1 + 4 * g
+            pts[..., col : col + 4].view(np.uint32)[..., 0] = _CHARS[low]
+            mask = (_LEAD_LAST if g == groups - 1 else _LEAD)[low]
+            if started is not None:
+                mask = np.where(started, _ALL, mask)
+                started |= low > 0
+            elif g < groups - 1:
+                started = low > 0
+            kept[..., col : col + 4].view(np.uint32)[..., 0] = mask
+        col = at + 1 + 4 * groups
+        pts[..., col] = _DOT
+        pts[..., col + 1 : col + 5].view(np.uint32)[..., 0] = _CHARS[frac[..., c]]
+        kept[..., col + 1 : col + 5].view(np.uint32)[..., 0] = fraction_mask[frac[..., c]]
+    data = text[keep].tobytes()
+    ends = np.cumsum(keep.sum(axis=1)).tolist()
+    view = memoryview(data)
+    return [msgspec.Raw(view[s:e]) for s, e in zip([0, *ends[:-1]], ends)]
