@@ -15,6 +15,9 @@ from scipy.spatial import cKDTree
 # Candidates stored per grid cell; the rare cells needing more are answered by the k-d tree.
 CANDIDATES = 8
 MAX_CELLS = 1_000_000
+# What a grid cell's lookup decides: every point within reach of its one candidate, every point
+# out of reach of all centres, or neither (compare the candidates).
+_INSIDE, _OUTSIDE, _CHECK = 0, 1, 2
 
 
 class NearestCentre:
@@ -61,15 +64,21 @@ class NearestCentre:
         off = dist[:, 0] - half_diag > radius_m
         table[off] = len(centres)
         count = np.where(off, 1, possible[:, :CANDIDATES].sum(axis=1))
+        fallback = (possible[:, CANDIDATES] & ~off) if k > CANDIDATES else np.zeros(len(grid), dtype=bool)
         # Keep only as many columns as the busiest cell needs: fewer gathers per query.
-        self._table = np.ascontiguousarray(table[:, : max(int(count.max()), 1)], dtype=np.int32)
-        self._first = self._table[:, 0].astype(np.int64)  # the answer in most cells, contiguous
-        self._several = count > 1
-        self._fallback = (possible[:, CANDIDATES] & ~off) if k > CANDIDATES else np.zeros(len(grid), dtype=bool)
-        self._any_fallback = bool(self._fallback.any())
+        self._table = np.ascontiguousarray(table[:, : max(int(count.max()), 1)], dtype=np.int64)
+        self._first = self._table[:, 0].copy()  # the answer in most cells, contiguous
+        # Cells with one possible centre whose every point is within reach of it (with a margin
+        # far above rounding) are decided by the lookup alone, as are cells out of reach; the
+        # rest compare their candidates' exact squared distances.
+        inside = (count == 1) & ~off & ~fallback & (dist[:, 0] + half_diag <= radius_m * (1 - 1e-9) - 1e-9)
+        self._status = np.where(inside, _INSIDE, np.where(off, _OUTSIDE, _CHECK)).astype(np.int8)
+        self._fallback = fallback
+        self._any_fallback = bool(fallback.any())
         self._lo = lo
         self._inv_cell = 1.0 / cell
         self._shape = shape
+        self._top = shape - 1
 
     def query(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Index of the nearest centre (N,) and whether it is within reach (N,) bool, for xy (N, 2).
@@ -83,23 +92,36 @@ class NearestCentre:
         n = len(xy)
         if self._tree is None:
             return np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool)
-        x, y = xy[:, 0], xy[:, 1]
         g = ((xy - self._lo) * self._inv_cell).astype(np.int64)
-        np.minimum(np.maximum(g, 0, out=g), self._shape - 1, out=g)  # np.clip is slower here
+        np.minimum(np.maximum(g, 0, out=g), self._top, out=g)  # np.clip is slower here
         flat = g[:, 0] * self._shape[1] + g[:, 1]
-        # Most cells have a single possible nearest centre: a lookup; the others compare theirs.
-        nearest = self._first[flat]
-        several = self._several[flat].nonzero()[0]
-        if several.size:
-            cand = self._table[flat[several]]  # (M, C)
-            d2 = (self._cx[cand] - x[several, None]) ** 2 + (self._cy[cand] - y[several, None]) ** 2
-            nearest[several] = cand[np.arange(len(several)), d2.argmin(axis=1)]
-        if self._any_fallback:
-            slow = self._fallback[flat].nonzero()[0]
-            if slow.size:
-                nearest[slow] = self._tree.query(xy[slow], k=1)[1]
-        d2 = (self._cx[nearest] - x) ** 2 + (self._cy[nearest] - y) ** 2
-        return nearest, d2 <= self._reach2
+        # Most cells decide alone; the others compare the squared distances of their candidates.
+        nearest = self._first.take(flat)
+        status = self._status.take(flat)
+        hit = status == _INSIDE
+        check = (status == _CHECK).nonzero()[0]
+        if check.size:
+            cells = flat.take(check)
+            cand = self._table[cells]  # (M, C)
+            at = xy[check]
+            dx = self._cx.take(cand)
+            dx -= at[:, :1]
+            dy = self._cy.take(cand)
+            dy -= at[:, 1:]
+            dx *= dx
+            dy *= dy
+            dx += dy
+            best = dx.argmin(axis=1)
+            best += np.arange(0, dx.size, dx.shape[1])
+            near, d2 = cand.take(best), dx.take(best)
+            if self._any_fallback:
+                slow = self._fallback.take(cells).nonzero()[0]
+                if slow.size:
+                    near[slow] = self._tree.query(at[slow], k=1)[1]
+                    d2[slow] = (self._cx[near[slow]] - at[slow, 0]) ** 2 + (self._cy[near[slow]] - at[slow, 1]) ** 2
+            nearest[check] = near
+            hit[check] = d2 <= self._reach2
+        return nearest, hit
 
 
 def _largest_square_within(r: float) -> float:

@@ -17,7 +17,7 @@ import msgspec
 import numpy as np
 
 from laced.messages import PersonPrediction, PredictionFrame, Trajectory
-from laced.pointjson import formattable, point_lists
+from laced.pointjson import PointWriter, formattable
 
 _json = msgspec.json.Encoder()
 
@@ -38,6 +38,7 @@ class Outgoing:
     probability: list[list[float]]
     output: np.ndarray
     decimals: int
+    writer: PointWriter | None = None  # the run's, reused from frame to frame
 
     @cached_property
     def frame(self) -> PredictionFrame:
@@ -50,7 +51,8 @@ class Outgoing:
         if not (formattable(self.points) and formattable(self.output)):
             return _json.encode(self.frame)
         p, k, t = self.points.shape[:3]
-        rows = point_lists(np.concatenate([self.points.reshape(p * k, t, 2), self.output]), self.decimals)
+        writer = self.writer or PointWriter()
+        rows = writer.lists(np.concatenate([self.points.reshape(p * k, t, 2), self.output]), self.decimals)
         return _json.encode(self._build([rows[i * k : (i + 1) * k] for i in range(p)], rows[p * k :]))
 
     def _build(self, points: list, output: list) -> PredictionFrame:

@@ -23,6 +23,7 @@ from laced.messages import MapEvent, PredictionFrame, TrackFrame
 from laced.methods import make_predictors, preset
 from laced.observations import Observations
 from laced.outgoing import Outgoing
+from laced.pointjson import PointWriter
 from laced.predictors.base import History, Prediction
 from laced.refine import OnlineRefiner, RefineSettings
 from laced.selection import select
@@ -77,6 +78,7 @@ class Pipeline:
         self.buffers = TrackBuffers(self.dt_s, p.obs_steps, p.max_gap_s, lim.track_timeout_s, lim.max_persons, ring)
         self.sources: dict[str, int] = {}
         self._next_source_id = 0
+        self._writer = PointWriter()
         self.refiner: OnlineRefiner | None = None
         want_learning = config.learn.enabled if learn is None else learn
         if want_learning:
@@ -192,7 +194,7 @@ class Pipeline:
             header=header, ids=ids, on_map=on_map.tolist(),
             laminar_dominance=[v if ok else None for v, ok in zip(np.round(kl, 6).tolist(), np.isfinite(kl).tolist())],
             points=pred.positions[rows, rank], log_prob=np.round(finite, 6).tolist(), probability=np.round(prob, 6).tolist(),
-            output=self.single_output(pred), decimals=POINT_DECIMALS,
+            output=self.single_output(pred), decimals=POINT_DECIMALS, writer=self._writer,
         )
 
     def _dominance(self, current: np.ndarray, pred: Prediction) -> tuple[np.ndarray, np.ndarray]:

@@ -15,6 +15,7 @@ four-digit group come from 10,000-entry tables, a single 32-bit gather per group
 
 from __future__ import annotations
 
+import threading
 from functools import lru_cache
 
 import msgspec
@@ -24,6 +25,8 @@ import numpy as np
 # to four fraction digits is the shortest one that reads back (and msgspec uses no exponent).
 MAX_ABS = 1.0e8
 MAX_DECIMALS = 4
+# Rows written at a time: about a megabyte of buffer at 20 points a row.
+BLOCK_ROWS = 1024
 
 _ZERO, _MINUS, _DOT, _COMMA, _OPEN, _CLOSE = b"0-.,[]"
 _DIGITS = (np.arange(10_000)[:, None] // np.array([1000, 100, 10, 1])) % 10  # (10000, 4)
@@ -60,58 +63,97 @@ def formattable(xy: np.ndarray) -> bool:
     return bool(xy.size == 0 or (np.abs(xy) < MAX_ABS).all())  # NaN compares False
 
 
-def point_lists(xy: np.ndarray, decimals: int) -> list[msgspec.Raw]:
-    """The JSON of each row of xy (B, T, 2), ``[[x, y], ...]`` rounded to ``decimals`` (1..4),
-    as B Raw values. No validation beyond shapes (hot path): check ``formattable`` first."""
-    if not 1 <= decimals <= MAX_DECIMALS:
-        raise ValueError(f"decimals must be 1..{MAX_DECIMALS}, got {decimals}")
-    b, t = xy.shape[0], xy.shape[1]
-    if b == 0:
-        return []
-    if t == 0:
-        return [msgspec.Raw(b"[]")] * b
-    # The rounded value is k / 10**d with k = rint(x 10**d), exactly as np.round computes it.
-    k = np.rint(xy * 10.0**decimals)
-    negative = np.signbit(k)  # -0.0 is written "-0.0", as msgspec does
-    whole, frac = np.divmod(np.abs(k).astype(np.int64), 10**decimals)
-    groups = max(1, -(-len(str(int(whole.max()))) // 4))
-    n = 1 + 4 * groups + 1 + 4  # sign, integer groups, point, fraction
-    width = 2 * n + 4  # "[x,y],"
-    text = np.empty((b, 1 + t * width), dtype=np.uint8)
-    keep = np.ones(text.shape, dtype=bool)
-    text[:, 0] = _OPEN
-    pts = text[:, 1:].reshape(b, t, width)
-    kept = keep[:, 1:].reshape(b, t, width).view(np.uint8)
-    pts[..., 0] = _OPEN
-    pts[..., 1 + n] = _COMMA
-    pts[..., -2] = _CLOSE
-    pts[..., -1] = _COMMA
-    pts[:, -1, -1] = _CLOSE
-    fraction_mask = _fraction_mask(decimals)
-    for c in (0, 1):
-        at = 1 + c * (n + 1)  # this coordinate's first character in the point
-        pts[..., at] = _MINUS
-        kept[..., at] = negative[..., c]
-        rest, started = whole[..., c], None
-        for g in range(groups):
-            low = rest
-            if g < groups - 1:
-                scale = 10_000 ** (groups - 1 - g)
-                low, rest = np.divmod(rest, scale)
-            col = at + 1 + 4 * g
-            pts[..., col : col + 4].view(np.uint32)[..., 0] = _CHARS[low]
-            mask = (_LEAD_LAST if g == groups - 1 else _LEAD)[low]
-            if started is not None:
-                mask = np.where(started, _ALL, mask)
-                started |= low > 0
-            elif g < groups - 1:
-                started = low > 0
-            kept[..., col : col + 4].view(np.uint32)[..., 0] = mask
-        col = at + 1 + 4 * groups
-        pts[..., col] = _DOT
-        pts[..., col + 1 : col + 5].view(np.uint32)[..., 0] = _CHARS[frac[..., c]]
-        kept[..., col + 1 : col + 5].view(np.uint32)[..., 0] = fraction_mask[frac[..., c]]
-    data = text[keep].tobytes()
-    ends = np.cumsum(keep.sum(axis=1)).tolist()
-    view = memoryview(data)
-    return [msgspec.Raw(view[s:e]) for s, e in zip([0, *ends[:-1]], ends)]
+class PointWriter:
+    """Writes point lists (see the module docstring). It keeps its text buffer between calls:
+    the brackets and commas stay in place and fresh pages are not faulted in every frame.
+    Calls are serialised by a lock; the bytes returned never share the buffer."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._layout = None
+        self._rows = 0
+
+    def lists(self, xy: np.ndarray, decimals: int) -> list[msgspec.Raw]:
+        """The JSON of each row of xy (B, T, 2), ``[[x, y], ...]`` rounded to ``decimals``
+        (1..4), as B Raw values. No validation beyond shapes (hot path): check ``formattable``."""
+        if not 1 <= decimals <= MAX_DECIMALS:
+            raise ValueError(f"decimals must be 1..{MAX_DECIMALS}, got {decimals}")
+        b, t = xy.shape[0], xy.shape[1]
+        if b == 0:
+            return []
+        if t == 0:
+            return [msgspec.Raw(b"[]")] * b
+        with self._lock:
+            rows = []
+            # In blocks of rows: each pass over a block then works in cache.
+            for start in range(0, b, BLOCK_ROWS):
+                rows += self._block(xy[start : start + BLOCK_ROWS], decimals)
+        return rows
+
+    def _block(self, xy: np.ndarray, decimals: int) -> list[msgspec.Raw]:
+        b, t = xy.shape[0], xy.shape[1]
+        # The rounded value is k / 10**d with k = rint(x 10**d), exactly as np.round computes it.
+        # Its integer and fraction parts in floating point: k is an integer below 2**53, so the
+        # correctly rounded k / 10**d never reaches the next integer and floor() is exact.
+        scale = 10.0**decimals
+        k = np.rint(xy * scale)
+        negative = np.signbit(k)  # -0.0 is written "-0.0", as msgspec does
+        a = np.abs(k)
+        whole = np.floor(a / scale)
+        frac = (a - whole * scale).astype(np.int64)
+        whole = whole.astype(np.int64)
+        groups = max(1, -(-len(str(int(whole.max()))) // 4))
+        text, keep = self._buffers(b, t, groups)
+        n = 1 + 4 * groups + 1 + 4
+        pts = text[:, 1:].reshape(b, t, -1)
+        kept = keep[:, 1:].reshape(b, t, -1).view(np.uint8)
+        fraction_mask = _fraction_mask(decimals)
+        for c in (0, 1):
+            at = 1 + c * (n + 1)  # this coordinate's sign column in the point
+            kept[..., at] = negative[..., c]
+            rest, started = whole[..., c], None
+            for g in range(groups):
+                low = rest
+                if g < groups - 1:
+                    low, rest = np.divmod(rest, 10_000 ** (groups - 1 - g))
+                col = at + 1 + 4 * g
+                pts[..., col : col + 4].view(np.uint32)[..., 0] = _CHARS[low]
+                mask = (_LEAD_LAST if g == groups - 1 else _LEAD)[low]
+                if started is not None:
+                    mask = np.where(started, _ALL, mask)
+                    started |= low > 0
+                elif g < groups - 1:
+                    started = low > 0
+                kept[..., col : col + 4].view(np.uint32)[..., 0] = mask
+            col = at + 2 + 4 * groups
+            pts[..., col : col + 4].view(np.uint32)[..., 0] = _CHARS[frac[..., c]]
+            kept[..., col : col + 4].view(np.uint32)[..., 0] = fraction_mask[frac[..., c]]
+        data = text[keep].tobytes()
+        ends = np.cumsum(np.count_nonzero(keep, axis=1)).tolist()
+        view = memoryview(data)
+        return [msgspec.Raw(view[s:e]) for s, e in zip([0, *ends[:-1]], ends)]
+
+    def _buffers(self, b: int, t: int, groups: int) -> tuple[np.ndarray, np.ndarray]:
+        """Text and keep-mask rows (b, 1 + t * width) laid out for t points of ``groups``
+        integer groups, the fixed characters written once: each point is "[x,y]," (the row's
+        last comma a "]") and each row opens with "["; each number is a sign, the integer
+        groups, a point and four fraction digits."""
+        n = 1 + 4 * groups + 1 + 4
+        width = 2 * n + 4
+        if self._layout != (t, groups) or self._rows < b:
+            rows = min(BLOCK_ROWS, max(b, 2 * self._rows if self._layout == (t, groups) else b))
+            self._text = np.empty((rows, 1 + t * width), dtype=np.uint8)
+            self._keep = np.ones(self._text.shape, dtype=bool)
+            self._text[:, 0] = _OPEN
+            pts = self._text[:, 1:].reshape(rows, t, width)
+            pts[..., 0] = _OPEN
+            pts[..., 1] = _MINUS
+            pts[..., 1 + n] = _COMMA
+            pts[..., 2 + n] = _MINUS
+            pts[..., 1 + 4 * groups + 1] = _DOT
+            pts[..., 2 + n + 4 * groups + 1] = _DOT
+            pts[..., -2] = _CLOSE
+            pts[..., -1] = _COMMA
+            pts[:, -1, -1] = _CLOSE
+            self._layout, self._rows = (t, groups), rows
+        return self._text[:b], self._keep[:b]

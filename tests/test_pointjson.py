@@ -5,7 +5,9 @@ import numpy as np
 import pytest
 
 from laced.outgoing import Outgoing
-from laced.pointjson import MAX_ABS, formattable, point_lists
+from laced.pointjson import MAX_ABS, PointWriter, formattable
+
+point_lists = PointWriter().lists  # one writer throughout: its buffer is reused across shapes
 
 enc = msgspec.json.Encoder()
 
@@ -60,3 +62,9 @@ def test_outgoing_json_is_the_struct_encoded():
     # beyond what the writer handles, the Struct is encoded as it is
     far = outgoing(np.full((1, 1, 3, 2), 2 * MAX_ABS), np.zeros((1, 3, 2)))
     assert far.json == enc.encode(far.frame)
+
+
+def test_more_rows_than_a_block():
+    xy = np.random.default_rng(9).uniform(-80, 80, (2 * 1024 + 37, 3, 2))
+    xy[1500] = 12345.5  # a wider block than the others
+    assert enc.encode(point_lists(xy, 4)) == reference(xy, 4)

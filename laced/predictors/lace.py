@@ -215,11 +215,12 @@ class LacePredictor:
         searchsorted(flat_cdf, c + u), by the guide table where it decides alone."""
         at = c * GUIDE_BUCKETS
         at += (u * GUIDE_BUCKETS).astype(np.int64)
-        flat = self._guide.ravel()[at]  # a view: the table is contiguous
+        # take, not [] (fewer checks); int64 from here: later gathers by a flat index are faster.
+        flat = self._guide.take(at).astype(np.int64)
         open_ = (flat < 0).nonzero()[0]  # methods, not np functions: small arrays, hot path
         if open_.size:
-            co = c[open_]
-            key = co + u[open_]
+            co = c.take(open_)
+            key = co + u.take(open_)
             if co.size >= SORT_FROM:
                 # searchsorted is several times faster on keys grouped by cluster (each group
                 # then searches its own, cached, CDF); a stable sort of small ints is a radix sort.
@@ -229,7 +230,7 @@ class LacePredictor:
             else:
                 found = self._flat_cdf.searchsorted(key, side="right")
             # A draw of u within rounding of 1 could step into the next cluster's block.
-            flat[open_] = np.minimum(found, self._block_last[co])
+            flat[open_] = np.minimum(found, self._block_last.take(co))
         return flat
 
     def _walk(self, t, pos, w, v, turn, h, dt, rng, start):
