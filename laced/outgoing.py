@@ -1,25 +1,27 @@
 """A frame's predictions as they are published: ranked, rounded arrays, turned into a
-PredictionFrame Struct (for msgpack and for code that reads it) or written straight to JSON.
+PredictionFrame Struct (for code that reads it) or written straight to JSON or msgpack.
 
-The JSON path formats the coordinates with numpy (`laced.pointjson`) instead of building tens of
-thousands of small lists for the encoder, and gives the same bytes as encoding the Struct (a
-test checks it), so the daemon, the recorder and `laced replay` agree byte for byte whichever
-path produced a message.
+The direct paths format the coordinates with numpy (`laced.pointjson`) instead of building
+tens of thousands of small lists for the encoder, and give the same bytes as encoding the
+Struct (a test checks it), so the daemon, the recorder and `laced replay` agree byte for byte
+whichever path produced a message.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from collections.abc import Callable
 from typing import Any
 
 import msgspec
 import numpy as np
 
 from laced.messages import PersonPrediction, PredictionFrame, Trajectory
-from laced.pointjson import PointWriter, formattable
+from laced.pointjson import PointWriter, formattable, msgpack_point_lists
 
 _json = msgspec.json.Encoder()
+_msgpack = msgspec.msgpack.Encoder()
 
 
 @dataclass(frozen=True)
@@ -48,12 +50,21 @@ class Outgoing:
     @cached_property
     def json(self) -> bytes:
         """``msgspec.json.encode(self.frame)``, without building the lists."""
-        if not (formattable(self.points) and formattable(self.output)):
-            return _json.encode(self.frame)
-        p, k, t = self.points.shape[:3]
         writer = self.writer or PointWriter()
-        rows = writer.lists(np.concatenate([self.points.reshape(p * k, t, 2), self.output]), self.decimals)
-        return _json.encode(self._build([rows[i * k : (i + 1) * k] for i in range(p)], rows[p * k :]))
+        return self._encode(_json, lambda xy: writer.lists(xy, self.decimals))
+
+    @cached_property
+    def msgpack(self) -> bytes:
+        """``msgspec.msgpack.encode(self.frame)``, without building the lists."""
+        return self._encode(_msgpack, lambda xy: msgpack_point_lists(xy, self.decimals))
+
+    def _encode(self, encoder, point_rows: Callable[[np.ndarray], list[msgspec.Raw]]) -> bytes:
+        """The frame encoded with its paths as pre-encoded rows (all paths, then the outputs)."""
+        if not (formattable(self.points) and formattable(self.output)):
+            return encoder.encode(self.frame)
+        p, k, t = self.points.shape[:3]
+        rows = point_rows(np.concatenate([self.points.reshape(p * k, t, 2), self.output]))
+        return encoder.encode(self._build([rows[i * k : (i + 1) * k] for i in range(p)], rows[p * k :]))
 
     def _build(self, points: list, output: list) -> PredictionFrame:
         persons = [

@@ -9,8 +9,9 @@ fixed-point form, trailing zeros dropped but one fraction digit kept, and msgspe
 
 Every number is written at a fixed width (sign, integer digits in groups of four, point, four
 fraction digits) straight into its place in the row, with a mask of the characters to keep
-(no padding zeros, no plus sign); one masked copy then packs all rows. Digits and masks of each
-four-digit group come from 10,000-entry tables, a single 32-bit gather per group.
+(no padding zeros, no plus sign); one masked copy then packs the rows, a block of rows at a
+time so that the passes over it stay in the cache. Digits and masks of each four-digit group
+come from 10,000-entry tables, a single 32-bit gather per group.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ def _fraction_mask(decimals: int) -> np.ndarray:
 
 
 def formattable(xy: np.ndarray) -> bool:
-    """Whether ``point_lists`` can write xy: finite and every |value| below MAX_ABS."""
+    """Whether `PointWriter.lists` can write xy: finite and every |value| below MAX_ABS."""
     return bool(xy.size == 0 or (np.abs(xy) < MAX_ABS).all())  # NaN compares False
 
 
@@ -157,3 +158,25 @@ class PointWriter:
             pts[:, -1, -1] = _CLOSE
             self._layout, self._rows = (t, groups), rows
         return self._text[:b], self._keep[:b]
+
+
+# A point in msgpack as msgspec writes it: a 2-array of two float64 (big-endian).
+_MSGPACK_POINT = np.dtype([("array", "u1"), ("fx", "u1"), ("x", ">f8"), ("fy", "u1"), ("y", ">f8")])
+
+
+def msgpack_point_lists(xy: np.ndarray, decimals: int) -> list[msgspec.Raw]:
+    """The msgpack of each row of xy (B, T, 2) rounded to ``decimals``, as B Raw values: what
+    ``msgspec.msgpack.encode(np.round(xy, decimals).tolist())`` writes for each row. Every
+    row has the same length, so no packing is needed. xy must be finite (``formattable``)."""
+    b, t = xy.shape[0], xy.shape[1]
+    header = bytes([0x90 | t]) if t < 16 else b"\xdc" + t.to_bytes(2, "big") if t < 2**16 else b"\xdd" + t.to_bytes(4, "big")
+    rows = np.empty((b, len(header) + t * _MSGPACK_POINT.itemsize), dtype=np.uint8)
+    rows[:, : len(header)] = np.frombuffer(header, dtype=np.uint8)
+    pts = rows[:, len(header) :].view(_MSGPACK_POINT)  # (B, T)
+    pts["array"], pts["fx"], pts["fy"] = 0x92, 0xCB, 0xCB
+    rounded = np.round(xy, decimals)
+    pts["x"], pts["y"] = rounded[..., 0], rounded[..., 1]
+    data = rows.tobytes()
+    view, width = memoryview(data), rows.shape[1]
+    return [msgspec.Raw(view[i * width : (i + 1) * width]) for i in range(b)]
+

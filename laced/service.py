@@ -378,7 +378,7 @@ class Service:
     def _publish(self, source: str, out: FrameOutput, in_encoding: str) -> None:
         want = self.config.predict.encoding
         msgpack = want == "msgpack" or (want == "auto" and in_encoding == transport.MSGPACK)
-        data, enc = transport.encode(out.message, True) if msgpack else (out.outgoing.json, transport.JSON)
+        data, enc = (out.outgoing.msgpack, transport.MSGPACK) if msgpack else (out.outgoing.json, transport.JSON)
         pub = self._publishers.get(source)
         if pub is None:
             pub = self._publishers[source] = self.session.declare_publisher(self.keys.predictions(source))

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from laced.outgoing import Outgoing
-from laced.pointjson import MAX_ABS, PointWriter, formattable
+from laced.pointjson import MAX_ABS, PointWriter, formattable, msgpack_point_lists
 
 point_lists = PointWriter().lists  # one writer throughout: its buffer is reused across shapes
 
@@ -58,13 +58,21 @@ def test_outgoing_json_is_the_struct_encoded():
     rng = np.random.default_rng(3)
     o = outgoing(rng.uniform(-50, 50, (7, 5, 20, 2)), rng.uniform(-50, 50, (7, 20, 2)))
     assert o.json == enc.encode(o.frame)
+    assert o.msgpack == msgspec.msgpack.encode(o.frame)
     assert enc.encode(msgspec.json.decode(o.json, type=type(o.frame))) == o.json  # and it is schema-valid
     # beyond what the writer handles, the Struct is encoded as it is
     far = outgoing(np.full((1, 1, 3, 2), 2 * MAX_ABS), np.zeros((1, 3, 2)))
     assert far.json == enc.encode(far.frame)
+    assert far.msgpack == msgspec.msgpack.encode(far.frame)
 
 
 def test_more_rows_than_a_block():
     xy = np.random.default_rng(9).uniform(-80, 80, (2 * 1024 + 37, 3, 2))
     xy[1500] = 12345.5  # a wider block than the others
     assert enc.encode(point_lists(xy, 4)) == reference(xy, 4)
+
+
+@pytest.mark.parametrize("steps", [0, 1, 15, 16, 20])
+def test_msgpack_paths_match_msgspec(steps):
+    xy = np.random.default_rng(steps).normal(0.0, 30.0, (9, steps, 2))
+    assert msgspec.msgpack.encode(msgpack_point_lists(xy, 4)) == msgspec.msgpack.encode(np.round(xy, 4).tolist())
