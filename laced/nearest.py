@@ -15,9 +15,6 @@ from scipy.spatial import cKDTree
 # Candidates stored per grid cell; the rare cells needing more are answered by the k-d tree.
 CANDIDATES = 8
 MAX_CELLS = 1_000_000
-# What a grid cell's lookup decides: every point within reach of its one candidate, every point
-# out of reach of all centres, or neither (compare the candidates).
-_INSIDE, _OUTSIDE, _CHECK = 0, 1, 2
 
 
 class NearestCentre:
@@ -70,15 +67,17 @@ class NearestCentre:
         self._first = self._table[:, 0].copy()  # the answer in most cells, contiguous
         # Cells with one possible centre whose every point is within reach of it (with a margin
         # far above rounding) are decided by the lookup alone, as are cells out of reach; the
-        # rest compare their candidates' exact squared distances.
+        # rest (``_check``) compare their candidates' exact squared distances.
         inside = (count == 1) & ~off & ~fallback & (dist[:, 0] + half_diag <= radius_m * (1 - 1e-9) - 1e-9)
-        self._status = np.where(inside, _INSIDE, np.where(off, _OUTSIDE, _CHECK)).astype(np.int8)
+        self._inside = inside
+        self._check = ~inside & ~off
         self._fallback = fallback
         self._any_fallback = bool(fallback.any())
         self._lo = lo
         self._inv_cell = 1.0 / cell
         self._shape = shape
         self._top = shape - 1
+        self._strides = np.array([shape[1], 1], dtype=np.int64)  # (ix, iy) -> flat cell index
 
     def query(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Index of the nearest centre (N,) and whether it is within reach (N,) bool, for xy (N, 2).
@@ -94,12 +93,11 @@ class NearestCentre:
             return np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool)
         g = ((xy - self._lo) * self._inv_cell).astype(np.int64)
         np.minimum(np.maximum(g, 0, out=g), self._top, out=g)  # np.clip is slower here
-        flat = g[:, 0] * self._shape[1] + g[:, 1]
+        flat = g @ self._strides
         # Most cells decide alone; the others compare the squared distances of their candidates.
         nearest = self._first.take(flat)
-        status = self._status.take(flat)
-        hit = status == _INSIDE
-        check = (status == _CHECK).nonzero()[0]
+        hit = self._inside.take(flat)
+        check = self._check.take(flat).nonzero()[0]
         if check.size:
             cells = flat.take(check)
             cand = self._table[cells]  # (M, C)
