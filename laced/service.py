@@ -398,10 +398,10 @@ class Service:
         rc = self.config.record
         if rc.scene and frame.stamp_s >= self._next_scene.get(source, 0.0):
             self._next_scene[source] = frame.stamp_s + 1.0 / rc.scene_max_hz
-            o, hist = out.outgoing, out.history
-            scene = (lambda: foxglove.scene_update(source, frame)) if o is None else (
-                lambda: foxglove.scene_update(source, frame, o.ids, o.output, o.on_map, hist))
-            rec.put(scene_topic(self.keys), SCENE_SCHEMA, scene, now, out.index)
+            o = out.outgoing
+            predicted = () if o is None else (o.ids, o.output, o.on_map, out.history)
+            rec.put(scene_topic(self.keys), SCENE_SCHEMA, lambda: foxglove.scene_update(source, frame, *predicted),
+                    now, out.index)
 
     def _record_events(self, events) -> None:
         for e in events:
