@@ -14,6 +14,7 @@ State lives in fixed arrays of ``max_persons`` slots, updated for all persons of
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
 
@@ -81,6 +82,8 @@ class TrackBuffers:
         self._grid_t0 = np.zeros(c)
         self._grid_next = np.zeros(c, dtype=np.int64)
         self._grid_prev = np.zeros((c, 2))
+        # Per source, no active person of it was last seen before this (a lower bound).
+        self._oldest: dict[int, float] = {}
 
     @property
     def n_tracked(self) -> int:
@@ -128,17 +131,29 @@ class TrackBuffers:
         self._append(s[~restart], stamp_s, new_xy[~restart])
         self._last_t[s] = stamp_s
         self._last_xy[s] = new_xy
+        if len(s):
+            self._oldest[source] = min(self._oldest.get(source, math.inf), stamp_s)
         history = self._history(s, stamp_s)
         predictable = np.isfinite(history[:, -2:]).all(axis=(1, 2)) if len(s) else np.zeros(0, dtype=bool)
         return Ingested([ids[i] for i in rows], history, predictable, obs, rejected)
 
     def forget_source(self, source: int) -> int:
         """Forget every person of ``source`` (it went silent); how many there were."""
+        self._oldest.pop(source, None)
         return self._release(np.flatnonzero(self._active & (self._source == source)))
 
     # ------------------------------------------------------------------ internals
     def _expire(self, source: int, stamp_s: float) -> None:
-        self._release(np.flatnonzero(self._active & (self._source == source) & (self._last_t < stamp_s - self.timeout_s)))
+        """Forget the persons of ``source`` not seen for ``timeout_s``. A scan of every slot
+        costs more than the rest of a small frame, so it runs only when the source's oldest
+        last-seen time (a lower bound, kept since the last scan) says someone may be due."""
+        cutoff = stamp_s - self.timeout_s
+        if self._oldest.get(source, math.inf) >= cutoff:
+            return
+        mine = self._active & (self._source == source)
+        self._release(np.flatnonzero(mine & (self._last_t < cutoff)))
+        left = self._last_t[mine & (self._last_t >= cutoff)]
+        self._oldest[source] = float(left.min()) if left.size else math.inf
 
     def _release(self, old: np.ndarray) -> int:
         for slot in old.tolist():

@@ -178,6 +178,7 @@ class LaceMap:
         self.bounds_ = Bounds(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
         self._tree = None
         self._lookup = None
+        self._usable_lookup = None
         self._derive()
         self.version_ += 1
         return self
@@ -199,6 +200,7 @@ class LaceMap:
         self.t_max_ = float("nan")
         self._tree = None
         self._lookup = None
+        self._usable_lookup = None
 
     def _accumulate(self, X: Observations, decayed: bool = True) -> None:
         """Feed observations through the filter; re-derive only the clusters that changed
@@ -330,6 +332,20 @@ class LaceMap:
             labels[miss] = self.tree.query(xy[miss], k=1)[1]
         d = self.cluster_centers_[labels] - xy
         return labels, np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+
+    def usable_lookup(self, radius_m: float) -> tuple[NearestCentre, np.ndarray]:
+        """The nearest usable cluster within ``radius_m`` of a point, the question both the
+        predictor (every step) and the published laminar dominance ask: a lookup over the usable
+        centres, whose answers index the second array, those clusters' labels (U,). Kept while
+        the centres and the usable set stay (building one costs tens of milliseconds)."""
+        self._require_fitted()
+        usable = self.usable_
+        key = (float(radius_m), len(self.cluster_centers_), usable.tobytes())
+        cached = getattr(self, "_usable_lookup", None)
+        if cached is None or cached[0] != key:
+            labels = np.flatnonzero(usable)
+            cached = self._usable_lookup = (key, NearestCentre(self.cluster_centers_[labels], radius_m), labels)
+        return cached[1], cached[2]
 
     @property
     def usable_(self) -> np.ndarray:

@@ -64,13 +64,13 @@ class NearestCentre:
         fallback = (possible[:, CANDIDATES] & ~off) if k > CANDIDATES else np.zeros(len(grid), dtype=bool)
         # Keep only as many columns as the busiest cell needs: fewer gathers per query.
         self._table = np.ascontiguousarray(table[:, : max(int(count.max()), 1)], dtype=np.int64)
-        self._first = self._table[:, 0].copy()  # the answer in most cells, contiguous
         # Cells with one possible centre whose every point is within reach of it (with a margin
-        # far above rounding) are decided by the lookup alone, as are cells out of reach; the
-        # rest (``_check``) compare their candidates' exact squared distances.
+        # far above rounding) are decided by the lookup alone: ``_first`` holds that centre. It
+        # holds len(centres) in cells out of reach, and -1 in the rest, which compare their
+        # candidates' exact squared distances. One table, so a query gathers once.
         inside = (count == 1) & ~off & ~fallback & (dist[:, 0] + half_diag <= radius_m * (1 - 1e-9) - 1e-9)
-        self._inside = inside
-        self._check = ~inside & ~off
+        self._first = np.where(inside | off, self._table[:, 0], -1)
+        self._n = len(centres)
         self._fallback = fallback
         self._any_fallback = bool(fallback.any())
         self._lo = lo
@@ -96,12 +96,13 @@ class NearestCentre:
         flat = g @ self._strides
         # Most cells decide alone; the others compare the squared distances of their candidates.
         nearest = self._first.take(flat)
-        hit = self._inside.take(flat)
-        check = self._check.take(flat).nonzero()[0]
+        check = (nearest < 0).nonzero()[0]
+        hit = nearest < self._n
         if check.size:
             cells = flat.take(check)
-            cand = self._table[cells]  # (M, C)
-            at = xy[check]
+            # take, not []: fancy indexing of a 2-d array costs a microsecond more per call.
+            cand = self._table.take(cells, axis=0)  # (M, C)
+            at = xy.take(check, axis=0)
             dx = self._cx.take(cand)
             dx -= at[:, :1]
             dy = self._cy.take(cand)

@@ -81,6 +81,55 @@ class Observations:
 SPEED_ESTIMATES = ("speeds", "velocity")
 
 
+class PastVelocities:
+    """The O finite-difference velocities of each person's history (P, O + 1, 2), weighted by a
+    zero-mean Gaussian kernel of ``sigma_steps`` over their age (1 for the most recent), as in
+    the ATLAS benchmark. Computed once per batch: both the motion and the turn rate read them.
+
+    v: velocities (P, O, 2), zero where undefined (NaN history rows); w: their weights (P, O),
+    zero where undefined; total: the weight sums (P,), 1 where all are zero; speed: |v| (P, O).
+    """
+
+    def __init__(self, history: np.ndarray, dt_s: float, sigma_steps: float = 1.5) -> None:
+        v = np.diff(history, axis=1) / dt_s  # (P, O, 2)
+        n_vel = v.shape[1]
+        age = np.arange(n_vel, 0, -1, dtype=float)
+        w = np.exp(-0.5 * (age / sigma_steps) ** 2)
+        valid = np.isfinite(v).all(axis=2)
+        w = np.where(valid, w, 0.0)
+        total = w.sum(axis=1)
+        self.dt_s = dt_s
+        self.total = np.where(total > 0, total, 1.0)
+        self.w = w
+        self.v = np.where(valid[..., None], v, 0.0)
+        self.speed = np.hypot(self.v[..., 0], self.v[..., 1])
+
+    def motion(self, speed_estimate: str = "speeds") -> tuple[np.ndarray, np.ndarray]:
+        """Speed (m/s) and heading (rad) per person: see `observed_motion`."""
+        if speed_estimate not in SPEED_ESTIMATES:
+            raise ValueError(f"unknown speed estimate {speed_estimate!r}; choose one of {', '.join(SPEED_ESTIMATES)}")
+        v, w, s = self.v, self.w, self.speed
+        if speed_estimate == "speeds":
+            speed = (w * s).sum(axis=1) / self.total
+        else:
+            speed = np.hypot((w * v[..., 0]).sum(axis=1), (w * v[..., 1]).sum(axis=1)) / self.total
+        with np.errstate(invalid="ignore", divide="ignore"):
+            unit = np.where(s[..., None] > 0, v / s[..., None], 0.0)
+        cx = (w * unit[..., 0]).sum(axis=1)
+        cy = (w * unit[..., 1]).sum(axis=1)
+        return speed, np.arctan2(cy, cx)
+
+    def turn_rate(self, min_speed_m_s: float = 0.3) -> np.ndarray:
+        """Turn rate (rad/s) per person: see `observed_turn_rate`."""
+        v, w, s = self.v, self.w, self.speed
+        direction = np.arctan2(v[..., 1], v[..., 0])
+        change = wrap_angle(np.diff(direction, axis=1))
+        ok = (s[:, 1:] >= min_speed_m_s) & (s[:, :-1] >= min_speed_m_s) & (w[:, 1:] > 0) & (w[:, :-1] > 0)
+        wt = np.where(ok, w[:, 1:], 0.0)
+        total = wt.sum(axis=1)
+        return np.where(total > 0, (wt * change).sum(axis=1) / np.where(total > 0, total, 1.0), 0.0) / self.dt_s
+
+
 def observed_motion(
     history: np.ndarray, dt_s: float, sigma_steps: float = 1.5, speed_estimate: str = "speeds"
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -88,28 +137,14 @@ def observed_motion(
 
     history: float64 (P, O + 1, 2), oldest first, the current position last; leading rows may be
     NaN where a person has been seen for less than O steps (at least two points are needed).
-    The O finite-difference velocities are weighted by a zero-mean Gaussian kernel of
-    ``sigma_steps`` over their age (1 for the most recent), as in the ATLAS benchmark; the
-    heading is the weighted circular mean of the velocity directions. ``speed_estimate``:
-    "speeds" (the paper) takes the weighted mean of the speeds; "velocity" the length of the
-    weighted mean velocity, which is near zero for a person standing in tracker jitter (steps
-    of random direction) and equal to "speeds" for a person walking straight. A person
-    standing still (all velocities zero) gets speed 0 and heading 0.
+    The O finite-difference velocities are weighted as `PastVelocities` says; the heading is the
+    weighted circular mean of the velocity directions. ``speed_estimate``: "speeds" (the paper)
+    takes the weighted mean of the speeds; "velocity" the length of the weighted mean velocity,
+    which is near zero for a person standing in tracker jitter (steps of random direction) and
+    equal to "speeds" for a person walking straight. A person standing still (all velocities
+    zero) gets speed 0 and heading 0.
     """
-    if speed_estimate not in SPEED_ESTIMATES:
-        raise ValueError(f"unknown speed estimate {speed_estimate!r}; choose one of {', '.join(SPEED_ESTIMATES)}")
-    v, w, total = _weighted_velocities(history, dt_s, sigma_steps)
-    s = np.hypot(v[..., 0], v[..., 1])
-    if speed_estimate == "speeds":
-        speed = (w * s).sum(axis=1) / total
-    else:
-        speed = np.hypot((w * v[..., 0]).sum(axis=1), (w * v[..., 1]).sum(axis=1)) / total
-    with np.errstate(invalid="ignore", divide="ignore"):
-        unit = np.where(s[..., None] > 0, v / s[..., None], 0.0)
-    cx = (w * unit[..., 0]).sum(axis=1)
-    cy = (w * unit[..., 1]).sum(axis=1)
-    heading = np.arctan2(cy, cx)
-    return speed, heading
+    return PastVelocities(history, dt_s, sigma_steps).motion(speed_estimate)
 
 
 def observed_turn_rate(history: np.ndarray, dt_s: float, sigma_steps: float = 1.5, min_speed_m_s: float = 0.3) -> np.ndarray:
@@ -120,26 +155,4 @@ def observed_turn_rate(history: np.ndarray, dt_s: float, sigma_steps: float = 1.
     both are at least ``min_speed_m_s`` (slower steps have no reliable direction); 0 without such
     a pair.
     """
-    v, w, _ = _weighted_velocities(history, dt_s, sigma_steps)
-    s = np.hypot(v[..., 0], v[..., 1])
-    direction = np.arctan2(v[..., 1], v[..., 0])
-    change = wrap_angle(np.diff(direction, axis=1))
-    ok = (s[:, 1:] >= min_speed_m_s) & (s[:, :-1] >= min_speed_m_s) & (w[:, 1:] > 0) & (w[:, :-1] > 0)
-    wt = np.where(ok, w[:, 1:], 0.0)
-    total = wt.sum(axis=1)
-    return np.where(total > 0, (wt * change).sum(axis=1) / np.where(total > 0, total, 1.0), 0.0) / dt_s
-
-
-def _weighted_velocities(history: np.ndarray, dt_s: float, sigma_steps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Finite-difference velocities (P, O, 2), zero where undefined; their kernel weights (P, O),
-    zero where undefined; and the weight totals (P,), 1 where all are zero."""
-    v = np.diff(history, axis=1) / dt_s  # (P, O, 2)
-    n_vel = v.shape[1]
-    age = np.arange(n_vel, 0, -1, dtype=float)
-    w = np.exp(-0.5 * (age / sigma_steps) ** 2)
-    valid = np.isfinite(v).all(axis=2)
-    w = np.where(valid, w, 0.0)
-    total = w.sum(axis=1)
-    total = np.where(total > 0, total, 1.0)
-    v = np.where(valid[..., None], v, 0.0)
-    return v, w, total
+    return PastVelocities(history, dt_s, sigma_steps).turn_rate(min_speed_m_s)

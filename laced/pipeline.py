@@ -83,6 +83,8 @@ class Pipeline:
         want_learning = config.learn.enabled if learn is None else learn
         if want_learning:
             self.refiner = self._make_refiner()
+        # The first frame then costs what the others do, not the build of the lookup tables.
+        self._warm_up()
 
     def _make_refiner(self) -> OnlineRefiner | None:
         m, lc = self.lace_map, self.config.learn
@@ -198,10 +200,13 @@ class Pipeline:
         )
 
     def _dominance(self, current: np.ndarray, pred: Prediction) -> tuple[np.ndarray, np.ndarray]:
-        """On the map (a usable centre within r_s) and the KL of that cluster, per person."""
+        """On the map (a usable centre within r_s, as the LaCE predictor decides it) and the KL
+        of the nearest such cluster, per person."""
         m = self.lace_map
         if m is None:
             return pred.on_map[:, :, 0].any(axis=1), np.full(len(current), np.nan)
-        labels, dist = m.assign(current)
-        on = (dist <= self.config.predict.radius_m) & m.usable_[labels]
-        return on, np.where(on, m.kl_[labels], np.nan)
+        lookup, labels = m.usable_lookup(self.config.predict.radius_m)
+        near, on = lookup.query(current)
+        kl = np.full(len(current), np.nan)
+        kl[on] = m.kl_[labels[near[on]]]
+        return on, kl

@@ -96,3 +96,29 @@ def test_expiry_limits_and_stale_samples():
 def test_invalid_settings_are_named():
     with pytest.raises(ValueError, match="dt_s=0"):
         TrackBuffers(0, 3, 1.5, 3.0, 10)
+
+
+def test_persons_expire_on_the_frame_a_full_scan_would_expire_them():
+    # Two sources at their own clocks, persons coming and going, some frames out of order:
+    # the tracked set after every frame is the brute-force rule's (seen within the timeout of
+    # their source's frame time), although the buffers scan only when someone may be due.
+    rng = np.random.default_rng(7)
+    buf = TrackBuffers(1.0, 3, 1.5, timeout_s=3.0, max_persons=500)
+    last: dict[tuple[int, str], float] = {}
+    clock = {0: 1000.0, 1: 5000.0}
+    expired = 0
+    for _ in range(3000):
+        src = int(rng.integers(2))
+        clock[src] += float(rng.uniform(0.05, 0.3))
+        stamp = clock[src] - (float(rng.uniform(0.5, 2.0)) if rng.random() < 0.05 else 0.0)
+        ids = sorted({str(i) for i in rng.integers(0, 40, int(rng.integers(0, 8)))})
+        gone = [k for k, t in last.items() if k[0] == src and t < stamp - 3.0]
+        expired += len(gone)
+        for k in gone:
+            del last[k]
+        for pid in ids:
+            if last.get((src, pid), -np.inf) < stamp:
+                last[(src, pid)] = stamp
+        buf.update(src, stamp, ids, rng.normal(0, 5, (len(ids), 2)))
+        assert set(buf._slot) == set(last)
+    assert expired > 100

@@ -156,17 +156,30 @@ def test_tables_follow_partial_fit_row_by_row(corridor_tracks):
     assert model.changed_clusters(model.version_ - 1) is None
 
 
+@pytest.fixture(scope="module")
+def bundled_map():
+    from laced import mapfile
+    from laced.resources import default_map
+
+    return mapfile.load(default_map())
+
+
+@pytest.mark.parametrize("which", ["corridor", "bundled"])  # the bundled one has heavy first cells
 @pytest.mark.parametrize("n", [300, 20_000])  # the daemon's batches and the sorted large ones
-def test_guide_table_draws_exactly_what_the_binary_search_draws(corridor_map, n):
+def test_guide_table_draws_exactly_what_the_binary_search_draws(corridor_map, bundled_map, which, n):
     """The guide table is a shortcut, not an approximation: every draw, including u within
     rounding of 1 and cells of zero mass, is the cell the search over the flat CDF gives."""
-    p = LacePredictor(corridor_map)
+    p = LacePredictor(corridor_map if which == "corridor" else bundled_map)
     p.predict(History(np.array([[[0.0, 0.0], [1.0, 0.0]]]), 1.0), 1, 1, np.random.default_rng(0))
     t = p._tables()
     rng = np.random.default_rng(3)
     c = rng.integers(0, len(t._usable), n)
     u = rng.random(n)
     u[:5] = [0.0, 1.0 - 2.0**-53, 1.0 - 2.0**-40, 0.5, 2.0**-30]
+    u[5:10] = u[:5]
+    c[5:10] = len(t._usable) - 1  # c + u rounded up to c + 1 past the last cluster
+    u[10:100] = 1.0 - 2.0**-53  # rounded up to c + 1, the first edge of the next cluster
+    assert (c[:10] + u[:10] == c[:10] + 1).any()
     expected = np.minimum(np.searchsorted(t._flat_cdf, c + u, side="right"), t._block_last[c])
     np.testing.assert_array_equal(t._draw_cells(c, u), expected)
 
@@ -193,6 +206,8 @@ def test_guide_table_is_the_search_at_every_bucket_edge(corridor_map):
     edges = np.arange(k)[:, None] + np.arange(GUIDE_BUCKETS + 1)[None, :] / GUIDE_BUCKETS
     found = np.searchsorted(t._flat_cdf, edges.ravel(), side="right").reshape(edges.shape)
     decided = found[:, 1:] == found[:, :-1]
-    guide = t._guide
+    decided[:, 0] = False  # the first bucket is open by design (u within rounding of 1)
+    guide = t._guide[:k]
+    assert (t._guide[k:] < 0).all()
     np.testing.assert_array_equal(guide >= 0, decided)
     np.testing.assert_array_equal(guide[decided], found[:, :-1][decided])

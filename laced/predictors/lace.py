@@ -7,8 +7,7 @@ import numpy as np
 
 from laced.geometry import wrap_angle
 from laced.lace_map import LaceMap
-from laced.nearest import NearestCentre
-from laced.observations import SPEED_ESTIMATES, observed_motion, observed_turn_rate
+from laced.observations import SPEED_ESTIMATES, PastVelocities
 from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request
 
 # laced's defaults beyond the paper, chosen on a validation split of the map hours (README,
@@ -32,9 +31,11 @@ PAPER_SETTINGS = {
 # Walkers per step from which sorting the sampling keys by cluster pays off (measured on ATC).
 SORT_FROM = 4096
 # Buckets of the guide table per cluster (a power of two, so bucket edges are exact): on ATC
-# about 12 % of draws fall in a bucket that spans a cell boundary and need the binary search.
-# More buckets: fewer searches, but a larger table to rebuild rows of after each refinement.
-GUIDE_BUCKETS = 2048
+# about 6 % of draws fall in a bucket that spans a cell boundary and need the binary search.
+# More buckets: fewer searches, but a larger table (8 MB at 500 clusters) to rebuild rows of
+# after each refinement. 4096 measured 0.1 ms faster per 50-person frame than 2048 (cold caches
+# after the 100 ms between frames); 8192 gained little more for twice the memory.
+GUIDE_BUCKETS = 4096
 
 
 class LacePredictor:
@@ -123,22 +124,17 @@ class LacePredictor:
         # One flat, increasing array: cluster j's CDF is shifted by j, so a single
         # searchsorted of (j + u) samples every (person, sample) from its own cluster.
         self._flat_cdf = np.empty(len(usable) * ns)
-        self._flat_log_lam = np.empty(len(usable) * ns)
-        self._guide = np.empty((len(usable), GUIDE_BUCKETS), dtype=np.int32 if len(usable) * ns < 2**31 else np.int64)
+        # log Gamma_L and the direction of every (cluster, cell), side by side: a step reads both
+        # for each walker from one cache line (the daemon wakes up to cold caches every frame).
+        self._flat_cell = np.empty((len(usable) * ns, 2))
+        self._cell_direction = m.grid.cell_direction(np.arange(ns))
+        # One spare row, all open, for c + u rounded up to c + 1 in the last cluster (below).
+        self._guide = np.full((len(usable) + 1, GUIDE_BUCKETS), -1, dtype=np.int32 if len(usable) * ns < 2**31 else np.int64)
         self._neg_beta = np.empty(len(usable))
         self._update_rows(np.arange(len(usable)))
-        # A cell's direction depends on the cell alone: one small table that stays in cache,
-        # indexed by flat - c * ns (a lookup in a per-flat-index copy misses the cache once per
-        # walker and step when the daemon wakes up for a frame).
-        self._cell_direction = m.grid.cell_direction(np.arange(ns))
         # Each cluster's last flat index.
         self._block_last = (np.arange(1, len(usable) + 1) * ns - 1).astype(np.int64)
-        # The centres change only when clusters are added or first get data: keep the (costly)
-        # lookup grid while they stay.
-        centres_key = (id(m), self.radius_m, len(m.cluster_centers_), usable.tobytes())
-        if getattr(self, "_nearest_key", None) != centres_key:
-            self._nearest = NearestCentre(m.cluster_centers_[usable].reshape(-1, 2), self.radius_m)
-            self._nearest_key = centres_key
+        self._nearest = m.usable_lookup(self.radius_m)[0]
         self._n_states = ns
         self._label_dtype = np.int16 if len(usable) < 2**15 else np.int64
         self._grid = m.grid
@@ -159,7 +155,8 @@ class LacePredictor:
         flat = (rows[:, None] * ns + np.arange(ns)[None, :]).ravel()
         self._flat_cdf[flat] = (cdf + rows[:, None]).ravel()
         with np.errstate(divide="ignore"):
-            self._flat_log_lam[flat] = np.log(lam).ravel()
+            self._flat_cell[flat, 0] = np.log(lam).ravel()
+        self._flat_cell[flat, 1] = np.tile(self._cell_direction, len(rows))
         self._neg_beta[rows] = -self.beta_scale * self.beta_base ** m.kl_[clusters]
         # Guide table: the flat index the search gives at each bucket edge c + b / B, b < B. A
         # draw c + u with u in bucket b lands between the indices of its two edges (rounding is
@@ -167,14 +164,18 @@ class LacePredictor:
         # buckets whose edges disagree hold -1 and are searched. The search at an edge counts
         # cluster c's shifted CDF values x <= c + b / B; x - c is exact (x is in [c, c + 1]), so
         # ceil((x - c) B) is the first edge that counts x, and a histogram of those counts them
-        # all at once. (The last bucket is always open: x = c + 1 ends every cluster.)
+        # all at once. (The last bucket is always open: x = c + 1 ends every cluster. The first
+        # is kept open too: a draw c + u with u within rounding of 1 rounds up to c + 1, the
+        # first edge of cluster c + 1, and must reach the search and its clamp to cluster c.)
         b = GUIDE_BUCKETS
         first = np.ceil((self._flat_cdf[flat].reshape(len(rows), ns) - rows[:, None]) * b).astype(np.int64)
         first += np.arange(len(rows))[:, None] * (b + 1)
         found = np.bincount(first.ravel(), minlength=len(rows) * (b + 1)).reshape(len(rows), b + 1)
         np.cumsum(found, axis=1, out=found)
         found += rows[:, None] * ns  # (R, B + 1)
-        self._guide[rows] = np.where(found[:, 1:] == found[:, :-1], found[:, :-1], -1)
+        guide = np.where(found[:, 1:] == found[:, :-1], found[:, :-1], -1)
+        guide[:, 0] = -1
+        self._guide[rows] = guide
 
     def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator) -> Prediction:
         check_request(history, horizon_steps, n_samples)
@@ -182,18 +183,16 @@ class LacePredictor:
         t = self._tables()
         p, s, h = history.n_persons, int(n_samples), int(horizon_steps)
         dt = history.dt_s
-        speed, heading = observed_motion(history.xy, dt, self.sigma_obs_steps, self.speed_estimate)
-        turn = None
-        if self.turn_half_life_s is not None:
-            turn = observed_turn_rate(history.xy, dt, self.sigma_obs_steps) * dt
-        # Only walkers are simulated; standing persons keep the current point.
-        walker = np.flatnonzero(~(speed < self.stand_speed_m_s))
-        positions = np.broadcast_to(history.current[:, None, None, :], (p, s, h, 2)).copy()
-        step_log_prob = np.zeros((p, s, h))
+        past = PastVelocities(history.xy, dt, self.sigma_obs_steps)
+        speed, heading = past.motion(self.speed_estimate)
+        turn = None if self.turn_half_life_s is None else past.turn_rate() * dt
         near, here = t._nearest.query(history.current)
-        on_map = np.broadcast_to(here[:, None, None], (p, s, h)).copy()
-        if walker.size:
-            pw = len(walker)
+        # Only walkers are simulated; standing persons keep the current point. When everyone
+        # walks (most frames), the roll-out is the whole answer and nothing is scattered.
+        moving = ~(speed < self.stand_speed_m_s)
+        walker = slice(None) if moving.all() else moving.nonzero()[0]
+        pw = p if isinstance(walker, slice) else len(walker)
+        if pw:
             out, logp, on = self._walk(
                 t,
                 np.repeat(history.current[walker], s, axis=0),
@@ -205,22 +204,29 @@ class LacePredictor:
                 rng,
                 (np.repeat(near[walker], s), np.repeat(here[walker], s)),
             )
-            positions[walker] = out.transpose(1, 0, 2).reshape(pw, s, h, 2)
-            step_log_prob[walker] = logp.T.reshape(pw, s, h)
-            on_map[walker] = on.T.reshape(pw, s, h)
+            walked = (out.transpose(1, 0, 2).reshape(pw, s, h, 2), logp.T.reshape(pw, s, h), on.T.reshape(pw, s, h))
+            if pw == p:
+                return Prediction(*(np.ascontiguousarray(a) for a in walked))
+        positions = np.broadcast_to(history.current[:, None, None, :], (p, s, h, 2)).copy()
+        step_log_prob = np.zeros((p, s, h))
+        on_map = np.broadcast_to(here[:, None, None], (p, s, h)).copy()
+        if pw:
+            positions[walker], step_log_prob[walker], on_map[walker] = walked
         return Prediction(positions=positions, step_log_prob=step_log_prob, on_map=on_map)
 
     def _draw_cells(self, c: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Flat index of the cell drawn by u (N,) in [0, 1) from each cluster c's CDF: exactly
         searchsorted(flat_cdf, c + u), by the guide table where it decides alone."""
-        at = c * GUIDE_BUCKETS
-        at += (u * GUIDE_BUCKETS).astype(np.int64)
+        key = c + u  # what the search takes: cluster c's CDF is shifted by c
+        # key * B is exact (B is a power of two): its integer part is c B plus the bucket of key
+        # (an edge it rounded onto is decided alike from both sides), or (c + 1) B when c + u
+        # rounded up to c + 1, the next row's first bucket, which is always open.
         # take, not [] (fewer checks); int64 from here: later gathers by a flat index are faster.
-        flat = self._guide.take(at).astype(np.int64)
+        flat = self._guide.take((key * GUIDE_BUCKETS).astype(np.int64)).astype(np.int64)
         open_ = (flat < 0).nonzero()[0]  # methods, not np functions: small arrays, hot path
         if open_.size:
             co = c.take(open_)
-            key = co + u.take(open_)
+            key = key.take(open_)
             if co.size >= SORT_FROM:
                 # searchsorted is several times faster on keys grouped by cluster (each group
                 # then searches its own, cached, CDF); a stable sort of small ints is a radix sort.
@@ -243,16 +249,21 @@ class LacePredictor:
         out = np.empty((h, n, 2))
         logp = np.empty((h, n))
         on = np.empty((h, n), dtype=bool)
-        ns = t._n_states
         step_m = (v * dt)[:, None]
+        if turn is not None:
+            # The carried turn of every step at once: turn fade, turn fade fade, ... multiplied
+            # in that order, as a step-by-step product would.
+            turns = np.empty((h, n))
+            turns[0] = turn * fade
+            turns[1:] = fade
+            np.multiply.accumulate(turns, axis=0, out=turns)
         for k in range(h):
             if turn is not None:
-                turn = turn * fade
-                w = w + turn
+                w = w + turns[k]
             cl, hit = start if k == 0 else t._nearest.query(pos)
             on[k] = hit
             lp = logp[k]
-            if hit.all():
+            if hit[hit.argmin()]:  # hit.all(), without the Python wrapper of ndarray.all
                 c = cl
                 w_hit = w
             else:
@@ -261,19 +272,19 @@ class LacePredictor:
                 w_hit = w[hit]
             if c.size:
                 flat = t._draw_cells(c, rng.random(c.size))
-                cell = flat - c * ns
-                delta = t._cell_direction[cell]
+                drawn = t._flat_cell.take(flat, axis=0)  # (log Gamma_L, direction) per walker
+                delta = drawn[:, 1]
                 delta -= w_hit
                 wrap_angle(delta, out=delta)
                 w_hit = w_hit + delta * np.exp(t._neg_beta[c] * (delta * delta))
                 if c is cl:
                     w = w_hit
-                    np.take(t._flat_log_lam, flat, out=lp)
+                    np.copyto(lp, drawn[:, 0])
                 else:
                     w[hit] = w_hit
-                    lp[hit] = t._flat_log_lam[flat]
+                    lp[hit] = drawn[:, 0]
                 if relax:
-                    v_cell = t._grid.cell_speed(cell)
+                    v_cell = t._grid.cell_speed(flat - c * t._n_states)
                     if c is cl:
                         v = v + relax * (v_cell - v)
                     else:
