@@ -126,9 +126,12 @@ class TrackBuffers:
         s = np.asarray(slots, dtype=np.int64)
         new_xy = xy[rows_a] if len(rows_a) else np.zeros((0, 2))
         restart = np.asarray(fresh, dtype=bool) | (stamp_s - self._last_t[s] > self.max_gap_s)
-        obs = self._grid(s[~restart], stamp_s, new_xy[~restart])
-        self._start_piece(s[restart], stamp_s, new_xy[restart])
-        self._append(s[~restart], stamp_s, new_xy[~restart])
+        go_on, go_on_xy = s, new_xy  # most frames: everyone continues their piece
+        if restart.any():
+            go_on, go_on_xy = s[~restart], new_xy[~restart]
+            self._start_piece(s[restart], stamp_s, new_xy[restart])
+        obs = self._grid(go_on, stamp_s, go_on_xy)
+        self._append(go_on, stamp_s, go_on_xy)
         self._last_t[s] = stamp_s
         self._last_xy[s] = new_xy
         if len(s):
@@ -224,14 +227,17 @@ class TrackBuffers:
         if p == 0:
             return np.zeros((0, self.obs_steps + 1, 2))
         n = self._ring_n[s]
-        # Only the newest n ring entries hold samples (older ones are dropped below).
-        m = np.arange(int(n.max()))
+        # Only the newest n ring entries hold samples (older ones are dropped below); one
+        # column more than the longest, so that every row ends in an unused (infinite) time.
+        m = np.arange(int(n.max()) + 1)
         order = (self._ring_head[s][:, None] - n[:, None] + m[None, :]) % r
         valid = m[None, :] < n[:, None]
         rows = np.arange(p)[:, None]
         ts = np.where(valid, self._ring_t[s[:, None], order], np.inf)  # (P, M) ascending
-        # Samples at or before each query time; 0 means the query is before the kept track.
-        i = (ts[:, None, :] <= q[None, :, None]).sum(axis=2)  # (P, Q)
+        # Samples at or before each query time (the first later one's index: rows ascend and
+        # end in inf; argmax stops at it, a sum would read the whole row); 0 means the query is
+        # before the kept track.
+        i = (ts[:, None, :] > q[None, :, None]).argmax(axis=2)  # (P, Q)
         known = i > 0
         a = np.maximum(i - 1, 0)
         b = np.minimum(i, n[:, None] - 1)

@@ -201,12 +201,17 @@ class Pipeline:
 
     def _dominance(self, current: np.ndarray, pred: Prediction) -> tuple[np.ndarray, np.ndarray]:
         """On the map (a usable centre within r_s, as the LaCE predictor decides it) and the KL
-        of the nearest such cluster, per person."""
+        of the nearest such cluster, per person: the LaCE predictor's own answer when it gives
+        one, else the same lookup."""
         m = self.lace_map
         if m is None:
             return pred.on_map[:, :, 0].any(axis=1), np.full(len(current), np.nan)
-        lookup, labels = m.usable_lookup(self.config.predict.radius_m)
-        near, on = lookup.query(current)
-        kl = np.full(len(current), np.nan)
-        kl[on] = m.kl_[labels[near[on]]]
-        return on, kl
+        mine = getattr(self.predictor, "lace_map", None) is m and self.predictor.radius_m == self.config.predict.radius_m
+        if pred.start_cluster is not None and mine:
+            cluster = pred.start_cluster
+        else:
+            lookup, labels = m.usable_lookup(self.config.predict.radius_m)
+            near, on = lookup.query(current)
+            cluster = np.where(on, labels.take(near, mode="clip"), -1) if len(labels) else np.full(len(current), -1)
+        on = cluster >= 0
+        return on, np.where(on, m.kl_.take(cluster, mode="clip"), np.nan)

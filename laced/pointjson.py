@@ -129,7 +129,7 @@ class PointWriter:
             col = at + 2 + 4 * groups
             pts[..., col : col + 4].view(np.uint32)[..., 0] = _CHARS[frac[..., c]]
             kept[..., col : col + 4].view(np.uint32)[..., 0] = fraction_mask[frac[..., c]]
-        data = text[keep].tobytes()
+        data = text.ravel().compress(keep.ravel()).tobytes()  # compress: faster than [mask]
         ends = np.cumsum(np.count_nonzero(keep, axis=1)).tolist()
         view = memoryview(data)
         return [msgspec.Raw(view[s:e]) for s, e in zip([0, *ends[:-1]], ends)]

@@ -67,7 +67,8 @@ def select(
         d2 = ((end[:, :, None, :] - end[:, None, :, :]) ** 2).sum(axis=-1)  # (P, S, S)
         b = np.exp(-0.5 * d2 / MODE_BANDWIDTH_M**2).sum(axis=2).argmax(axis=1)
         return pos[rows, b], valid[rows, b]
-    n = valid.sum(axis=1)  # (P, T)
+    n = s if unmasked else valid.sum(axis=1)  # (P, T) samples kept per horizon
+    defined = np.ones((p, t), dtype=bool) if unmasked else n > 0
     kept = pos if unmasked else np.where(valid[..., None], pos, 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         if mode == "weighted":
@@ -75,11 +76,11 @@ def select(
             weight = np.exp((score - score.max(axis=1, keepdims=True)) / temperature)[:, :, None]  # (P, S, 1)
             if not unmasked:
                 weight = weight * valid  # (P, S, T)
-            return (weight[..., None] * kept).sum(axis=1) / weight.sum(axis=1)[..., None], n > 0
-        centre = kept.sum(axis=1) / n[..., None]
+            return (weight[..., None] * kept).sum(axis=1) / weight.sum(axis=1)[..., None], defined
+        centre = kept.sum(axis=1) / (n if unmasked else n[..., None])
         if mode == "median":
             centre = _geometric_median(kept, valid.astype(float)[..., None], centre)
-    return centre, n > 0
+    return centre, defined
 
 
 def _geometric_median(pos: np.ndarray, weight: np.ndarray, start: np.ndarray) -> np.ndarray:

@@ -38,3 +38,42 @@ def test_default_daemon_draws_only_the_published_samples_and_paper_preset_output
     assert msg.select == "most-likely"
     for person in msg.persons:
         np.testing.assert_allclose(person.output, person.trajectories[person.best].points)
+
+
+def test_published_dominance_is_the_lookup_of_the_nearest_usable_cluster_whichever_method(corridor_map, corridor_tracks):
+    # LaCE-LHMP hands over the cluster its first step sampled; CVM has none, so the pipeline
+    # asks the map's lookup itself. Both must publish the same on_map and KL, on and off the map,
+    # with clusters that never saw data (unusable) among the labels.
+    from laced.lace_map import LaceMap
+    from laced.observations import Observations
+    from laced.predictors.base import History
+    from laced.tracks import resample
+
+    b = corridor_map.bounds_
+    empty = [[b.xmin, b.ymin], [b.xmax, b.ymax], [b.xmin, b.ymax]]
+    obs = Observations.from_segments(resample(corridor_tracks))
+    centres = np.vstack([empty, corridor_map.cluster_centers_])
+    m = LaceMap(len(centres), centers=centres, bounds=tuple(b)).fit(obs)
+    assert not m.usable_[:3].all() and m.usable_[3:].all()
+    rng = np.random.default_rng(4)
+    b = m.bounds_
+    spread = np.column_stack([rng.uniform(b.xmin - 5, b.xmax + 5, 200), rng.uniform(b.ymin - 5, b.ymax + 5, 200)])
+    near_centres = m.cluster_centers_[rng.integers(0, len(centres), 200)] + rng.normal(0, 0.8, (200, 2))
+    current = np.vstack([spread, near_centres])
+    hist = History(np.stack([current - [1.0, 0.0], current], axis=1), m.dt_s)
+    answers = []
+    for method in ("lace", "cvm"):
+        pipe = Pipeline({"lace": m}, load_config(None, {"predict.method": method}), learn=False)
+        pred = pipe.predictor.predict(hist, 3, 2, np.random.default_rng(0))
+        assert (pred.start_cluster is not None) == (method == "lace")
+        answers.append(pipe._dominance(current, pred))
+    (on_lace, kl_lace), (on_cvm, kl_cvm) = answers
+    np.testing.assert_array_equal(on_lace, on_cvm)
+    np.testing.assert_array_equal(kl_lace, kl_cvm)
+    assert 50 < on_lace.sum() < 350, on_lace.sum()
+    usable = np.flatnonzero(m.usable_)
+    d = np.linalg.norm(current[:, None] - m.cluster_centers_[usable][None], axis=2)
+    nearest = usable[d.argmin(axis=1)]
+    np.testing.assert_array_equal(on_lace, d.min(axis=1) <= 1.0)
+    np.testing.assert_allclose(kl_lace[on_lace], m.kl_[nearest[on_lace]])
+    assert np.isnan(kl_lace[~on_lace]).all()

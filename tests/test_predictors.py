@@ -106,6 +106,16 @@ def test_map_without_usable_clusters_predicts_off_map():
     hist = np.array([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]])
     pred = LacePredictor(model).predict(History(hist, 1.0), 3, 2, np.random.default_rng(0))
     assert not pred.on_map.any()
+    np.testing.assert_array_equal(pred.start_cluster, [-1])
+    # and the daemon publishes that person off the map, whichever method predicts
+    from laced.config import load_config
+    from laced.pipeline import Pipeline
+
+    for method in ("lace", "cvm"):
+        pipe = Pipeline({"lace": model}, load_config(None, {"predict.method": method}), learn=False)
+        p = pipe.predictor.predict(History(hist, 1.0), 3, 2, np.random.default_rng(0))
+        on, kl = pipe._dominance(hist[:, -1], p)
+        assert not on.any() and np.isnan(kl).all()
 
 
 def test_weighted_median_and_mode_selection_known_answers():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -47,14 +48,17 @@ class Prediction:
 
     positions: float64 (P, S, T, 2); step_log_prob: float64 (P, S, T), the log-probability of
     each step's sampled motion under the map (a fixed penalty off the map); on_map: bool
-    (P, S, T), whether that step used the map.
+    (P, S, T), whether that step used the map. start_cluster, from LaCE-LHMP only: int64 (P,),
+    the usable map cluster within reach of each current position whose laminar component the
+    first step sampled, -1 off the map (the published laminar dominance is that cluster's).
     """
 
     positions: np.ndarray
     step_log_prob: np.ndarray
     on_map: np.ndarray
+    start_cluster: np.ndarray | None = None
 
-    @property
+    @cached_property
     def log_prob(self) -> np.ndarray:
         """Score of each sample over the full horizon, (P, S)."""
         return self.step_log_prob.sum(axis=2)

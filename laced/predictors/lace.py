@@ -187,6 +187,7 @@ class LacePredictor:
         speed, heading = past.motion(self.speed_estimate)
         turn = None if self.turn_half_life_s is None else past.turn_rate() * dt
         near, here = t._nearest.query(history.current)
+        start_cluster = np.where(here, t._usable.take(near, mode="clip"), -1) if len(t._usable) else np.full(p, -1)
         # Only walkers are simulated; standing persons keep the current point. When everyone
         # walks (most frames), the roll-out is the whole answer and nothing is scattered.
         moving = ~(speed < self.stand_speed_m_s)
@@ -206,13 +207,13 @@ class LacePredictor:
             )
             walked = (out.transpose(1, 0, 2).reshape(pw, s, h, 2), logp.T.reshape(pw, s, h), on.T.reshape(pw, s, h))
             if pw == p:
-                return Prediction(*(np.ascontiguousarray(a) for a in walked))
+                return Prediction(*(np.ascontiguousarray(a) for a in walked), start_cluster=start_cluster)
         positions = np.broadcast_to(history.current[:, None, None, :], (p, s, h, 2)).copy()
         step_log_prob = np.zeros((p, s, h))
         on_map = np.broadcast_to(here[:, None, None], (p, s, h)).copy()
         if pw:
             positions[walker], step_log_prob[walker], on_map[walker] = walked
-        return Prediction(positions=positions, step_log_prob=step_log_prob, on_map=on_map)
+        return Prediction(positions=positions, step_log_prob=step_log_prob, on_map=on_map, start_cluster=start_cluster)
 
     def _draw_cells(self, c: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Flat index of the cell drawn by u (N,) in [0, 1) from each cluster c's CDF: exactly
