@@ -8,10 +8,11 @@ checks it): below ``MAX_ABS`` the shortest decimal that reads back as the rounde
 fixed-point form, trailing zeros dropped but one fraction digit kept, and msgspec writes that.
 
 Every number is written at a fixed width (sign, integer digits in groups of four, point, four
-fraction digits) straight into its place in the row, with a mask of the characters to keep
-(no padding zeros, no plus sign); one masked copy then packs the rows, a block of rows at a
-time so that the passes over it stay in the cache. Digits and masks of each four-digit group
-come from 10,000-entry tables, a single 32-bit gather per group.
+fraction digits) straight into its place in the row, the characters not to keep (padding zeros,
+a plus sign) written as NUL, which JSON text never holds; one comparison then masks them and
+one masked copy packs the rows, a block of rows at a time so that the passes over it stay in
+the cache. The characters of each four-digit group come from 10,000-entry tables, a single
+32-bit gather per group, for both coordinates of every point at once.
 """
 
 from __future__ import annotations
@@ -39,24 +40,25 @@ def _as32(table: np.ndarray) -> np.ndarray:
 
 
 _CHARS = _as32(_DIGITS + _ZERO)
-_ALL = _as32(np.ones((1, 4)))[0]
-# Integer groups: digits from the first nonzero one on; the group ending the number keeps its
-# units digit even when zero ("0.5"), a zero group before it keeps nothing.
+# Integer groups: digits from the first nonzero one on, NUL before it; the group ending the
+# number keeps its units digit even when zero ("0.5"), a zero group before it keeps nothing.
 _LEAD = np.logical_or.accumulate(_DIGITS != 0, axis=1)
 _LEAD_LAST = _LEAD.copy()
 _LEAD_LAST[:, 3] = True
-_LEAD, _LEAD_LAST = _as32(_LEAD), _as32(_LEAD_LAST)
+_LEAD_CHARS = _as32(np.where(_LEAD, _DIGITS + _ZERO, 0))
+_LEAD_LAST_CHARS = _as32(np.where(_LEAD_LAST, _DIGITS + _ZERO, 0))
 
 
 @lru_cache(maxsize=MAX_DECIMALS)
-def _fraction_mask(decimals: int) -> np.ndarray:
-    """Fractions f < 10**decimals as four digits ("0007" for .07 at 2 decimals): the leading
-    4 - decimals are padding; the rest are kept up to the last nonzero one, the first always."""
+def _fraction_chars(decimals: int) -> np.ndarray:
+    """Fractions f < 10**decimals as four characters ("0007" for .07 at 2 decimals): the
+    leading 4 - decimals are padding (NUL); the rest are kept up to the last nonzero one, the
+    first always."""
     nz = _DIGITS[: 10**decimals] != 0
     keep = np.logical_or.accumulate(nz[:, ::-1], axis=1)[:, ::-1].copy()
     keep[:, 4 - decimals] = True
     keep[:, : 4 - decimals] = False
-    return _as32(keep)
+    return _as32(np.where(keep, _DIGITS[: 10**decimals] + _ZERO, 0))
 
 
 def formattable(xy: np.ndarray) -> bool:
@@ -104,60 +106,66 @@ class PointWriter:
         frac = (a - whole * scale).astype(np.int64)
         whole = whole.astype(np.int64)
         groups = max(1, -(-len(str(int(whole.max()))) // 4))
-        text, keep = self._buffers(b, t, groups)
-        n = 1 + 4 * groups + 1 + 4
-        pts = text[:, 1:].reshape(b, t, -1)
-        kept = keep[:, 1:].reshape(b, t, -1).view(np.uint8)
-        fraction_mask = _fraction_mask(decimals)
-        for c in (0, 1):
-            at = 1 + c * (n + 1)  # this coordinate's sign column in the point
-            kept[..., at] = negative[..., c]
-            rest, started = whole[..., c], None
-            for g in range(groups):
-                low = rest
-                if g < groups - 1:
-                    low, rest = np.divmod(rest, 10_000 ** (groups - 1 - g))
-                col = at + 1 + 4 * g
-                pts[..., col : col + 4].view(np.uint32)[..., 0] = _CHARS[low]
-                mask = (_LEAD_LAST if g == groups - 1 else _LEAD)[low]
-                if started is not None:
-                    mask = np.where(started, _ALL, mask)
-                    started |= low > 0
-                elif g < groups - 1:
-                    started = low > 0
-                kept[..., col : col + 4].view(np.uint32)[..., 0] = mask
-            col = at + 2 + 4 * groups
-            pts[..., col : col + 4].view(np.uint32)[..., 0] = _CHARS[frac[..., c]]
-            kept[..., col : col + 4].view(np.uint32)[..., 0] = fraction_mask[frac[..., c]]
+        text, keep, (sign, words, fraction) = self._buffers(b, t, groups)
+        # Both coordinates at once: the views step from x to y within each point.
+        np.multiply(negative, _MINUS, out=sign, casting="unsafe")  # NUL for a positive number
+        rest, started = whole, None
+        for g in range(groups):
+            low = rest
+            if g < groups - 1:
+                low, rest = np.divmod(rest, 10_000 ** (groups - 1 - g))
+            chars = (_LEAD_LAST_CHARS if g == groups - 1 else _LEAD_CHARS).take(low)
+            if started is not None:
+                chars = np.where(started, _CHARS.take(low), chars)
+                started |= low > 0
+            elif g < groups - 1:
+                started = low > 0
+            words[g][...] = chars
+        fraction[...] = _fraction_chars(decimals).take(frac)
+        np.not_equal(text, 0, out=keep)
         data = text.ravel().compress(keep.ravel()).tobytes()  # compress: faster than [mask]
-        ends = np.cumsum(np.count_nonzero(keep, axis=1)).tolist()
+        # Characters kept per row, summed in the narrowest type that holds a row's length (a
+        # third of the time of count_nonzero), then their running total.
+        per_row = np.add.reduce(keep.view(np.uint8), axis=1, dtype=np.uint16 if keep.shape[1] < 2**16 else np.int64)
+        ends = np.cumsum(per_row, dtype=np.int64).tolist()
         view = memoryview(data)
         return [msgspec.Raw(view[s:e]) for s, e in zip([0, *ends[:-1]], ends)]
 
-    def _buffers(self, b: int, t: int, groups: int) -> tuple[np.ndarray, np.ndarray]:
-        """Text and keep-mask rows (b, 1 + t * width) laid out for t points of ``groups``
-        integer groups, the fixed characters written once: each point is "[x,y]," (the row's
-        last comma a "]") and each row opens with "["; each number is a sign, the integer
-        groups, a point and four fraction digits."""
+    def _buffers(self, b: int, t: int, groups: int):
+        """Text rows (b, 1 + t * width) laid out for t points of ``groups`` integer groups, the
+        fixed characters written once: each point is "[x,y]," (the row's last comma a "]") and
+        each row opens with "["; each number is a sign, the integer groups, a point and four
+        fraction digits. Also room for the rows' keep-mask, and (b, t, 2) views of the numbers'
+        sign bytes, integer group words (one view per group) and fraction words."""
         n = 1 + 4 * groups + 1 + 4
         width = 2 * n + 4
         if self._layout != (t, groups) or self._rows < b:
             rows = min(BLOCK_ROWS, max(b, 2 * self._rows if self._layout == (t, groups) else b))
             self._text = np.empty((rows, 1 + t * width), dtype=np.uint8)
-            self._keep = np.ones(self._text.shape, dtype=bool)
+            self._keep = np.empty(self._text.shape, dtype=bool)
             self._text[:, 0] = _OPEN
             pts = self._text[:, 1:].reshape(rows, t, width)
             pts[..., 0] = _OPEN
-            pts[..., 1] = _MINUS
             pts[..., 1 + n] = _COMMA
-            pts[..., 2 + n] = _MINUS
             pts[..., 1 + 4 * groups + 1] = _DOT
             pts[..., 2 + n + 4 * groups + 1] = _DOT
             pts[..., -2] = _CLOSE
             pts[..., -1] = _COMMA
             pts[:, -1, -1] = _CLOSE
+
+            def numbers(dtype, offset: int) -> np.ndarray:
+                # byte ``offset`` of each number's field, by (row, point, coordinate)
+                strides = (self._text.strides[0], width, n + 1)
+                return np.ndarray((rows, t, 2), dtype=dtype, buffer=self._text, offset=2 + offset, strides=strides)
+
+            self._views = (
+                numbers(np.uint8, 0),
+                [numbers(np.uint32, 1 + 4 * g) for g in range(groups)],
+                numbers(np.uint32, 2 + 4 * groups),
+            )
             self._layout, self._rows = (t, groups), rows
-        return self._text[:b], self._keep[:b]
+        sign, words, fraction = self._views
+        return self._text[:b], self._keep[:b], (sign[:b], [w[:b] for w in words], fraction[:b])
 
 
 # A point in msgpack as msgspec writes it: a 2-array of two float64 (big-endian).

@@ -24,6 +24,13 @@ def test_random_paths_match_msgspec(decimals, scale):
     assert enc.encode(point_lists(xy, decimals)) == reference(xy, decimals)
 
 
+def test_rows_longer_than_65535_characters_match_msgspec():
+    # the per-row character counts switch to a wider type
+    xy = np.random.default_rng(9).normal(0.0, 40.0, (3, 4000, 2))
+    assert len(enc.encode(point_lists(xy[:1], 4))) > 2**16
+    assert enc.encode(point_lists(xy, 4)) == reference(xy, 4)
+
+
 def test_edge_values_match_msgspec():
     v = [0.0, -0.0, 4e-5, -4e-5, 5e-5, -5e-5, 1e-4, -1e-4, 0.5, 9999.99995, 10000.0, -10000.00004,
          12345678.12345, -99999999.99994, 1.0, 100.0, 0.00995, 123.4]
