@@ -250,7 +250,7 @@ class LacePredictor:
         out = np.empty((h, n, 2))
         logp = np.empty((h, n))
         on = np.empty((h, n), dtype=bool)
-        step_m = (v * dt)[:, None]
+        step_m = np.repeat(v * dt, 2).reshape(-1, 2)  # not (N, 1): broadcasting over x, y is slow
         if turn is not None:
             # The carried turn of every step at once: turn fade, turn fade fade, ... multiplied
             # in that order, as a step-by-step product would.
@@ -290,7 +290,7 @@ class LacePredictor:
                         v = v + relax * (v_cell - v)
                     else:
                         v[hit] += relax * (v_cell - v[hit])
-                    step_m = (v * dt)[:, None]
+                    step_m = np.repeat(v * dt, 2).reshape(-1, 2)
             step = out[k]
             np.cos(w, out=step[:, 0])
             np.sin(w, out=step[:, 1])
