@@ -65,3 +65,27 @@ def test_100k_distinct_persons_keep_tracking_and_memory_bounded(tmp_path):
         assert d.terminate(signal.SIGTERM)[0] == 0
     finally:
         d.close()
+
+
+def test_a_flood_beyond_the_inbox_is_dropped_and_counted(tmp_path):
+    # A tracker far faster than the worker: the inbox (3 frames here) drops the excess, every
+    # frame is either processed or counted as dropped, and the daemon keeps answering.
+    d = Daemon(tmp_path, "--no-learn", "--method", "cvm", "--set", "limits.queue_frames=3", "--set", "record.scene=false")
+    try:
+        pub = d.session.declare_publisher(d.keys.tracks("flood"), congestion_control=zenoh.CongestionControl.BLOCK)
+        assert wait_until(lambda: pub.matching_status.matching)
+        time.sleep(0.5)
+        rng = np.random.default_rng(1)
+        frames = [crowd_frame(k, 1.351e9, rng) for k in range(40)]
+        n = 0
+        for _ in range(10):
+            for f in frames:
+                pub.put(f, encoding="application/json")
+                n += 1
+        assert wait_until(lambda: d.status().frames_in == n, 20)
+        assert wait_until(lambda: (lambda s: s.frames_accepted + s.frames_dropped == n)(d.status()), 20)
+        s = d.status()
+        assert s.frames_dropped > 0 and s.frames_accepted > 0, s
+        assert d.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        d.close()
