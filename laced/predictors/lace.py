@@ -36,6 +36,8 @@ SORT_FROM = 4096
 # after each refinement. 4096 measured 0.1 ms faster per 50-person frame than 2048 (cold caches
 # after the 100 ms between frames); 8192 gained little more for twice the memory.
 GUIDE_BUCKETS = 4096
+# Clusters whose sampling tables are computed at a time.
+TABLE_BLOCK_ROWS = 64
 
 
 class LacePredictor:
@@ -144,8 +146,12 @@ class LacePredictor:
     def _update_rows(self, rows: np.ndarray) -> None:
         """Recompute the tables of usable clusters ``rows`` (positions among the usable ones)."""
         rows = rows[rows >= 0]
-        if rows.size == 0:
-            return
+        # In blocks of rows, so that a full rebuild's temporaries (B + 1 counts per row, several
+        # arrays of them) stay a few megabytes instead of peaking at tens.
+        for start in range(0, rows.size, TABLE_BLOCK_ROWS):
+            self._update_block(rows[start : start + TABLE_BLOCK_ROWS])
+
+    def _update_block(self, rows: np.ndarray) -> None:
         m = self.lace_map
         ns = m.grid.n_states
         clusters = self._usable[rows]
