@@ -36,8 +36,9 @@ SORT_FROM = 4096
 # after each refinement. 4096 measured 0.1 ms faster per 50-person frame than 2048 (cold caches
 # after the 100 ms between frames); 8192 gained little more for twice the memory.
 GUIDE_BUCKETS = 4096
-# Clusters whose sampling tables are computed at a time.
+# Clusters whose sampling tables are computed at a time, and room for more kept in the tables.
 TABLE_BLOCK_ROWS = 64
+TABLE_HEADROOM = 64
 
 
 class LacePredictor:
@@ -125,13 +126,15 @@ class LacePredictor:
         self._usable = usable
         # One flat, increasing array: cluster j's CDF is shifted by j, so a single
         # searchsorted of (j + u) samples every (person, sample) from its own cluster.
-        self._flat_cdf = np.empty(len(usable) * ns)
+        k = len(usable)
+        self._flat_cdf = self._buffer("_cdf_rows", k, (ns,), float).reshape(-1)
         # log Gamma_L and the direction of every (cluster, cell), side by side: a step reads both
         # for each walker from one cache line (the daemon wakes up to cold caches every frame).
-        self._flat_cell = np.empty((len(usable) * ns, 2))
+        self._flat_cell = self._buffer("_cell_rows", k, (ns, 2), float).reshape(-1, 2)
         self._cell_direction = m.grid.cell_direction(np.arange(ns))
         # One spare row, all open, for c + u rounded up to c + 1 in the last cluster (below).
-        self._guide = np.full((len(usable) + 1, GUIDE_BUCKETS), -1, dtype=np.int32 if len(usable) * ns < 2**31 else np.int64)
+        self._guide = self._buffer("_guide_rows", k + 1, (GUIDE_BUCKETS,), np.int32 if (k + 1) * ns < 2**31 else np.int64)
+        self._guide[k] = -1
         self._neg_beta = np.empty(len(usable))
         self._update_rows(np.arange(len(usable)))
         # Each cluster's last flat index.
@@ -142,6 +145,16 @@ class LacePredictor:
         self._grid = m.grid
         self._tables_version = (static, m.version_)
         return self
+
+    def _buffer(self, name: str, rows: int, tail: tuple[int, ...], dtype) -> np.ndarray:
+        """The first ``rows`` rows of a table buffer kept across full rebuilds, with room for
+        TABLE_HEADROOM more clusters: the usable set changes every time the map grows, and
+        freeing and allocating tens of megabytes each time leaves the heap larger."""
+        buf = getattr(self, name, None)
+        if buf is None or len(buf) < rows or buf.shape[1:] != tail or buf.dtype != dtype:
+            buf = np.empty((rows + TABLE_HEADROOM,) + tail, dtype=dtype)
+            setattr(self, name, buf)
+        return buf[:rows]
 
     def _update_rows(self, rows: np.ndarray) -> None:
         """Recompute the tables of usable clusters ``rows`` (positions among the usable ones)."""
