@@ -206,7 +206,8 @@ class Pipeline:
         m = self.lace_map
         if m is None:
             return pred.on_map[:, :, 0].any(axis=1), np.full(len(current), np.nan)
-        mine = getattr(self.predictor, "lace_map", None) is m and self.predictor.radius_m == self.config.predict.radius_m
+        p = self.predictor
+        mine = getattr(p, "lace_map", None) is m and p.radius_m == self.config.predict.radius_m
         if pred.start_cluster is not None and mine:
             cluster = pred.start_cluster
         else:

@@ -133,7 +133,8 @@ class LacePredictor:
         self._flat_cell = self._buffer("_cell_rows", k, (ns, 2), float).reshape(-1, 2)
         self._cell_direction = m.grid.cell_direction(np.arange(ns))
         # One spare row, all open, for c + u rounded up to c + 1 in the last cluster (below).
-        self._guide = self._buffer("_guide_rows", k + 1, (GUIDE_BUCKETS,), np.int32 if (k + 1) * ns < 2**31 else np.int64)
+        guide_dtype = np.int32 if (k + 1) * ns < 2**31 else np.int64
+        self._guide = self._buffer("_guide_rows", k + 1, (GUIDE_BUCKETS,), guide_dtype)
         self._guide[k] = -1
         self._neg_beta = np.empty(len(usable))
         self._update_rows(np.arange(len(usable)))
