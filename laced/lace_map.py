@@ -347,6 +347,16 @@ class LaceMap:
             cached = self._usable_lookup = (key, NearestCentre(self.cluster_centers_[labels], radius_m), labels)
         return cached[1], cached[2]
 
+    def nearest_usable(self, xy: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For points xy (N, 2): the nearest usable cluster within ``radius_m`` as an index into
+        `usable_lookup`'s labels (N,), whether there is one (N,) bool, and its label (N,), -1
+        where there is none."""
+        lookup, labels = self.usable_lookup(radius_m)
+        near, within = lookup.query(xy)
+        if not len(labels):
+            return near, within, np.full(len(near), -1)
+        return near, within, np.where(within, labels.take(near, mode="clip"), -1)
+
     @property
     def usable_(self) -> np.ndarray:
         """Clusters with data behind their laminar component (bool (K,))."""

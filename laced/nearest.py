@@ -76,7 +76,6 @@ class NearestCentre:
         self._lo = lo
         self._lo_rows = lo[None, :]
         self._inv_cell = 1.0 / cell
-        self._shape = shape
         self._top = shape - 1
         self._strides = np.array([shape[1], 1], dtype=np.int64)  # (ix, iy) -> flat cell index
 

@@ -211,8 +211,6 @@ class Pipeline:
         if pred.start_cluster is not None and mine:
             cluster = pred.start_cluster
         else:
-            lookup, labels = m.usable_lookup(self.config.predict.radius_m)
-            near, on = lookup.query(current)
-            cluster = np.where(on, labels.take(near, mode="clip"), -1) if len(labels) else np.full(len(current), -1)
+            cluster = m.nearest_usable(current, self.config.predict.radius_m)[2]
         on = cluster >= 0
         return on, np.where(on, m.kl_.take(cluster, mode="clip"), np.nan)

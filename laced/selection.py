@@ -67,9 +67,11 @@ def select(
         d2 = ((end[:, :, None, :] - end[:, None, :, :]) ** 2).sum(axis=-1)  # (P, S, S)
         b = np.exp(-0.5 * d2 / MODE_BANDWIDTH_M**2).sum(axis=2).argmax(axis=1)
         return pos[rows, b], valid[rows, b]
-    n = s if unmasked else valid.sum(axis=1)  # (P, T) samples kept per horizon
-    defined = np.ones((p, t), dtype=bool) if unmasked else n > 0
-    kept = pos if unmasked else np.where(valid[..., None], pos, 0.0)
+    if unmasked:
+        count, defined, kept = s, np.ones((p, t), dtype=bool), pos
+    else:
+        n = valid.sum(axis=1)  # (P, T) samples kept per horizon
+        count, defined, kept = n[..., None], n > 0, np.where(valid[..., None], pos, 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         if mode == "weighted":
             score = pred.log_prob
@@ -77,7 +79,7 @@ def select(
             if not unmasked:
                 weight = weight * valid  # (P, S, T)
             return (weight[..., None] * kept).sum(axis=1) / weight.sum(axis=1)[..., None], defined
-        centre = kept.sum(axis=1) / (n if unmasked else n[..., None])
+        centre = kept.sum(axis=1) / count
         if mode == "median":
             centre = _geometric_median(kept, valid.astype(float)[..., None], centre)
     return centre, defined

@@ -287,18 +287,20 @@ class Service:
         # An oversized payload is not copied out of Zenoh; the worker counts and logs it.
         payload = sample.payload.to_bytes() if size <= self.config.limits.max_payload_bytes else None
         frame = _Frame(str(sample.key_expr), payload, size, transport.encoding_name(sample.encoding), t_recv)
-        with self._lock:
-            if self._inbox.qsize() >= self.config.limits.queue_frames:  # filled by another callback meanwhile
-                self._in["frames_dropped"] += 1
-                return
-            self._inbox.put(frame)
+        # Checked again: another callback may have filled the inbox meanwhile.
+        self._offer(frame, self.config.limits.queue_frames, "frames_dropped")
 
     def _enqueue_query(self, kind: str, query) -> None:
+        self._offer(_Query(kind, query), self.config.limits.queue_frames + _QUERY_SLOTS, "queries_dropped")
+
+    def _offer(self, item, limit: int, dropped: str) -> None:
+        """Put ``item`` in the inbox unless it holds ``limit`` items already (then count it as
+        ``dropped``): the SimpleQueue is unbounded, so check and put happen under one lock."""
         with self._lock:
-            if self._inbox.qsize() >= self.config.limits.queue_frames + _QUERY_SLOTS:
-                self._in["queries_dropped"] += 1
+            if self._inbox.qsize() >= limit:
+                self._in[dropped] += 1
                 return
-            self._inbox.put(_Query(kind, query))
+            self._inbox.put(item)
 
     # ------------------------------------------------------------------ worker
     def _work(self) -> None:

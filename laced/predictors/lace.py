@@ -206,8 +206,7 @@ class LacePredictor:
         past = PastVelocities(history.xy, dt, self.sigma_obs_steps)
         speed, heading = past.motion(self.speed_estimate)
         turn = None if self.turn_half_life_s is None else past.turn_rate() * dt
-        near, here = t._nearest.query(history.current)
-        start_cluster = np.where(here, t._usable.take(near, mode="clip"), -1) if len(t._usable) else np.full(p, -1)
+        near, here, start_cluster = self.lace_map.nearest_usable(history.current, self.radius_m)
         # Only walkers are simulated; standing persons keep the current point. When everyone
         # walks (most frames), the roll-out is the whole answer and nothing is scattered.
         moving = ~(speed < self.stand_speed_m_s)
