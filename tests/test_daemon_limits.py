@@ -69,21 +69,25 @@ def test_100k_distinct_persons_keep_tracking_and_memory_bounded(tmp_path):
 
 def test_a_flood_beyond_the_inbox_is_dropped_and_counted(tmp_path):
     # A tracker far faster than the worker: the inbox (3 frames here) drops the excess, every
-    # frame is either processed or counted as dropped, and the daemon keeps answering.
+    # frame is processed, counted as dropped or rejected as a frame (here by the rate limit),
+    # and the daemon keeps answering.
     d = Daemon(tmp_path, "--no-learn", "--method", "cvm", "--set", "limits.queue_frames=3", "--set", "record.scene=false")
     try:
         pub = d.session.declare_publisher(d.keys.tracks("flood"), congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_until(lambda: pub.matching_status.matching)
         time.sleep(0.5)
         rng = np.random.default_rng(1)
-        frames = [crowd_frame(k, 1.351e9, rng) for k in range(40)]
-        n = 0
-        for _ in range(10):
-            for f in frames:
-                pub.put(f, encoding="application/json")
-                n += 1
+        frames = [crowd_frame(k, 1.351e9, rng) for k in range(400)]  # stamps 1 s apart: none out of order
+        for f in frames:
+            pub.put(f, encoding="application/json")
+        n = len(frames)
         assert wait_until(lambda: d.status().frames_in == n, 20)
-        assert wait_until(lambda: (lambda s: s.frames_accepted + s.frames_dropped == n)(d.status()), 20)
+
+        def accounted(s) -> int:
+            frame_rejected = sum(v for reason, v in s.rejected.items() if not reason.startswith("person_"))
+            return s.frames_accepted + s.frames_dropped + frame_rejected
+
+        assert wait_until(lambda: accounted(d.status()) == n, 20), d.status()
         s = d.status()
         assert s.frames_dropped > 0 and s.frames_accepted > 0, s
         assert d.terminate(signal.SIGTERM)[0] == 0
