@@ -60,10 +60,11 @@ class Outgoing:
 
     def _encode(self, encoder, point_rows: Callable[[np.ndarray], list[msgspec.Raw]]) -> bytes:
         """The frame encoded with its paths as pre-encoded rows (all paths, then the outputs)."""
-        if not (formattable(self.points) and formattable(self.output)):
-            return encoder.encode(self.frame)
         p, k, t = self.points.shape[:3]
-        rows = point_rows(np.concatenate([self.points.reshape(p * k, t, 2), self.output]))
+        xy = np.concatenate([self.points.reshape(p * k, t, 2), self.output])
+        if not formattable(xy):
+            return encoder.encode(self.frame)
+        rows = point_rows(xy)
         return encoder.encode(self._build([rows[i * k : (i + 1) * k] for i in range(p)], rows[p * k :]))
 
     def _build(self, points: list, output: list) -> PredictionFrame:
