@@ -21,6 +21,20 @@ from laced.messages import PersonObservation, TrackFrame
 from laced.transport import client_settings, open_session
 
 AREA = (-24.0, -1.0, -9.0, 14.0)  # inside the bundled map's middle area
+PROBE_LOOPS = 300
+
+
+def cpu_probe_us() -> float:
+    """Microseconds of a fixed pure-Python loop, run in this process before each frame is put
+    (the second of two runs: the first refills the caches after the sleep). The development
+    machine's virtual CPUs run it at two speeds, about 1.7x apart, switching over seconds to
+    minutes; the daemon's latency follows the speed, so the figures carry it."""
+    for _ in range(2):
+        t = time.perf_counter()
+        s = 0
+        for i in range(PROBE_LOOPS):
+            s += i * i
+    return (time.perf_counter() - t) * 1e6
 
 
 class Walkers:
@@ -63,12 +77,15 @@ def _run(session, keys: Keys, proc: psutil.Process, n_persons: int, rate_hz: flo
     t0_data = time.time()
     n_frames = int(seconds * rate_hz)
     cpu0, wall0 = None, None
+    probes = []
     start = time.perf_counter()
     for k in range(n_frames):
         due = start + k / rate_hz
         delay = due - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
+        if k / rate_hz >= warmup_s:
+            probes.append(cpu_probe_us())
         if cpu0 is None and k / rate_hz >= warmup_s:
             c = proc.cpu_times()
             cpu0, wall0 = c.user + c.system, time.perf_counter()
@@ -98,6 +115,7 @@ def _run(session, keys: Keys, proc: psutil.Process, n_persons: int, rate_hz: flo
         "daemon_cpu_percent": round(100 * cpu_s / wall_s, 1),
         "daemon_rss_mb": round(proc.memory_info().rss / 2**20, 1),
         "frame_payload_bytes": len(data),
+        "cpu_probe_us_p10_p50_p90": np.percentile(probes, [10, 50, 90]).round(1).tolist() if probes else None,
     }
 
 
