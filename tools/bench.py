@@ -17,7 +17,9 @@ this process over Zenoh with synthetic walkers inside the map's area. Targets: e
 latency from track put to prediction received with 50 persons per frame at 10 Hz p50 <= 5 ms,
 p99 <= 20 ms; 200 persons at 10 Hz for 60 s with no frame dropped, the daemon under one core
 (cpu_percent < 100) and refinement keeping up (observations learned ~ observations made).
-Each run also prints cpu_probe_us_p10_p50_p90, a fixed pure-Python loop timed in this process
+Each load runs against a fresh daemon; latency_50_persons_msgpack repeats the 50-person load in
+msgpack (tracks and predictions; the targets are read on the JSON default). Each run also
+prints cpu_probe_us_p10_p50_p90, a fixed pure-Python loop timed in this process
 before each put: shared machines run it at two speeds, and the latency follows.
 """
 

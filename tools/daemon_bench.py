@@ -3,7 +3,6 @@ loopback by this one (see bench.py for the targets)."""
 
 from __future__ import annotations
 
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -18,6 +17,7 @@ import psutil
 from laced.demo import free_port, wait_for_status
 from laced.keys import Keys
 from laced.messages import PersonObservation, TrackFrame
+from laced import transport
 from laced.transport import client_settings, open_session
 
 AREA = (-24.0, -1.0, -9.0, 14.0)  # inside the bundled map's middle area
@@ -56,16 +56,23 @@ class Walkers:
         return self.xy
 
 
-def _run(session, keys: Keys, proc: psutil.Process, n_persons: int, rate_hz: float, seconds: float, warmup_s: float) -> dict:
+def _run(
+    session, keys: Keys, proc: psutil.Process, n_persons: int, rate_hz: float, seconds: float, warmup_s: float,
+    msgpack: bool = False,
+) -> dict:
+    """Put ``n_persons`` walkers at ``rate_hz`` for ``seconds`` (JSON, or msgpack, which the
+    daemon then answers in) and time each frame to its prediction, after ``warmup_s``."""
     walkers = Walkers(n_persons)
-    enc = msgspec.json.Encoder()
+    codec = msgspec.msgpack if msgpack else msgspec.json
+    encoding = transport.MSGPACK if msgpack else transport.JSON
+    enc = codec.Encoder()
     sent: dict[float, float] = {}
     received: dict[float, float] = {}
     lock = threading.Lock()
 
     def on_prediction(sample) -> None:
         t = time.perf_counter()
-        stamp = msgspec.json.decode(sample.payload.to_bytes())["stamp_s"]
+        stamp = codec.decode(sample.payload.to_bytes())["stamp_s"]
         with lock:
             received[stamp] = t
 
@@ -94,7 +101,7 @@ def _run(session, keys: Keys, proc: psutil.Process, n_persons: int, rate_hz: flo
         frame = TrackFrame(stamp_s=stamp, persons=[PersonObservation(id=i, x_m=float(x), y_m=float(y)) for i, (x, y) in zip(walkers.ids, xy)])
         data = enc.encode(frame)
         t_put = time.perf_counter()
-        pub.put(data, encoding="application/json")
+        pub.put(data, encoding=encoding)
         sent[stamp] = t_put
     time.sleep(1.0)
     c = proc.cpu_times()
@@ -105,6 +112,7 @@ def _run(session, keys: Keys, proc: psutil.Process, n_persons: int, rate_hz: flo
     lat = np.array([(received[s] - sent[s]) * 1e3 for s in warm if s in received])
     return {
         "persons": n_persons,
+        "encoding": encoding,
         "rate_hz": rate_hz,
         "seconds": seconds,
         "frames_sent": n_frames,
@@ -119,54 +127,54 @@ def _run(session, keys: Keys, proc: psutil.Process, n_persons: int, rate_hz: flo
     }
 
 
-def daemon_figures(seconds: float = 60.0, record: bool = True) -> dict:
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+def _load(n_persons: int, seconds: float, record: bool, msgpack: bool = False) -> dict:
+    """One load against a fresh `laced serve` (its own port, state and recording folders), so
+    that its counters and the daemon's own latency percentiles cover this load alone."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys()
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "laced", "serve", "--listen", endpoint, "--state-dir", str(Path(tmp) / "state"), "--learn"]
         if record:
             cmd += ["--record", str(Path(tmp) / "rec")]
-        log = open(Path(tmp) / "serve.log", "wb")
-        daemon = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-        session = open_session(client_settings(endpoint), retry_s=30.0, alive=lambda: daemon.poll() is None)
-        try:
-            wait_for_status(session, keys, 30.0, daemon)
-            proc = psutil.Process(daemon.pid)
-            small = _run(session, keys, proc, 50, 10.0, 20.0, 2.0)
-            s0 = wait_for_status(session, keys, 5.0, daemon)
-            small.update(daemon_latency_ms_p50=s0.latency.p50_ms, daemon_latency_ms_p99=s0.latency.p99_ms)
-            large = _run(session, keys, proc, 200, 10.0, seconds, 2.0)
-            s1 = wait_for_status(session, keys, 5.0, daemon)
-        finally:
-            session.close()
-            daemon.terminate()
-            daemon.wait(10)
-            log.close()
-        rec = sorted((Path(tmp) / "rec").glob("*.mcap"))
-        rec_bytes = sum(p.stat().st_size for p in rec)
-    # Each walker makes one dt = 1 s grid observation per second of data.
-    made = 200 * seconds
-    learned = s1.observations_learned - s0.observations_learned
-    large.update(
-        frames_dropped=s1.frames_dropped - s0.frames_dropped,
-        frames_rejected=sum(s1.rejected.values()) - sum(s0.rejected.values()),
-        observations_made=int(made),
-        observations_learned=learned,
-        observations_pooled=s1.observations_pooled,
-        refinement_batches=s1.refinement_batches - s0.refinement_batches,
-        map_version=s1.map_version,
-        map_clusters=s1.map_clusters,
-        recorder_dropped=s1.recorder_dropped,
-        daemon_latency_ms_p50=s1.latency.p50_ms,
-        daemon_latency_ms_p99=s1.latency.p99_ms,
+        with open(Path(tmp) / "serve.log", "wb") as log:
+            daemon = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+            session = open_session(client_settings(endpoint), retry_s=30.0, alive=lambda: daemon.poll() is None)
+            try:
+                wait_for_status(session, keys, 30.0, daemon)
+                figures = _run(session, keys, psutil.Process(daemon.pid), n_persons, 10.0, seconds, 2.0, msgpack)
+                st = wait_for_status(session, keys, 5.0, daemon)
+            finally:
+                session.close()
+                daemon.terminate()
+                daemon.wait(10)
+        rec_bytes = sum(p.stat().st_size for p in (Path(tmp) / "rec").glob("*.mcap"))
+    figures.update(
+        frames_dropped=st.frames_dropped,
+        frames_rejected=sum(st.rejected.values()),
+        # Each walker makes one dt = 1 s grid observation per second of data.
+        observations_made=int(n_persons * seconds),
+        observations_learned=st.observations_learned,
+        observations_pooled=st.observations_pooled,
+        refinement_batches=st.refinement_batches,
+        map_version=st.map_version,
+        map_clusters=st.map_clusters,
+        recorder_dropped=st.recorder_dropped,
+        daemon_latency_ms_p50=st.latency.p50_ms,
+        daemon_latency_ms_p99=st.latency.p99_ms,
         recorded_mb=round(rec_bytes / 2**20, 1),
     )
+    return figures
+
+
+def daemon_figures(seconds: float = 60.0, record: bool = True) -> dict:
     return {
         "setup": "laced serve subprocess on 127.0.0.1 (default map, learning + recording on, 5 samples, 20 s horizon), "
-                 "one publisher/subscriber session in the bench process; synthetic walkers in the map area",
-        "latency_50_persons": small,
-        "sustained_200_persons": large,
+                 "one publisher/subscriber session in the bench process; synthetic walkers in the map area; "
+                 "a fresh daemon for each load",
+        "latency_50_persons": _load(50, 20.0, record),
+        # For clients that use msgpack (the daemon answers in it); the targets are read on JSON.
+        "latency_50_persons_msgpack": _load(50, 20.0, record, msgpack=True),
+        "sustained_200_persons": _load(200, seconds, record),
     }
 
 
