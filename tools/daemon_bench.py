@@ -17,8 +17,7 @@ import psutil
 from laced.demo import free_port, wait_for_status
 from laced.keys import Keys
 from laced.messages import PersonObservation, TrackFrame
-from laced import transport
-from laced.transport import client_settings, open_session
+from laced.transport import JSON, MSGPACK, client_settings, open_session
 
 AREA = (-24.0, -1.0, -9.0, 14.0)  # inside the bundled map's middle area
 PROBE_LOOPS = 300
@@ -64,7 +63,7 @@ def _run(
     daemon then answers in) and time each frame to its prediction, after ``warmup_s``."""
     walkers = Walkers(n_persons)
     codec = msgspec.msgpack if msgpack else msgspec.json
-    encoding = transport.MSGPACK if msgpack else transport.JSON
+    encoding = MSGPACK if msgpack else JSON
     enc = codec.Encoder()
     sent: dict[float, float] = {}
     received: dict[float, float] = {}
@@ -92,10 +91,10 @@ def _run(
         if delay > 0:
             time.sleep(delay)
         if k / rate_hz >= warmup_s:
+            if cpu0 is None:
+                c = proc.cpu_times()
+                cpu0, wall0 = c.user + c.system, time.perf_counter()
             probes.append(cpu_probe_us())
-        if cpu0 is None and k / rate_hz >= warmup_s:
-            c = proc.cpu_times()
-            cpu0, wall0 = c.user + c.system, time.perf_counter()
         xy = walkers.step(1.0 / rate_hz)
         stamp = round(t0_data + k / rate_hz, 3)
         frame = TrackFrame(stamp_s=stamp, persons=[PersonObservation(id=i, x_m=float(x), y_m=float(y)) for i, (x, y) in zip(walkers.ids, xy)])
