@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import inspect
 import json
 import sys
 from pathlib import Path
@@ -361,8 +362,9 @@ def replay(
     speed: Annotated[float, typer.Option(help="With --publish: pace factor (2 = twice as fast).")] = 1.0,
     connect: Annotated[str, typer.Option(help="With --publish: Zenoh endpoint of the daemon.")] = "tcp/127.0.0.1:7447",
 ) -> None:
-    """Score a recorded log: its track frames through the daemon's pipeline, every prediction
-    against where the person was observed later (ADE/FDE in metres, as laced eval)."""
+    """Score a recorded log through the daemon's pipeline: ADE/FDE in metres, as laced eval.
+
+    Every prediction is scored against where its person was observed later in the log."""
     from laced.commands import load_maps
     from laced.config import load_config
     from laced.methods import parse_methods
@@ -505,9 +507,10 @@ def watch(
     timeout: Annotated[Optional[float], typer.Option(help="With --json: give up (exit 2) when no frame arrives for this many seconds.")] = None,
     wait: Annotated[float, typer.Option(help="Keep trying this many seconds to reach the endpoint (client mode needs it up).")] = 0.0,
 ) -> None:
-    """Watch the persons the daemon predicts: id, position (m), speed (m/s), laminar dominance
-    (KL, nats), where the best trajectory ends after 5/10/20 s, frame rate and latency (ms).
-    Ctrl-C stops."""
+    """Watch the persons the daemon predicts, live; Ctrl-C stops.
+
+    Per person: id, position (m), speed (m/s), laminar dominance (KL, nats) and where the
+    predicted path is after 5/10/20 s; the frame rate and latency (ms)."""
     from laced.client import Client
     from laced.shutdown import stop_on_signals
     from laced.watch import WatchState, echo, follow, render
@@ -676,6 +679,18 @@ def plot_examples(
         min_travel, method_preset(preset, radius_m=radius),
     )
     _wrote(plots.examples(windows, preds, maps, output))
+
+
+def _one_line_paragraphs(*apps: typer.Typer) -> None:
+    """Docstrings are wrapped for the source, and typer prints their line breaks as they are
+    before wrapping again to the terminal: each paragraph becomes one line so it wraps once."""
+    for a in apps:
+        for command in a.registered_commands:
+            text = command.help or inspect.getdoc(command.callback) or ""
+            command.help = "\n\n".join(" ".join(p.split()) for p in text.split("\n\n")) or None
+
+
+_one_line_paragraphs(app, config_app, plot_app)
 
 
 def main() -> None:

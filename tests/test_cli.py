@@ -111,3 +111,12 @@ def test_eval_presets_and_overrides(corridor_csvs, tmp_path):
     assert cfg["method_options"]["turn_half_life_s"] is None and cfg["method_options"]["beta_scale"] == 0.5
     r = runner.invoke(app, ["eval", str(test), "--map", str(out), "--preset", "fast"])
     assert r.exit_code == 2 and "unknown preset" in r.output
+
+
+def test_help_paragraphs_wrap_to_the_terminal_not_the_source():
+    # serve's docstring is wrapped at 100 columns in the source; on a wide terminal each of its
+    # paragraphs must come out as one line, not broken where the source broke it.
+    result = runner.invoke(app, ["serve", "--help"], env={"COLUMNS": "400", "TERMINAL_WIDTH": "400"})
+    assert result.exit_code == 0
+    lines = [line.strip() for line in result.output.splitlines()]
+    assert any(line.startswith("Keys: {prefix}") and line.endswith("Stop with SIGTERM or Ctrl-C.") for line in lines)
