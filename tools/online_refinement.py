@@ -6,7 +6,8 @@ batch from all data seen so far.
 
 Data: every atc-1024 file (train and test) of each hour, as 1 Hz track frames (tools/csv_to_mcap
 framing). Nothing is tuned: the daemon's defaults (K = 500 over the data's extent, 5 samples,
-the most likely one scored, 20 s horizon, growth radius 2 m, batches of 200 observations).
+their single output scored as `laced replay` scores it, 20 s horizon, growth radius 2 m, batches
+of 200 observations).
 Every prediction is scored at 20 s against where that person was observed (replay scoring);
 rows group predictions by the hour they were made in.
 """
