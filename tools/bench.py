@@ -4,7 +4,7 @@
 
 Data: every atc-1024 file, middle area (-25,0,-10,15), when ../shared is present; otherwise the
 bundled sample (said in the output as "data"). Targets on the 2-core development machine:
-build_s <= 5 (K = 500, about 137k observations, clustering included), load_s <= 0.05,
+build_s <= 5 (K = 500, 131,611 observations, clustering included), load_s <= 0.05,
 predict_1000x5x20_s <= 0.05, partial_fit_obs_per_s >= 200k (batches of 1000). Also measured:
 predict_select_1000x20x20_s (the default single output: 20 samples and their weighted mean) and
 predict_paper_1000x5x20_s (the paper's settings: every person simulated, none standing).
