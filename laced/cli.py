@@ -11,6 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from laced import mapfile
@@ -35,10 +36,19 @@ def user_errors(fn):
         try:
             return fn(*args, **kwargs)
         except (LacedError, ValueError) as exc:
-            err_console.print(f"[bold red]laced: error:[/] {exc}", highlight=False, soft_wrap=True)
-            raise typer.Exit(2) from None
+            _error_line(str(exc))
+        except OSError as exc:
+            # A path the user gave that cannot be read or written: a folder, a read-only or
+            # missing place, a full disk. The errno text names it; a traceback would not help.
+            names = [n for n in (exc.filename, exc.filename2) if n is not None]
+            _error_line(f"{' -> '.join(map(str, names))}: {exc.strerror}" if names and exc.strerror else str(exc))
 
     return wrapper
+
+
+def _error_line(message: str):
+    err_console.print(f"[bold red]laced: error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    raise typer.Exit(2) from None
 
 
 def _progress() -> Progress:

@@ -94,7 +94,12 @@ def to_bytes(model: MapKind, compact: bool = False) -> bytes:
 
 def save(model: MapKind, path: str | Path, compact: bool = False) -> Path:
     """Write atomically: a temporary file in the same folder, fsync, rename, fsync the folder."""
-    return write_atomic(to_bytes(model, compact), path)
+    data = to_bytes(model, compact)
+    try:
+        return write_atomic(data, path)
+    except OSError as exc:
+        # The error would name the temporary file (or only the folder); the user gave ``path``.
+        raise MapFileError(f"{path}: cannot write the map ({exc.strerror or exc})") from None
 
 
 def write_atomic(data: bytes, path: str | Path) -> Path:

@@ -1,0 +1,49 @@
+"""Wrong usage of the offline commands: one line on stderr naming what is wrong, exit code 2."""
+
+
+import pytest
+from typer.testing import CliRunner
+
+from laced.cli import app
+from tests.test_cli import corridor_csvs  # noqa: F401 - the shared fixture
+
+runner = CliRunner()
+
+
+def one_line_error(r, *fragments: str) -> str:
+    """The single output line of a failed command, checked to hold every fragment."""
+    assert r.exit_code == 2, (r.exit_code, r.output, r.exception)
+    assert "Traceback" not in r.output
+    lines = [line for line in r.output.splitlines() if line.strip()]
+    assert lines and lines[-1].startswith("laced: error:"), r.output
+    for f in fragments:
+        assert f in lines[-1], (f, lines[-1])
+    return lines[-1]
+
+
+@pytest.fixture(scope="module")
+def corridor_map(corridor_csvs, tmp_path_factory):  # noqa: F811
+    train, _ = corridor_csvs
+    out = tmp_path_factory.mktemp("map") / "c.lace"
+    r = runner.invoke(app, ["build", str(train), "-o", str(out), "--clusters", "30"])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_outputs_that_cannot_be_written_are_one_line(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    train, test = corridor_csvs
+    folder = tmp_path / "a folder"
+    folder.mkdir()
+    a_file = tmp_path / "plain.txt"
+    a_file.write_text("x")
+    # a map written onto a folder: the message names the path given, not the temporary file
+    r = runner.invoke(app, ["build", str(train), "-o", str(folder), "--clusters", "10"])
+    one_line_error(r, str(folder), "cannot write the map", "Is a directory")
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--json", str(a_file / "r.json")])
+    one_line_error(r, str(a_file))
+    r = runner.invoke(app, ["plot", "map", str(corridor_map), "-o", str(a_file / "m.png")])
+    one_line_error(r, str(a_file))
+    r = runner.invoke(app, ["config", "show", "--config", str(folder)])
+    one_line_error(r, str(folder), "Is a directory")
+    r = runner.invoke(app, ["plot", "curves", str(folder)])
+    one_line_error(r, str(folder), "Is a directory")
