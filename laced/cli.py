@@ -180,6 +180,11 @@ def import_cliff(
     console.print(f"wrote {output}: CLiFF-map of {s['locations']} locations, {s['components']} components{note}")
 
 
+# Help of the method settings whose default the preset decides. The brackets are escaped: typer
+# renders option help as rich markup, which took a bare "[preset]" for a style tag and dropped it.
+FROM_PRESET = " \\[default: from --preset]"
+
+
 @app.command("eval")
 @user_errors
 def eval_(
@@ -199,15 +204,15 @@ def eval_(
     plot: Annotated[Optional[Path], typer.Option(help="Draw ADE/FDE against horizon into this PNG (--protocol both: OUT-full.png, OUT-paper.png).")] = None,
     # ---- method settings: a preset, and single settings that override it (README, "Beyond the paper")
     preset: Annotated[str, typer.Option(help="Method settings: default (laced's) or paper (the LaCE-LHMP paper's method and protocol of the single output).")] = "default",
-    select: Annotated[Optional[str], typer.Option(help="Single output: most-likely, per-horizon, mean, weighted, median or mode. [preset]")] = None,
-    select_samples: Annotated[Optional[int], typer.Option(help="Samples drawn for the single output (top-k uses the first --samples of them; 0: --samples). [preset]")] = None,
-    select_temperature: Annotated[Optional[float], typer.Option(help="Temperature (nats) of --select weighted. [preset]")] = None,
-    radius: Annotated[Optional[float], typer.Option(help="Map reach r_s (m): farther from every centre is off the map. [preset]")] = None,
-    beta_scale: Annotated[Optional[float], typer.Option(help="LaCE kernel width beta = scale * 10 ** KL (paper: 1). [preset]")] = None,
-    speed_estimate: Annotated[Optional[str], typer.Option(help="LaCE observed speed: speeds (mean speed, paper) or velocity (length of the mean velocity). [preset]")] = None,
-    stand_speed: Annotated[Optional[float], typer.Option(help="LaCE: persons observed slower than this (m/s) stand still (0: off). [preset]")] = None,
-    speed_relax: Annotated[Optional[float], typer.Option(help="LaCE: speed relaxes to the map's speeds with this time constant (s; 0: off, speed held). [preset]")] = None,
-    turn_half_life: Annotated[Optional[float], typer.Option(help="LaCE: the observed turn rate carries on, fading with this half-life (s; 0: off). [preset]")] = None,
+    select: Annotated[Optional[str], typer.Option(help="Single output: most-likely, per-horizon, mean, weighted, median or mode." + FROM_PRESET)] = None,
+    select_samples: Annotated[Optional[int], typer.Option(help="Samples drawn for the single output (top-k uses the first --samples of them; 0: --samples)." + FROM_PRESET)] = None,
+    select_temperature: Annotated[Optional[float], typer.Option(help="Temperature (nats) of --select weighted." + FROM_PRESET)] = None,
+    radius: Annotated[Optional[float], typer.Option(help="Map reach r_s (m): farther from every centre is off the map." + FROM_PRESET)] = None,
+    beta_scale: Annotated[Optional[float], typer.Option(help="LaCE kernel width beta = scale * 10 ** KL (paper: 1)." + FROM_PRESET)] = None,
+    speed_estimate: Annotated[Optional[str], typer.Option(help="LaCE observed speed: speeds (mean speed, paper) or velocity (length of the mean velocity)." + FROM_PRESET)] = None,
+    stand_speed: Annotated[Optional[float], typer.Option(help="LaCE: persons observed slower than this (m/s) stand still (0: off)." + FROM_PRESET)] = None,
+    speed_relax: Annotated[Optional[float], typer.Option(help="LaCE: speed relaxes to the map's speeds with this time constant (s; 0: off, speed held)." + FROM_PRESET)] = None,
+    turn_half_life: Annotated[Optional[float], typer.Option(help="LaCE: the observed turn rate carries on, fading with this half-life (s; 0: off)." + FROM_PRESET)] = None,
 ) -> None:
     """Score predictors on identical windows: ADE/FDE and top-k against horizon."""
     from laced.commands import evaluate_tracks, load_maps

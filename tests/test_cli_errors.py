@@ -1,6 +1,5 @@
 """Wrong usage of the offline commands: one line on stderr naming what is wrong, exit code 2."""
 
-
 import pytest
 from typer.testing import CliRunner
 
@@ -47,3 +46,12 @@ def test_outputs_that_cannot_be_written_are_one_line(corridor_csvs, corridor_map
     one_line_error(r, str(folder), "Is a directory")
     r = runner.invoke(app, ["plot", "curves", str(folder)])
     one_line_error(r, str(folder), "Is a directory")
+
+
+def test_eval_help_says_where_method_defaults_come_from():
+    # typer renders option help as rich markup; a bare "[preset]" vanished as a style tag.
+    r = runner.invoke(app, ["eval", "--help"], env={"COLUMNS": "400", "TERMINAL_WIDTH": "400"})
+    assert r.exit_code == 0
+    select = next(line for line in r.output.splitlines() if "--select " in line)
+    assert "[default: from --preset]" in select
+    assert r.output.count("[default: from --preset]") == 9
