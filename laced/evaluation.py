@@ -55,8 +55,11 @@ class EvalConfig:
             raise ValueError(f"select_samples must be >= 1 or None, got {self.select_samples}")
         if not self.select_temperature > 0:
             raise ValueError(f"select_temperature must be positive, got {self.select_temperature}")
-        if self.n_samples < 1 or not self.seeds or self.obs_steps < 1 or self.horizon_steps < 1:
-            raise ValueError(f"invalid evaluation settings {self}")
+        for name in ("obs_steps", "horizon_steps", "n_samples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.seeds:
+            raise ValueError("seeds must hold at least one seed, got none")
 
 
 @dataclass

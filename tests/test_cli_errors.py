@@ -55,3 +55,16 @@ def test_eval_help_says_where_method_defaults_come_from():
     select = next(line for line in r.output.splitlines() if "--select " in line)
     assert "[default: from --preset]" in select
     assert r.output.count("[default: from --preset]") == 9
+
+
+def test_bad_eval_settings_name_the_field(corridor_csvs, corridor_map):  # noqa: F811
+    _, test = corridor_csvs
+    base = ["eval", str(test), "--map", str(corridor_map)]
+    for flag, value, message in [
+        ("--obs", "0", "obs_steps must be >= 1, got 0"),
+        ("--horizon", "-5", "horizon_steps must be >= 1, got -5"),
+        ("--samples", "0", "n_samples must be >= 1, got 0"),
+        ("--seeds", "0", "seeds must hold at least one seed"),
+    ]:
+        line = one_line_error(runner.invoke(app, [*base, flag, value]), message)
+        assert "EvalConfig(" not in line
