@@ -68,3 +68,10 @@ def test_bad_eval_settings_name_the_field(corridor_csvs, corridor_map):  # noqa:
     ]:
         line = one_line_error(runner.invoke(app, [*base, flag, value]), message)
         assert "EvalConfig(" not in line
+
+
+def test_negative_beta_scale_is_rejected(corridor_csvs, corridor_map):  # noqa: F811
+    # exp(-beta Delta^2) with beta < 0 grows with the turn: the predictions were silently wild.
+    _, test = corridor_csvs
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--beta-scale", "-1"])
+    one_line_error(r, "beta_scale must be finite and >= 0, got -1.0")

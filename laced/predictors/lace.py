@@ -100,6 +100,9 @@ class LacePredictor:
             raise ValueError(f"unknown speed_estimate {self.speed_estimate!r}; choose one of {', '.join(SPEED_ESTIMATES)}")
         if not self.stand_speed_m_s >= 0:
             raise ValueError(f"stand_speed_m_s must be >= 0, got {self.stand_speed_m_s}")
+        # beta < 0 turns exp(-beta Delta^2) into a growing factor: headings swing wildly, silently.
+        if not 0 <= self.beta_scale < float("inf"):
+            raise ValueError(f"beta_scale must be finite and >= 0, got {self.beta_scale}")
         for name in ("speed_relax_s", "turn_half_life_s"):
             value = getattr(self, name)
             if value is not None and not value > 0:
