@@ -19,7 +19,7 @@ from laced.methods import MethodOptions, make_predictors
 from laced.observations import Observations
 from laced.predictors import History, Prediction
 from laced.tracks import resample
-from laced.windows import Windows
+from laced.windows import Windows, cut_windows, paper_track_filter
 
 
 def load_maps(paths: Sequence[str | Path], cliff_paths: Sequence[str | Path] = ()) -> dict[str, Any]:
@@ -67,9 +67,17 @@ def _windows(track_paths, maps, cfg: EvalConfig, bounds: Bounds | None, max_gap_
     seg = resample(load_tracks(track_paths), dt_s, max_gap_s)
     windows = prepare_windows(seg, cfg, bounds)
     if len(windows) == 0:
+        need = cfg.obs_steps + 1 + cfg.horizon_steps
+        if cfg.protocol == "paper" and len(cut_windows(seg, cfg.obs_steps, cfg.horizon_steps, bounds)):
+            kept = int(paper_track_filter(seg).sum())
+            raise LacedError(
+                f"no evaluation windows under the paper protocol: it drops every track that pauses (two "
+                f"positions 5 steps apart closer than 1 m), which left {kept} of {seg.n_segments} tracks and "
+                f"none of them with {need} consecutive points at {dt_s:g} s; --protocol full scores them all"
+            )
         raise LacedError(
             f"no evaluation windows in {len(track_paths)} file(s): no track has "
-            f"{cfg.obs_steps + 1 + cfg.horizon_steps} consecutive points at {dt_s:g} s"
+            f"{need} consecutive points at {dt_s:g} s"
             + (f" with its current point inside {bounds}" if bounds else "")
         )
     return windows

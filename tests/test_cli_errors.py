@@ -1,10 +1,12 @@
 """Wrong usage of the offline commands: one line on stderr naming what is wrong, exit code 2."""
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
 from laced.cli import app
-from tests.test_cli import corridor_csvs  # noqa: F401 - the shared fixture
+from laced.tracks import Tracks
+from tests.test_cli import corridor_csvs, write_csv  # noqa: F401 - the shared fixture
 
 runner = CliRunner()
 
@@ -75,3 +77,16 @@ def test_negative_beta_scale_is_rejected(corridor_csvs, corridor_map):  # noqa: 
     _, test = corridor_csvs
     r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--beta-scale", "-1"])
     one_line_error(r, "beta_scale must be finite and >= 0, got -1.0")
+
+
+def test_paper_protocol_that_drops_every_track_says_so(corridor_map, tmp_path):
+    # People dawdling at 0.1 m/s: long tracks, so the full protocol has windows, but the paper's
+    # pause filter (5 steps apart closer than 1 m) drops every one of them.
+    n, steps = 6, 40
+    t = np.tile(1e9 + np.arange(steps, dtype=float), n)
+    person = np.repeat(np.arange(n), steps)
+    xy = np.column_stack([np.tile(0.1 * np.arange(steps), n), np.repeat(np.arange(n, dtype=float), steps)])
+    csv = write_csv(tmp_path / "slow.csv", Tracks(t, person, xy))
+    base = ["eval", str(csv), "--map", str(corridor_map), "--methods", "cvm"]
+    assert runner.invoke(app, base).exit_code == 0
+    one_line_error(runner.invoke(app, [*base, "--protocol", "paper"]), "paper protocol", f"left 0 of {n} tracks")
