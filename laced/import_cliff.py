@@ -66,6 +66,7 @@ def import_cliff_csv(path: str | Path, dt_s: float = 1.0, bounds: Bounds | None 
     cov, n_lifted = _lift(cov)
     spacing = _spacing(locations)
     model = CliffMap(grid_spacing_m=spacing, dt_s=dt_s, bounds=None if bounds is None else tuple(bounds))
+    model._validate_params()  # fit() would; an imported map is never fitted (dt_s <= 0 got saved)
     if bounds is None:
         lo, hi = locations.min(axis=0) - spacing / 2, locations.max(axis=0) + spacing / 2
         bounds = Bounds(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))

@@ -90,3 +90,12 @@ def test_paper_protocol_that_drops_every_track_says_so(corridor_map, tmp_path):
     base = ["eval", str(csv), "--map", str(corridor_map), "--methods", "cvm"]
     assert runner.invoke(app, base).exit_code == 0
     one_line_error(runner.invoke(app, [*base, "--protocol", "paper"]), "paper protocol", f"left 0 of {n} tracks")
+
+
+def test_import_cliff_rejects_a_time_step_that_is_not_positive(tmp_path):
+    csv = tmp_path / "c.csv"
+    np.savetxt(csv, [[0, 0, 0.1, 1.2, 0.05, 0, 0, 0.02, 1.0, 1, 1.0]], delimiter=",")
+    for dt in ("0", "-1"):
+        out = tmp_path / f"dt{dt}.cliff"
+        one_line_error(runner.invoke(app, ["import-cliff", str(csv), "--dt", dt, "-o", str(out)]), "dt_s must be positive")
+        assert not out.exists()
