@@ -303,9 +303,16 @@ def _setup_logging(level: str) -> None:
 def _effective_config(config_file: Optional[Path], assignments: Optional[list[str]], named: dict):
     from laced.config import load_config, parse_assignment
 
+    from laced.methods import parse_methods, preset
+
     overrides = dict(parse_assignment(a) for a in assignments or [])
     overrides.update({k: v for k, v in named.items() if v is not None})
-    return load_config(config_file, overrides)
+    cfg = load_config(config_file, overrides)
+    # The registry of methods and presets is checked here rather than in Config, which would
+    # import every predictor (a second) into every client of laced.config.
+    parse_methods(cfg.predict.method)
+    preset(cfg.predict.preset)
+    return cfg
 
 
 @config_app.command("show")
@@ -344,7 +351,6 @@ def serve(
     (PredictionFrame out), queryables {prefix}/{site}/status and {prefix}/{site}/map (?format=lace:
     the map file), liveliness {prefix}/{site}/alive/{instance}. Stop with SIGTERM or Ctrl-C.
     """
-    from laced.methods import parse_methods
     from laced.service import serve as run_service
 
     named = {
@@ -357,7 +363,6 @@ def serve(
         "predict.horizon_s": horizon, "limits.track_timeout_s": track_timeout, "limits.max_persons": max_persons,
     }
     cfg = _effective_config(config_file, assignments, named)
-    parse_methods(cfg.predict.method)
     _setup_logging(cfg.log_level)
     run_service(cfg)
 

@@ -99,3 +99,10 @@ def test_import_cliff_rejects_a_time_step_that_is_not_positive(tmp_path):
         out = tmp_path / f"dt{dt}.cliff"
         one_line_error(runner.invoke(app, ["import-cliff", str(csv), "--dt", dt, "-o", str(out)]), "dt_s must be positive")
         assert not out.exists()
+
+
+def test_config_show_rejects_what_serve_would(tmp_path):
+    one_line_error(runner.invoke(app, ["config", "show", "--set", "predict.method=magic"]), "unknown method 'magic'")
+    toml = tmp_path / "c.toml"
+    toml.write_text('[predict]\npreset = "papr"\n')
+    one_line_error(runner.invoke(app, ["config", "show", "--config", str(toml)]), "unknown preset 'papr'")
