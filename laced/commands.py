@@ -112,6 +112,8 @@ def example_predictions(
     ``picks`` chooses windows by index; otherwise ``count`` are drawn (seeded) among those
     whose ground truth ends at least ``min_travel_m`` from the current point.
     """
+    if not picks and count < 1:
+        raise LacedError(f"count must be >= 1 (windows to draw), got {count}")
     predictors = make_predictors(methods, maps, options)
     windows = _windows(track_paths, maps, cfg, bounds, max_gap_s)
     if picks:

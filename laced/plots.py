@@ -13,6 +13,22 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from laced.report import label  # noqa: E402
 
+# Pixels (bins) of one heatmap at most: 80 MB per float64 layer, far more than a figure shows.
+MAX_CELLS = 10_000_000
+
+
+def _check_step(name: str, step_m: float, bounds) -> None:
+    """A heatmap's pixel or bin size (m): positive, and not so small the grid exhausts memory."""
+    if not step_m > 0:
+        raise ValueError(f"{name} must be positive (m), got {step_m:g}")
+    width, height = bounds[1] - bounds[0], bounds[3] - bounds[2]
+    cells = (width / step_m + 2) * (height / step_m + 2)
+    if cells > MAX_CELLS:
+        raise ValueError(
+            f"{name} {step_m:g} m makes {cells:,.0f} cells over {width:g} x {height:g} m "
+            f"(at most {MAX_CELLS:,}); choose a larger one"
+        )
+
 
 def curves(result: dict[str, Any], path: str | Path, topk: bool = True) -> Path:
     """ADE and FDE (and top-k, where a method has it) against horizon, one line per method."""
@@ -97,6 +113,8 @@ def flow_map(maps: list[tuple[str, Any]], path: str | Path, bounds=None) -> Path
 def cluster(model, index: int, path: str | Path, observations=None, max_speed_m_s: float = 3.0) -> Path:
     """One LaCE cluster in the direction-speed plane: raw histogram Gamma_R, laminar component
     Gamma_L and the observations behind them (the paper's Fig. 1)."""
+    if not max_speed_m_s > 0:
+        raise ValueError(f"max_speed_m_s (the top of the speed axis) must be positive, got {max_speed_m_s:g}")
     grid = model.grid
     extent = (0.0, 360.0, 0.0, grid.max_speed_m_s)
     raw = None if model.raw_ is None else model.raw_[index]
@@ -138,6 +156,9 @@ def kl_heatmap(model, path: str | Path, resolution_m: float = 0.2, reach_m: floa
     """KL(Gamma_R || Gamma_L) of the nearest cluster over the area, blank farther than
     ``reach_m`` from every used cluster (the paper's Fig. 4 left)."""
     b = model.bounds_
+    _check_step("resolution_m", resolution_m, b)
+    if not reach_m > 0:
+        raise ValueError(f"reach_m must be positive, got {reach_m:g}")
     xs = np.arange(b.xmin, b.xmax + 1e-9, resolution_m)
     ys = np.arange(b.ymin, b.ymax + 1e-9, resolution_m)
     gx, gy = np.meshgrid(xs, ys)
@@ -168,6 +189,7 @@ def fde_heatmap(
     err = np.asarray(pw["errors"][method], dtype=float)[:, col]
     ok = np.isfinite(err)
     bounds = result["config"].get("bounds") or [xy[:, 0].min(), xy[:, 0].max(), xy[:, 1].min(), xy[:, 1].max()]
+    _check_step("bin_m", bin_m, bounds)
     ex = np.arange(bounds[0], bounds[1] + bin_m, bin_m)
     ey = np.arange(bounds[2], bounds[3] + bin_m, bin_m)
     total, _, _ = np.histogram2d(xy[ok, 0], xy[ok, 1], bins=(ex, ey), weights=err[ok])

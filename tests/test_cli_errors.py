@@ -1,5 +1,7 @@
 """Wrong usage of the offline commands: one line on stderr naming what is wrong, exit code 2."""
 
+import json
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -106,3 +108,22 @@ def test_config_show_rejects_what_serve_would(tmp_path):
     toml = tmp_path / "c.toml"
     toml.write_text('[predict]\npreset = "papr"\n')
     one_line_error(runner.invoke(app, ["config", "show", "--config", str(toml)]), "unknown preset 'papr'")
+
+
+def test_plot_sizes_are_checked(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    _, test = corridor_csvs
+    kl = ["plot", "kl", str(corridor_map), "-o", str(tmp_path / "kl.png")]
+    one_line_error(runner.invoke(app, [*kl, "--resolution", "0"]), "resolution_m must be positive")
+    one_line_error(runner.invoke(app, [*kl, "--resolution", "0.0001"]), "choose a larger one")
+    one_line_error(runner.invoke(app, [*kl, "--reach", "-1"]), "reach_m must be positive")
+    result = tmp_path / "r.json"
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--json", str(result), "--per-window"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(result.read_text())["per_window"]
+    for size in ("0", "-1"):
+        r = runner.invoke(app, ["plot", "fde", str(result), "--bin", size, "-o", str(tmp_path / "f.png")])
+        one_line_error(r, "bin_m must be positive")
+    r = runner.invoke(app, ["plot", "cluster", "0", str(test), "--map", str(corridor_map), "--max-speed", "0"])
+    one_line_error(r, "max_speed_m_s")
+    r = runner.invoke(app, ["plot", "examples", str(test), "--map", str(corridor_map), "--methods", "cvm", "--count", "-2"])
+    one_line_error(r, "count must be >= 1")
