@@ -266,8 +266,7 @@ def eval_(
 
         for name, run in runs.items():
             path = plot if len(runs) == 1 else plot.with_name(f"{plot.stem}-{name}{plot.suffix}")
-            plots.curves(run, path)
-            console.print(f"wrote {path}")
+            console.print(f"wrote {plots.curves(run, path)}")
 
 
 @app.command()

@@ -68,7 +68,11 @@ KIND_TITLES = {"lace": "LaCE map: most likely direction per cluster",
 
 
 def _save(fig, path: str | Path) -> Path:
+    """Write the figure; returns the path written, which gains ".png" when ``path`` has no suffix
+    (matplotlib appends it, and the commands report the returned path)."""
     path = Path(path)
+    if not path.suffix:
+        path = path.with_name(path.name + ".png")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)

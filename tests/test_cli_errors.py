@@ -127,3 +127,14 @@ def test_plot_sizes_are_checked(corridor_csvs, corridor_map, tmp_path):  # noqa:
     one_line_error(r, "max_speed_m_s")
     r = runner.invoke(app, ["plot", "examples", str(test), "--map", str(corridor_map), "--methods", "cvm", "--count", "-2"])
     one_line_error(r, "count must be >= 1")
+
+
+def test_a_figure_named_without_suffix_is_reported_as_written(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    # matplotlib appends ".png" to such a name; the commands said they wrote the name as given.
+    _, test = corridor_csvs
+    r = runner.invoke(app, ["plot", "map", str(corridor_map), "-o", str(tmp_path / "flow")])
+    assert r.exit_code == 0, r.output
+    assert f"wrote {tmp_path / 'flow.png'}" in r.output and (tmp_path / "flow.png").is_file()
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--plot", str(tmp_path / "curves")])
+    assert r.exit_code == 0, r.output
+    assert f"wrote {tmp_path / 'curves.png'}" in r.output and (tmp_path / "curves.png").is_file()
