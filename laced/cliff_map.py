@@ -132,6 +132,7 @@ class CliffMap:
             self.bounds_ = Bounds.of_points(X.xy)
         else:
             raise ValueError("no observations to fit the map on")
+        _check_grid_size(self.bounds_, self.grid_spacing_m, self.radius_m, len(X))
         nodes = grid_nodes(self.bounds_, self.grid_spacing_m)
         node, obs = _pairs_within(nodes, self.bounds_, self.grid_spacing_m, self.radius_m, X.xy)
         within = np.unique(obs)  # the observations within reach of the grid (the map's data)
@@ -341,6 +342,30 @@ class CliffMap:
         self.sources_ = sources
         self.version_ = version
         self.em_iterations_ = 0
+
+
+# Beyond these a fit would exhaust memory rather than finish: grid locations, and (observation,
+# nearby node) candidates that _pairs_within lays out at once (several int64 arrays of them).
+MAX_LOCATIONS = 10_000_000
+MAX_CANDIDATES = 100_000_000
+
+
+def _check_grid_size(bounds: Bounds, spacing_m: float, radius_m: float, n_obs: int) -> None:
+    nx = np.floor((bounds.xmax - bounds.xmin) / spacing_m + 1e-9) + 1
+    ny = np.floor((bounds.ymax - bounds.ymin) / spacing_m + 1e-9) + 1
+    if nx * ny > MAX_LOCATIONS:
+        raise ValueError(
+            f"grid_spacing_m {spacing_m:g} makes {nx * ny:,.0f} grid locations over "
+            f"{bounds.xmax - bounds.xmin:g} x {bounds.ymax - bounds.ymin:g} m (at most {MAX_LOCATIONS:,}); "
+            "choose a larger spacing or smaller bounds"
+        )
+    side = 2 * int(np.floor(radius_m / spacing_m + 0.5)) + 1
+    if n_obs * side**2 > MAX_CANDIDATES:
+        raise ValueError(
+            f"radius_m {radius_m:g} is {radius_m / spacing_m:g} grid spacings: {n_obs:,} observations would "
+            f"each be compared with {side ** 2:,} grid locations (at most {MAX_CANDIDATES:,} in all); "
+            "choose a smaller radius or a larger spacing"
+        )
 
 
 def grid_nodes(bounds: Bounds, spacing_m: float) -> np.ndarray:

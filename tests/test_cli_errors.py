@@ -7,6 +7,8 @@ import pytest
 from typer.testing import CliRunner
 
 from laced.cli import app
+from laced.cliff_map import _check_grid_size
+from laced.geometry import Bounds
 from laced.tracks import Tracks
 from tests.test_cli import corridor_csvs, write_csv  # noqa: F401 - the shared fixture
 
@@ -127,6 +129,16 @@ def test_plot_sizes_are_checked(corridor_csvs, corridor_map, tmp_path):  # noqa:
     one_line_error(r, "max_speed_m_s")
     r = runner.invoke(app, ["plot", "examples", str(test), "--map", str(corridor_map), "--methods", "cvm", "--count", "-2"])
     one_line_error(r, "count must be >= 1")
+
+
+def test_cliff_grid_too_fine_for_memory_is_one_line(corridor_csvs, tmp_path):  # noqa: F811
+    train, _ = corridor_csvs
+    base = ["build", str(train), "--kind", "cliff", "-o", str(tmp_path / "x.cliff")]
+    one_line_error(runner.invoke(app, [*base, "--grid", "0.001"]), "grid locations", "choose a larger spacing")
+    # checked without building: before the check, this fit laid out billions of candidates
+    with pytest.raises(ValueError, match="choose a smaller radius"):
+        _check_grid_size(Bounds(0, 50, 0, 50), 0.05, 30.0, 2_000)
+    _check_grid_size(Bounds(0, 50, 0, 50), 1.0, 1.0, 200_000)  # the defaults on a busy area
 
 
 def test_a_figure_named_without_suffix_is_reported_as_written(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
