@@ -51,10 +51,17 @@ class Bounds(NamedTuple):
 
     @classmethod
     def of_points(cls, xy: np.ndarray) -> "Bounds":
-        """The extent of points (N, 2)."""
+        """The extent of points (N, 2); it must have an area (a map of points on one line could
+        be neither searched nor loaded again)."""
         lo = xy.min(axis=0)
         hi = xy.max(axis=0)
-        return cls(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
+        b = cls(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
+        if not (b.xmin < b.xmax and b.ymin < b.ymax):
+            raise ValueError(
+                f"the positions span no area (x {b.xmin:g}..{b.xmax:g} m, y {b.ymin:g}..{b.ymax:g} m); "
+                "give the bounds XMIN,XMAX,YMIN,YMAX explicitly"
+            )
+        return b
 
     def contains(self, xy: np.ndarray) -> np.ndarray:
         """Boolean mask of points (..., 2) inside the area."""

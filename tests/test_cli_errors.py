@@ -141,6 +141,17 @@ def test_cliff_grid_too_fine_for_memory_is_one_line(corridor_csvs, tmp_path):  #
     _check_grid_size(Bounds(0, 50, 0, 50), 1.0, 1.0, 200_000)  # the defaults on a busy area
 
 
+def test_tracks_on_one_line_need_bounds(tmp_path):
+    # Their extent has no area: the build used to fail on an internal radius, or write a map
+    # that could not be loaded again.
+    csv = tmp_path / "line.csv"
+    csv.write_text("".join(f"{1e9 + k},{p},{k * 1.2 + p},0\n" for p in range(3) for k in range(20)))
+    out = tmp_path / "line.lace"
+    one_line_error(runner.invoke(app, ["build", str(csv), "-o", str(out), "--clusters", "2"]), "span no area", "bounds")
+    assert runner.invoke(app, ["build", str(csv), "-o", str(out), "--clusters", "2", "--bounds=0,30,-1,1"]).exit_code == 0
+    assert runner.invoke(app, ["info", str(out)]).exit_code == 0
+
+
 def test_a_figure_named_without_suffix_is_reported_as_written(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
     # matplotlib appends ".png" to such a name; the commands said they wrote the name as given.
     _, test = corridor_csvs
