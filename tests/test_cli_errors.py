@@ -1,6 +1,9 @@
 """Wrong usage of the offline commands: one line on stderr naming what is wrong, exit code 2."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +16,7 @@ from laced.tracks import Tracks
 from tests.test_cli import corridor_csvs, write_csv  # noqa: F401 - the shared fixture
 
 runner = CliRunner()
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
 
 
 def one_line_error(r, *fragments: str) -> str:
@@ -150,6 +154,30 @@ def test_tracks_on_one_line_need_bounds(tmp_path):
     one_line_error(runner.invoke(app, ["build", str(csv), "-o", str(out), "--clusters", "2"]), "span no area", "bounds")
     assert runner.invoke(app, ["build", str(csv), "-o", str(out), "--clusters", "2", "--bounds=0,30,-1,1"]).exit_code == 0
     assert runner.invoke(app, ["info", str(out)]).exit_code == 0
+
+
+def _csv_to_mcap(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(TOOLS / "csv_to_mcap.py"), *args], capture_output=True, text=True, timeout=120)
+
+
+def test_csv_to_mcap_errors_are_one_line(corridor_csvs, tmp_path):  # noqa: F811
+    train, _ = corridor_csvs
+    out = tmp_path / "x.mcap"
+    for args, message in [
+        ((str(tmp_path / "missing.csv"), "-o", str(out)), "no such file"),
+        ((str(train), "-o", str(out), "--rate", "0"), "--rate must be positive"),
+        ((str(train), "-o", str(out), "--site", "a/b"), "site must be one Zenoh key chunk"),
+        ((str(train), "-o", str(out), "--start", "1e6"), "no samples in the window"),
+        ((str(train), "-o", str(tmp_path)), str(tmp_path)),
+    ]:
+        p = _csv_to_mcap(*args)
+        assert p.returncode == 2, (args, p.stderr)
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("csv_to_mcap: error:") and message in lines[0], (args, p.stderr)
+    assert not out.exists()
+    p = _csv_to_mcap(str(train), "-o", str(out), "--rate", "2.5")
+    assert p.returncode == 0, p.stderr
+    assert "frames at 2.5 Hz" in p.stdout and out.stat().st_size > 0
 
 
 def test_a_figure_named_without_suffix_is_reported_as_written(corridor_csvs, corridor_map, tmp_path):  # noqa: F811

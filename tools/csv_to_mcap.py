@@ -12,11 +12,13 @@ out. --start/--duration (s from the first sample) cut a time window.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from laced.datasets import load_tracks
+from laced.errors import LacedError
 from laced.framing import frames_from_tracks, write_track_log
 from laced.keys import Keys
 from laced.tracks import Tracks
@@ -34,16 +36,38 @@ def main() -> None:
     ap.add_argument("--prefix", default="laced")
     ap.add_argument("--site", default="default")
     args = ap.parse_args()
+    try:
+        convert(args)
+    except (LacedError, ValueError) as exc:
+        fail(str(exc))
+    except OSError as exc:
+        fail(f"{exc.filename or args.output}: {exc.strerror or exc}")
 
+
+def fail(message: str) -> None:
+    """One line on stderr and exit code 2, as the laced command line does."""
+    print(f"csv_to_mcap: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def convert(args: argparse.Namespace) -> None:
+    # Checked before any work: a bad key or rate would otherwise fail after the output was opened.
+    keys = Keys(args.prefix, args.site)
+    if not args.rate > 0:
+        raise ValueError(f"--rate must be positive (Hz), got {args.rate:g}")
     tracks = load_tracks(args.tracks)
     t0 = float(tracks.t.min()) + args.start
     t1 = np.inf if args.duration is None else t0 + args.duration
     keep = (tracks.t >= t0) & (tracks.t <= t1)
+    if not keep.any():
+        window = "to the end" if args.duration is None else f"--duration {args.duration:g} s"
+        raise ValueError(
+            f"no samples in the window --start {args.start:g} s, {window} (the tracks span "
+            f"{float(tracks.t.max() - tracks.t.min()):g} s)"
+        )
     tracks = Tracks(tracks.t[keep], tracks.person[keep], tracks.xy[keep], tracks.sources)
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    n = write_track_log(
-        frames_from_tracks(tracks, args.rate, args.max_gap), args.output, Keys(args.prefix, args.site), args.source
-    )
+    n = write_track_log(frames_from_tracks(tracks, args.rate, args.max_gap), args.output, keys, args.source)
     print(f"wrote {args.output}: {n:,} frames at {args.rate:g} Hz from {tracks.n_persons:,} persons ({args.output.stat().st_size:,} bytes)")
 
 
