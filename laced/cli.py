@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import inspect
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -135,7 +136,8 @@ def info(
     model = mapfile.load(map_file)
     s = model.summary()
     if as_json:
-        print(json.dumps(s, indent=2))
+        # Imported maps have no time span (NaN): JSON has no NaN, so it is written as null.
+        print(json.dumps(_nan_to_null(s), indent=2, allow_nan=False))
         return
     console.print(f"[bold]{map_file}[/]: {s['kind']} map, version {s['version']}")
     for key, value in s.items():
@@ -144,6 +146,16 @@ def info(
         console.print(f"  {key}: {value}", highlight=False)
     if not s.get("has_running_sums", True):
         console.print("  [yellow]no running sums: this map predicts but cannot be refined (partial_fit)[/]")
+
+
+def _nan_to_null(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _nan_to_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_nan_to_null(v) for v in value]
+    return value
 
 
 @app.command("import-mat")

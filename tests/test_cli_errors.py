@@ -189,3 +189,18 @@ def test_a_figure_named_without_suffix_is_reported_as_written(corridor_csvs, cor
     r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--plot", str(tmp_path / "curves")])
     assert r.exit_code == 0, r.output
     assert f"wrote {tmp_path / 'curves.png'}" in r.output and (tmp_path / "curves.png").is_file()
+
+
+def test_info_json_of_an_imported_map_is_valid_json(tmp_path):
+    # An imported map has no time span (NaN), and json.dumps wrote it as NaN, which JSON lacks.
+    csv, out = tmp_path / "c.csv", tmp_path / "c.cliff"
+    np.savetxt(csv, [[0, 0, 0.1, 1.2, 0.05, 0, 0, 0.02, 1.0, 1, 1.0]], delimiter=",")
+    assert runner.invoke(app, ["import-cliff", str(csv), "-o", str(out)]).exit_code == 0
+    r = runner.invoke(app, ["info", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+
+    def refuse(constant):
+        raise ValueError(f"not JSON: {constant}")
+
+    summary = json.loads(r.output, parse_constant=refuse)
+    assert summary["time_span_s"] == [None, None] and summary["kind"] == "cliff"
