@@ -12,7 +12,7 @@ from laced.errors import DataError
 from laced.geometry import Bounds
 from laced.lace_map import LaceMap
 from laced.observations import Observations
-from laced.tracks import resample
+from laced.tracks import gap_hint, resample
 
 Stage = Callable[[str], None]
 
@@ -33,7 +33,10 @@ def observations_from_files(paths: Sequence[str | Path], dt_s: float, max_gap_s:
     tracks = load_tracks(paths)
     obs = Observations.from_segments(resample(tracks, dt_s, max_gap_s))
     if len(obs) == 0:
-        raise DataError(f"no usable motion in {len(paths)} file(s): every track is shorter than 2 points")
+        raise DataError(
+            f"no usable motion in {len(paths)} file(s): every track is shorter than 2 points"
+            + gap_hint(tracks, max_gap_s)
+        )
     return obs
 
 

@@ -18,7 +18,7 @@ from laced.geometry import Bounds
 from laced.methods import MethodOptions, make_predictors
 from laced.observations import Observations
 from laced.predictors import History, Prediction
-from laced.tracks import resample
+from laced.tracks import gap_hint, resample
 from laced.windows import Windows, cut_windows, paper_track_filter
 
 
@@ -64,7 +64,8 @@ def evaluate_tracks(
 def _windows(track_paths, maps, cfg: EvalConfig, bounds: Bounds | None, max_gap_s: float) -> Windows:
     """The evaluation windows of the protocol, on the maps' time step."""
     dt_s = common_dt(maps)
-    seg = resample(load_tracks(track_paths), dt_s, max_gap_s)
+    tracks = load_tracks(track_paths)
+    seg = resample(tracks, dt_s, max_gap_s)
     windows = prepare_windows(seg, cfg, bounds)
     if len(windows) == 0:
         need = cfg.obs_steps + 1 + cfg.horizon_steps
@@ -79,6 +80,7 @@ def _windows(track_paths, maps, cfg: EvalConfig, bounds: Bounds | None, max_gap_
             f"no evaluation windows in {len(track_paths)} file(s): no track has "
             f"{need} consecutive points at {dt_s:g} s"
             + (f" with its current point inside {bounds}" if bounds else "")
+            + gap_hint(tracks, max_gap_s)
         )
     return windows
 

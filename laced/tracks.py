@@ -158,3 +158,18 @@ def _empty_segments(dt_s: float, sources: tuple[str, ...]) -> Segments:
         start=np.zeros(1, dtype=np.int64),
         sources=sources,
     )
+
+
+def gap_hint(tracks: Tracks, max_gap_s: float) -> str:
+    """An explanation to add to "no usable track" errors when ``max_gap_s`` is shorter than the
+    tracks' median sampling interval (then every track is split at every sample); else ""."""
+    if len(tracks) < 2:
+        return ""
+    order = np.lexsort((tracks.t, tracks.person))
+    dt = np.diff(tracks.t[order])[np.diff(tracks.person[order]) == 0]
+    dt = dt[dt > 0]
+    if not dt.size or float(np.median(dt)) <= max_gap_s:
+        return ""
+    return (f"; the tracks are sampled every {float(np.median(dt)):g} s (median), longer than the "
+            f"largest gap kept within a track, max_gap_s = {max_gap_s:g}")
+

@@ -204,3 +204,13 @@ def test_info_json_of_an_imported_map_is_valid_json(tmp_path):
 
     summary = json.loads(r.output, parse_constant=refuse)
     assert summary["time_span_s"] == [None, None] and summary["kind"] == "cliff"
+
+
+def test_a_max_gap_below_the_sampling_interval_is_named(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    # 1 Hz tracks with --max-gap 0.5 are split at every sample; the error said only that no
+    # track was long enough.
+    train, test = corridor_csvs
+    r = runner.invoke(app, ["build", str(train), "-o", str(tmp_path / "x.lace"), "--max-gap", "0.5"])
+    one_line_error(r, "sampled every 1 s", "max_gap_s = 0.5")
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--max-gap", "0.5"])
+    one_line_error(r, "no evaluation windows", "sampled every 1 s", "max_gap_s = 0.5")
