@@ -159,7 +159,9 @@ def read_log(path: str | Path, contents: LogContents | None = None) -> Iterator[
                     contents.attachments[record.name] = bytes(record.data)
         except _TRUNCATION as exc:
             if contents.messages == 0 and not schema_names:
-                raise DataError(f"{path}: not a readable MCAP file ({exc or type(exc).__name__})") from None
+                # Some reader errors (EndOfFile) carry no text; an exception object is always true.
+                detail = str(exc) or ("empty file" if path.stat().st_size == 0 else f"cut short, {type(exc).__name__}")
+                raise DataError(f"{path}: not a readable MCAP file ({detail})") from None
             contents.truncated = True
             log.warning("%s: truncated (crash?); read %d messages up to the last complete chunk", path, contents.messages)
 

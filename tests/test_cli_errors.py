@@ -214,3 +214,10 @@ def test_a_max_gap_below_the_sampling_interval_is_named(corridor_csvs, corridor_
     one_line_error(r, "sampled every 1 s", "max_gap_s = 0.5")
     r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--max-gap", "0.5"])
     one_line_error(r, "no evaluation windows", "sampled every 1 s", "max_gap_s = 0.5")
+
+
+def test_an_empty_mcap_log_says_it_is_empty(tmp_path):
+    # The reader's EndOfFile has no text, and the message ended in "()".
+    log = tmp_path / "empty.mcap"
+    log.write_bytes(b"")
+    one_line_error(runner.invoke(app, ["replay", str(log)]), "not a readable MCAP file (empty file)")
