@@ -220,7 +220,7 @@ def eval_(
     select_samples: Annotated[Optional[int], typer.Option(help="Samples drawn for the single output (top-k uses the first --samples of them; 0: --samples)." + FROM_PRESET)] = None,
     select_temperature: Annotated[Optional[float], typer.Option(help="Temperature (nats) of --select weighted." + FROM_PRESET)] = None,
     radius: Annotated[Optional[float], typer.Option(help="Map reach r_s (m): farther from every centre is off the map." + FROM_PRESET)] = None,
-    beta_scale: Annotated[Optional[float], typer.Option(help="LaCE kernel width beta = scale * 10 ** KL (paper: 1)." + FROM_PRESET)] = None,
+    beta_scale: Annotated[Optional[float], typer.Option(help="LaCE: beta = scale * 10 ** KL of the turn Delta * exp(-beta * Delta ** 2) towards a drawn direction; smaller turns more (paper: 1)." + FROM_PRESET)] = None,
     speed_estimate: Annotated[Optional[str], typer.Option(help="LaCE observed speed: speeds (mean speed, paper) or velocity (length of the mean velocity)." + FROM_PRESET)] = None,
     stand_speed: Annotated[Optional[float], typer.Option(help="LaCE: persons observed slower than this (m/s) stand still (0: off)." + FROM_PRESET)] = None,
     speed_relax: Annotated[Optional[float], typer.Option(help="LaCE: speed relaxes to the map's speeds with this time constant (s; 0: off, speed held)." + FROM_PRESET)] = None,

@@ -65,6 +65,9 @@ def test_eval_help_says_where_method_defaults_come_from():
     select = next(line for line in r.output.splitlines() if "--select " in line)
     assert "[default: from --preset]" in select
     assert r.output.count("[default: from --preset]") == 9
+    # beta is the inverse width of the turn kernel: it was called the kernel's width
+    beta = next(line for line in r.output.splitlines() if "--beta-scale" in line)
+    assert "smaller turns more" in beta and "width" not in beta
 
 
 def test_bad_eval_settings_name_the_field(corridor_csvs, corridor_map):  # noqa: F811
