@@ -65,6 +65,23 @@ def _bounds(text: Optional[str]):
     return None if text is None else Bounds.parse(text)
 
 
+def _can_write(*outputs: Optional[Path]) -> None:
+    """Fail before a long evaluation, not after it, when an output file cannot be written."""
+    import tempfile
+
+    for path in outputs:
+        if path is None:
+            continue
+        if path.is_dir():
+            raise LacedError(f"{path}: is a folder; give a file name to write")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:  # a real write: permission bits say nothing for root or on a read-only mount
+            with tempfile.TemporaryFile(dir=path.parent):
+                pass
+        except OSError as exc:
+            raise LacedError(f"{path}: cannot write into {path.parent} ({exc.strerror})") from None
+
+
 def _default_tracks(paths: Optional[list[Path]], split: str) -> list[Path]:
     from laced.resources import sample_tracks
 
@@ -233,6 +250,7 @@ def eval_(
     from laced.report import comparison_table, eval_table
     from laced.resources import default_cliff_map, default_map
 
+    _can_write(json_out, plot)
     names = parse_methods(methods)
     if protocol not in ("full", "paper", "both"):
         raise LacedError(f"unknown protocol {protocol!r}; choose one of full, paper, both")
@@ -404,6 +422,7 @@ def replay(
     from laced.report import eval_table
 
     _setup_logging("warning")
+    _can_write(json_out)
     log_ = ReplayLog.read(logs)
     if publish:
         from laced.keys import Keys

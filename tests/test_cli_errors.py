@@ -13,6 +13,7 @@ from laced.cli import app
 from laced.cliff_map import _check_grid_size
 from laced.geometry import Bounds
 from laced.tracks import Tracks
+from tests.faults import immutable
 from tests.test_cli import corridor_csvs, write_csv  # noqa: F401 - the shared fixture
 
 runner = CliRunner()
@@ -224,3 +225,20 @@ def test_an_empty_mcap_log_says_it_is_empty(tmp_path):
     log = tmp_path / "empty.mcap"
     log.write_bytes(b"")
     one_line_error(runner.invoke(app, ["replay", str(log)]), "not a readable MCAP file (empty file)")
+
+
+def test_eval_and_replay_check_their_outputs_before_the_work(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    # An output folder nobody may write into (chattr +i: not even root) failed only after the
+    # whole evaluation, which on a day of data is minutes.
+    _, test = corridor_csvs
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    with immutable(locked):
+        for option in ("--json", "--plot"):
+            r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), option, str(locked / "out")])
+            line = one_line_error(r, str(locked / "out"), "cannot write into")
+            assert "ADE" not in r.output and "wrote" not in r.output, line
+        r = runner.invoke(app, ["replay", str(tmp_path / "missing.mcap"), "--json", str(locked / "r.json")])
+        one_line_error(r, "cannot write into")
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--json", str(tmp_path)])
+    one_line_error(r, "is a folder")
