@@ -43,6 +43,10 @@ def user_errors(fn):
             # missing place, a full disk. The errno text names it; a traceback would not help.
             names = [n for n in (exc.filename, exc.filename2) if n is not None]
             _error_line(f"{' -> '.join(map(str, names))}: {exc.strerror}" if names and exc.strerror else str(exc))
+        except MemoryError as exc:
+            # Settings far too fine (a time step of nanoseconds, a huge sample count): numpy
+            # refuses the allocation up front and says how large it would have been.
+            _error_line(f"out of memory: {str(exc) or 'an allocation failed'}; check the sizes and steps given")
 
     return wrapper
 

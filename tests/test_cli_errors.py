@@ -242,3 +242,10 @@ def test_eval_and_replay_check_their_outputs_before_the_work(corridor_csvs, corr
         one_line_error(r, "cannot write into")
     r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--json", str(tmp_path)])
     one_line_error(r, "is a folder")
+
+
+def test_a_step_far_too_fine_for_memory_is_one_line(corridor_csvs, tmp_path):  # noqa: F811
+    # A nanosecond time step asks numpy for terabytes, which it refuses at once (a traceback).
+    train, _ = corridor_csvs
+    r = runner.invoke(app, ["build", str(train), "--dt", "1e-9", "-o", str(tmp_path / "x.lace")])
+    one_line_error(r, "out of memory: Unable to allocate")
