@@ -85,7 +85,7 @@ def _lace(maps: dict[str, Any], opts: MethodOptions) -> Predictor:
 def _cliff(maps: dict[str, Any], opts: MethodOptions) -> Predictor:
     m = maps.get("cliff")
     if m is None:
-        raise LacedError("method 'cliff' needs a CLiFF map (--cliff-map, or --map with a cliff map file)")
+        raise LacedError("method 'cliff' needs a CLiFF map (a cliff map file given with --map)")
     return CliffPredictor(m, radius_m=opts.radius_m, sigma_obs_steps=opts.sigma_obs_steps)
 
 

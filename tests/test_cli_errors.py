@@ -249,3 +249,11 @@ def test_a_step_far_too_fine_for_memory_is_one_line(corridor_csvs, tmp_path):  #
     train, _ = corridor_csvs
     r = runner.invoke(app, ["build", str(train), "--dt", "1e-9", "-o", str(tmp_path / "x.lace")])
     one_line_error(r, "out of memory: Unable to allocate")
+
+
+def test_a_missing_cliff_map_is_asked_for_with_an_option_the_command_has(corridor_csvs, corridor_map):  # noqa: F811
+    # The message sent 'laced plot examples' users to --cliff-map, which only eval has.
+    _, test = corridor_csvs
+    r = runner.invoke(app, ["plot", "examples", str(test), "--map", str(corridor_map), "--methods", "cvm,cliff"])
+    line = one_line_error(r, "needs a CLiFF map", "--map")
+    assert "--cliff-map" not in line
