@@ -80,6 +80,11 @@ class ReplayLog:
 
     @classmethod
     def read(cls, paths: Sequence[str | Path]) -> "ReplayLog":
+        resolved = [Path(p).resolve() for p in paths]
+        for i, r in enumerate(resolved):
+            # The same file twice would feed (and score, and learn from) every frame twice.
+            if r in resolved[:i]:
+                raise DataError(f"{paths[i]}: given twice; give each rotated log file once, in order")
         contents = LogContents({}, {})
         frames: list[LoggedFrame] = []
         for p in paths:

@@ -257,3 +257,13 @@ def test_a_missing_cliff_map_is_asked_for_with_an_option_the_command_has(corrido
     r = runner.invoke(app, ["plot", "examples", str(test), "--map", str(corridor_map), "--methods", "cvm,cliff"])
     line = one_line_error(r, "needs a CLiFF map", "--map")
     assert "--cliff-map" not in line
+
+
+def test_replay_refuses_a_log_given_twice(tmp_path):
+    # Every frame was replayed, scored and learned from twice, silently.
+    from laced.resources import sample_log
+
+    log = tmp_path / "a.mcap"
+    log.write_bytes(sample_log().read_bytes())
+    r = runner.invoke(app, ["replay", str(log), str(tmp_path / "." / "a.mcap")])
+    one_line_error(r, "given twice")
