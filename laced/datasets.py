@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import importlib
+import logging
 import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -14,6 +15,7 @@ from laced.errors import DataError
 from laced.tracks import Tracks
 
 ATC_COLUMNS = "unix_time_s, person_id, x_m, y_m"
+log = logging.getLogger(__name__)
 
 Reader = Callable[[Path], Tracks]
 READERS: dict[str, Reader] = {}
@@ -58,7 +60,56 @@ def load_tracks(paths: Iterable[str | Path], fmt: str | None = None) -> Tracks:
         if name not in READERS:
             raise DataError(f"unknown track format {name!r} (known: {', '.join(sorted(READERS))})")
         parts.append(READERS[name](path))
-    return Tracks.concatenate(parts)
+    return Tracks.concatenate(separate_reused_ids(parts))
+
+
+def separate_reused_ids(parts: list[Tracks]) -> list[Tracks]:
+    """The parts (one per file, in order) with a new person id wherever a later file uses an id
+    that an earlier one gives someone seen at an overlapping time.
+
+    Ids are only unique within a file in some datasets (each THOR-MAGNI scenario numbers its
+    persons from 1), and two persons under one id were merged into one track jumping between
+    them. An id that goes on in a later file without overlapping in time (a person crossing the
+    hourly split of ATC) is the same person and keeps its id.
+    """
+    if len(parts) < 2 or not any(len(p) for p in parts):
+        return parts
+    next_id = max(int(p.person.max()) for p in parts if len(p)) + 1
+    seen_id = np.zeros(0, dtype=np.int64)
+    seen_lo = seen_hi = np.zeros(0)
+    out = []
+    for part in parts:
+        ids, inverse = np.unique(part.person, return_inverse=True)
+        inverse = inverse.ravel()
+        lo, hi = _spans(ids.size, inverse, part.t)
+        clash = np.zeros(ids.size, dtype=bool)
+        if seen_id.size:
+            at = np.minimum(np.searchsorted(seen_id, ids), seen_id.size - 1)
+            clash = (seen_id[at] == ids) & (lo < seen_hi[at]) & (seen_lo[at] < hi)
+        if clash.any():
+            n = int(clash.sum())
+            log.warning(
+                "%s: %d person id(s) (%s%s) are used in an earlier file at overlapping times: kept apart as "
+                "different persons (new ids from %d)", part.sources[0] if part.sources else "tracks", n,
+                ", ".join(map(str, ids[clash][:5])), ", ..." if n > 5 else "", next_id)
+            ids = ids.copy()
+            ids[clash] = next_id + np.arange(n)
+            next_id += n
+            part = Tracks(part.t, ids[inverse], part.xy, part.sources)
+        all_lo, all_hi = np.concatenate([seen_lo, lo]), np.concatenate([seen_hi, hi])
+        seen_id, where = np.unique(np.concatenate([seen_id, ids]), return_inverse=True)
+        seen_lo, seen_hi = _spans(seen_id.size, where.ravel(), all_lo, all_hi)
+        out.append(part)
+    return out
+
+
+def _spans(n: int, group: np.ndarray, lo_values: np.ndarray, hi_values: np.ndarray | None = None):
+    """Per group 0..n-1 the least of ``lo_values`` and the greatest of ``hi_values`` (default: the same)."""
+    lo = np.full(n, np.inf)
+    hi = np.full(n, -np.inf)
+    np.minimum.at(lo, group, lo_values)
+    np.maximum.at(hi, group, lo_values if hi_values is None else hi_values)
+    return lo, hi
 
 
 @register("atc-csv", ".csv", ".csv.gz")

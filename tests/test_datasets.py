@@ -46,3 +46,22 @@ def test_unknown_suffix_and_missing_file(tmp_path):
         load_tracks([write(tmp_path, "a.txt", "1,2,3,4\n")])
     with pytest.raises(DataError, match="no such file"):
         load_tracks([tmp_path / "missing.csv"])
+
+
+def test_a_person_id_reused_by_another_file_at_the_same_time_is_another_person(tmp_path, caplog):
+    # THOR-MAGNI numbers each scenario's persons from 1: person 1 of two files, walking at the
+    # same time 10 m apart, was one track jumping 10 m every sample.
+    from laced.observations import Observations
+    from laced.tracks import resample
+
+    t = 1e9 + np.arange(10.0)
+    a, b, c = tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "c.csv"
+    np.savetxt(a, np.column_stack([t, np.ones(10), t - t[0], np.zeros(10)]), delimiter=",")
+    np.savetxt(b, np.column_stack([t, np.ones(10), t - t[0], np.full(10, 10.0)]), delimiter=",")
+    # the same id later, not overlapping: the same person going on (an hourly split of ATC)
+    np.savetxt(c, np.column_stack([t + 10, np.ones(10), t - t[0] + 10, np.zeros(10)]), delimiter=",")
+    tracks = load_tracks([a, b, c])
+    assert tracks.n_persons == 2
+    assert "1 person id(s) (1) are used in an earlier file" in caplog.text
+    obs = Observations.from_segments(resample(tracks, 1.0, 1.5))
+    assert len(obs) == 19 + 9 and obs.speed.max() < 1.01  # a and c: one track of 20 points
