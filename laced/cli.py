@@ -100,6 +100,7 @@ BoundsOpt = Annotated[
 @app.command()
 @user_errors
 def build(
+    ctx: typer.Context,
     tracks: Annotated[Optional[list[Path]], typer.Argument(help="Track files (ATC-style CSV). Default: the bundled sample's train split.")] = None,
     output: Annotated[Path, typer.Option("-o", "--output", help="Map file to write.")] = Path("map.lace"),
     clusters: Annotated[int, typer.Option(help="Number of K-means clusters K.")] = 500,
@@ -118,6 +119,12 @@ def build(
     """Build a map of dynamics from person tracks: LaCE (default) or CLiFF (--kind cliff)."""
     from laced.build import BuildOptions, build_lace_map
 
+    # Each kind reads only its own settings; one of the other kind's, given, was silently ignored.
+    others = {"cliff": ("clusters", "seed", "sigma_direction", "sigma_speed", "half_life"), "lace": ("grid", "radius")}
+    given = [n for n in others.get(kind, ()) if ctx.get_parameter_source(n).name not in ("DEFAULT", "DEFAULT_MAP")]
+    if given:
+        flags = ", ".join("--" + n.replace("_", "-") for n in given)
+        raise LacedError(f"{flags}: not a setting of a {kind} map (--kind {'lace' if kind == 'cliff' else 'cliff'} has it)")
     if kind == "cliff":
         return _build_cliff(tracks, output, bounds, dt, max_gap, grid, radius, compact)
     if kind != "lace":

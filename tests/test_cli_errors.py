@@ -267,3 +267,13 @@ def test_replay_refuses_a_log_given_twice(tmp_path):
     log.write_bytes(sample_log().read_bytes())
     r = runner.invoke(app, ["replay", str(log), str(tmp_path / "." / "a.mcap")])
     one_line_error(r, "given twice")
+
+
+def test_build_refuses_the_other_kinds_settings(corridor_csvs, tmp_path):  # noqa: F811
+    # '--kind cliff --clusters 100' built a CLiFF-map and ignored --clusters without a word.
+    train, _ = corridor_csvs
+    out = str(tmp_path / "x.map")
+    r = runner.invoke(app, ["build", str(train), "--kind", "cliff", "--clusters", "100", "--half-life", "60", "-o", out])
+    one_line_error(r, "--clusters, --half-life: not a setting of a cliff map")
+    one_line_error(runner.invoke(app, ["build", str(train), "--grid", "0.5", "-o", out]), "--grid: not a setting of a lace map")
+    assert runner.invoke(app, ["build", str(train), "--kind", "cliff", "--grid", "2", "-o", out]).exit_code == 0
