@@ -11,7 +11,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from laced.report import label  # noqa: E402
+from laced.report import label, single_output  # noqa: E402
 
 # Pixels (bins) of one heatmap at most: 80 MB per float64 layer, far more than a figure shows.
 MAX_CELLS = 10_000_000
@@ -56,7 +56,7 @@ def curves(result: dict[str, Any], path: str | Path, topk: bool = True) -> Path:
         ax.grid(alpha=0.3)
         ax.legend()
     cfg = result["config"]
-    fig.suptitle(f"{result['windows']:,} windows · protocol {cfg['protocol']} · {cfg['select']} of {k}")
+    fig.suptitle(f"{result['windows']:,} windows · protocol {cfg['protocol']} · {single_output(cfg)}")
     return _save(fig, path)
 
 

@@ -29,6 +29,12 @@ def _ratio(a: float | None, b: float | None) -> str:
     return "-" if a is None or not b else f"{a / b:.3f}"
 
 
+def single_output(cfg: dict[str, Any]) -> str:
+    """How the single output was chosen, e.g. "weighted of 20": from the samples drawn for it,
+    which are more than the k of top-k when select_samples says so."""
+    return f"{cfg['select']} of {max(cfg['n_samples'], cfg.get('select_samples') or 0)}"
+
+
 def report_horizons(n: int) -> list[int]:
     """Indices of the horizons shown in the curve table: 1 step, quarters of the horizon."""
     return sorted({0, max(0, n // 4 - 1), max(0, n // 2 - 1), max(0, 3 * n // 4 - 1), n - 1})
@@ -43,7 +49,7 @@ def eval_table(result: dict[str, Any]) -> Group:
     paper = cfg["protocol"] == "paper"
     title = (
         f"{result['windows']:,} windows, {result['persons']:,} persons · protocol {cfg['protocol']} · "
-        f"{cfg['select']} of {max(k, cfg.get('select_samples') or 0)} · seeds {','.join(map(str, cfg['seeds']))}"
+        f"{single_output(cfg)} · seeds {','.join(map(str, cfg['seeds']))}"
     )
     main = Table(
         title=f"{title}\nat {hz[last]:g} s, metres, mean±std over seeds; top-k: best of k = {k}",
@@ -89,7 +95,7 @@ def comparison_table(runs: dict[str, dict[str, Any]]) -> Table:
     hz = first["horizons_s"][-1]
     k = first["config"]["n_samples"]
     table = Table(
-        title=f"Table I: at {hz:g} s, metres; {first['config']['select']} of {k}, top-k: best of {k}",
+        title=f"Table I: at {hz:g} s, metres; {single_output(first['config'])}, top-k: best of {k}",
         title_justify="left", box=box.SIMPLE_HEAD,
     )
     for col in ("protocol", "method", "ADE / FDE", "top-k ADE / FDE", "scored"):

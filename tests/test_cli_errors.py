@@ -277,3 +277,21 @@ def test_build_refuses_the_other_kinds_settings(corridor_csvs, tmp_path):  # noq
     one_line_error(r, "--clusters, --half-life: not a setting of a cliff map")
     one_line_error(runner.invoke(app, ["build", str(train), "--grid", "0.5", "-o", out]), "--grid: not a setting of a lace map")
     assert runner.invoke(app, ["build", str(train), "--kind", "cliff", "--grid", "2", "-o", out]).exit_code == 0
+
+
+def test_table_i_and_the_curves_figure_name_the_samples_the_single_output_used(
+    corridor_csvs, corridor_map, tmp_path, monkeypatch  # noqa: F811
+):
+    # The default single output is the weighted mean of 20 samples (top-k: the first 5); Table I
+    # and the figure's title said "weighted of 5" while the run's own header said "of 20".
+    import matplotlib.figure
+
+    titles = []
+    suptitle = matplotlib.figure.Figure.suptitle
+    monkeypatch.setattr(matplotlib.figure.Figure, "suptitle", lambda fig, t, **kw: titles.append(t) or suptitle(fig, t, **kw))
+    _, test = corridor_csvs
+    png = tmp_path / "c.png"
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--protocol", "both", "--plot", str(png)])
+    assert r.exit_code == 0, r.output
+    assert "Table I: at 20 s, metres; weighted of 20, top-k: best of 5" in r.output
+    assert len(titles) == 2 and all("weighted of 20" in t for t in titles), titles
