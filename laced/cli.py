@@ -86,6 +86,15 @@ def _can_write(*outputs: Optional[Path]) -> None:
             raise LacedError(f"{path}: cannot write into {path.parent} ({exc.strerror})") from None
 
 
+def _refuse_given(ctx: typer.Context, names, why: str) -> None:
+    """An error naming the options among ``names`` given on the command line, which this run
+    would otherwise ignore in silence."""
+    flag = {p.name: max(p.opts, key=len) for p in ctx.command.params}
+    given = [flag[n] for n in names if ctx.get_parameter_source(n).name not in ("DEFAULT", "DEFAULT_MAP")]
+    if given:
+        raise LacedError(f"{', '.join(given)}: {why}")
+
+
 def _default_tracks(paths: Optional[list[Path]], split: str) -> list[Path]:
     from laced.resources import sample_tracks
 
@@ -121,10 +130,7 @@ def build(
 
     # Each kind reads only its own settings; one of the other kind's, given, was silently ignored.
     others = {"cliff": ("clusters", "seed", "sigma_direction", "sigma_speed", "half_life"), "lace": ("grid", "radius")}
-    given = [n for n in others.get(kind, ()) if ctx.get_parameter_source(n).name not in ("DEFAULT", "DEFAULT_MAP")]
-    if given:
-        flags = ", ".join("--" + n.replace("_", "-") for n in given)
-        raise LacedError(f"{flags}: not a setting of a {kind} map (--kind {'lace' if kind == 'cliff' else 'cliff'} has it)")
+    _refuse_given(ctx, others.get(kind, ()), f"not a setting of a {kind} map (--kind {'lace' if kind == 'cliff' else 'cliff'} has it)")
     if kind == "cliff":
         return _build_cliff(tracks, output, bounds, dt, max_gap, grid, radius, compact)
     if kind != "lace":
@@ -262,6 +268,8 @@ def eval_(
     from laced.resources import default_cliff_map, default_map
 
     _can_write(json_out, plot)
+    if per_window and json_out is None:
+        raise LacedError("--per-window writes into the --json file: give --json OUT too")
     names = parse_methods(methods)
     if protocol not in ("full", "paper", "both"):
         raise LacedError(f"unknown protocol {protocol!r}; choose one of full, paper, both")
@@ -410,6 +418,7 @@ def serve(
 @app.command()
 @user_errors
 def replay(
+    ctx: typer.Context,
     logs: Annotated[list[Path], typer.Argument(help="MCAP log(s) (rotated files in order).")],
     map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log, else the bundled default map.")] = None,
     learn: Annotated[Optional[bool], typer.Option("--learn/--no-learn", help="Refine the map while replaying (default: as recorded).")] = None,
@@ -433,6 +442,10 @@ def replay(
     from laced.report import eval_table
 
     _setup_logging("warning")
+    if publish:
+        _refuse_given(ctx, ("map_files", "learn", "json_out", "seed", "method", "assignments"), "scoring settings; --publish only sends the frames")
+    else:
+        _refuse_given(ctx, ("speed", "connect"), "settings of --publish, which is not given")
     _can_write(json_out)
     log_ = ReplayLog.read(logs)
     if publish:

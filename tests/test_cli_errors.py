@@ -295,3 +295,16 @@ def test_table_i_and_the_curves_figure_name_the_samples_the_single_output_used(
     assert r.exit_code == 0, r.output
     assert "Table I: at 20 s, metres; weighted of 20, top-k: best of 5" in r.output
     assert len(titles) == 2 and all("weighted of 20" in t for t in titles), titles
+
+
+def test_options_that_would_do_nothing_are_refused(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    # Each of these ran and silently ignored the option the user gave.
+    from laced.resources import sample_log
+
+    _, test = corridor_csvs
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--per-window"])
+    one_line_error(r, "--per-window writes into the --json file")
+    r = runner.invoke(app, ["replay", str(sample_log()), "--speed", "10", "--connect", "tcp/127.0.0.1:9"])
+    one_line_error(r, "--speed, --connect: settings of --publish")
+    r = runner.invoke(app, ["replay", str(sample_log()), "--publish", "--json", str(tmp_path / "r.json"), "--no-learn"])
+    one_line_error(r, "--learn, --json: scoring settings; --publish only sends the frames")
