@@ -5,12 +5,14 @@ from __future__ import annotations
 import functools
 import inspect
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from laced import mapfile
@@ -35,10 +37,23 @@ def user_errors(fn):
         try:
             return fn(*args, **kwargs)
         except (LacedError, ValueError) as exc:
-            err_console.print(f"[bold red]laced: error:[/] {exc}", highlight=False, soft_wrap=True)
-            raise typer.Exit(2) from None
+            _error_line(str(exc))
+        except OSError as exc:
+            # A path the user gave that cannot be read or written: a folder, a read-only or
+            # missing place, a full disk. The errno text names it; a traceback would not help.
+            names = [n for n in (exc.filename, exc.filename2) if n is not None]
+            _error_line(f"{' -> '.join(map(str, names))}: {exc.strerror}" if names and exc.strerror else str(exc))
+        except MemoryError as exc:
+            # Settings far too fine (a time step of nanoseconds, a huge sample count): numpy
+            # refuses the allocation up front and says how large it would have been.
+            _error_line(f"out of memory: {str(exc) or 'an allocation failed'}; check the sizes and steps given")
 
     return wrapper
+
+
+def _error_line(message: str):
+    err_console.print(f"[bold red]laced: error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    raise typer.Exit(2) from None
 
 
 def _progress() -> Progress:
@@ -52,6 +67,32 @@ def _bounds(text: Optional[str]):
     from laced.geometry import Bounds
 
     return None if text is None else Bounds.parse(text)
+
+
+def _can_write(*outputs: Optional[Path]) -> None:
+    """Fail before a long evaluation, not after it, when an output file cannot be written."""
+    import tempfile
+
+    for path in outputs:
+        if path is None:
+            continue
+        if path.is_dir():
+            raise LacedError(f"{path}: is a folder; give a file name to write")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:  # a real write: permission bits say nothing for root or on a read-only mount
+            with tempfile.TemporaryFile(dir=path.parent):
+                pass
+        except OSError as exc:
+            raise LacedError(f"{path}: cannot write into {path.parent} ({exc.strerror})") from None
+
+
+def _refuse_given(ctx: typer.Context, names, why: str) -> None:
+    """An error naming the options among ``names`` given on the command line, which this run
+    would otherwise ignore in silence."""
+    flag = {p.name: max(p.opts, key=len) for p in ctx.command.params}
+    given = [flag[n] for n in names if ctx.get_parameter_source(n).name not in ("DEFAULT", "DEFAULT_MAP")]
+    if given:
+        raise LacedError(f"{', '.join(given)}: {why}")
 
 
 def _default_tracks(paths: Optional[list[Path]], split: str) -> list[Path]:
@@ -68,6 +109,7 @@ BoundsOpt = Annotated[
 @app.command()
 @user_errors
 def build(
+    ctx: typer.Context,
     tracks: Annotated[Optional[list[Path]], typer.Argument(help="Track files (ATC-style CSV). Default: the bundled sample's train split.")] = None,
     output: Annotated[Path, typer.Option("-o", "--output", help="Map file to write.")] = Path("map.lace"),
     clusters: Annotated[int, typer.Option(help="Number of K-means clusters K.")] = 500,
@@ -86,6 +128,9 @@ def build(
     """Build a map of dynamics from person tracks: LaCE (default) or CLiFF (--kind cliff)."""
     from laced.build import BuildOptions, build_lace_map
 
+    # Each kind reads only its own settings; one of the other kind's, given, was silently ignored.
+    others = {"cliff": ("clusters", "seed", "sigma_direction", "sigma_speed", "half_life"), "lace": ("grid", "radius")}
+    _refuse_given(ctx, others.get(kind, ()), f"not a setting of a {kind} map (--kind {'lace' if kind == 'cliff' else 'cliff'} has it)")
     if kind == "cliff":
         return _build_cliff(tracks, output, bounds, dt, max_gap, grid, radius, compact)
     if kind != "lace":
@@ -125,7 +170,8 @@ def info(
     model = mapfile.load(map_file)
     s = model.summary()
     if as_json:
-        print(json.dumps(s, indent=2))
+        # Imported maps have no time span (NaN): JSON has no NaN, so it is written as null.
+        print(json.dumps(_nan_to_null(s), indent=2, allow_nan=False))
         return
     console.print(f"[bold]{map_file}[/]: {s['kind']} map, version {s['version']}")
     for key, value in s.items():
@@ -134,6 +180,16 @@ def info(
         console.print(f"  {key}: {value}", highlight=False)
     if not s.get("has_running_sums", True):
         console.print("  [yellow]no running sums: this map predicts but cannot be refined (partial_fit)[/]")
+
+
+def _nan_to_null(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _nan_to_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_nan_to_null(v) for v in value]
+    return value
 
 
 @app.command("import-mat")
@@ -170,6 +226,11 @@ def import_cliff(
     console.print(f"wrote {output}: CLiFF-map of {s['locations']} locations, {s['components']} components{note}")
 
 
+# Help of the method settings whose default the preset decides. The brackets are escaped: typer
+# renders option help as rich markup, which took a bare "[preset]" for a style tag and dropped it.
+FROM_PRESET = " \\[default: from --preset]"
+
+
 @app.command("eval")
 @user_errors
 def eval_(
@@ -189,15 +250,15 @@ def eval_(
     plot: Annotated[Optional[Path], typer.Option(help="Draw ADE/FDE against horizon into this PNG (--protocol both: OUT-full.png, OUT-paper.png).")] = None,
     # ---- method settings: a preset, and single settings that override it (README, "Beyond the paper")
     preset: Annotated[str, typer.Option(help="Method settings: default (laced's) or paper (the LaCE-LHMP paper's method and protocol of the single output).")] = "default",
-    select: Annotated[Optional[str], typer.Option(help="Single output: most-likely, per-horizon, mean, weighted, median or mode. [preset]")] = None,
-    select_samples: Annotated[Optional[int], typer.Option(help="Samples drawn for the single output (top-k uses the first --samples of them; 0: --samples). [preset]")] = None,
-    select_temperature: Annotated[Optional[float], typer.Option(help="Temperature (nats) of --select weighted. [preset]")] = None,
-    radius: Annotated[Optional[float], typer.Option(help="Map reach r_s (m): farther from every centre is off the map. [preset]")] = None,
-    beta_scale: Annotated[Optional[float], typer.Option(help="LaCE kernel width beta = scale * 10 ** KL (paper: 1). [preset]")] = None,
-    speed_estimate: Annotated[Optional[str], typer.Option(help="LaCE observed speed: speeds (mean speed, paper) or velocity (length of the mean velocity). [preset]")] = None,
-    stand_speed: Annotated[Optional[float], typer.Option(help="LaCE: persons observed slower than this (m/s) stand still (0: off). [preset]")] = None,
-    speed_relax: Annotated[Optional[float], typer.Option(help="LaCE: speed relaxes to the map's speeds with this time constant (s; 0: off, speed held). [preset]")] = None,
-    turn_half_life: Annotated[Optional[float], typer.Option(help="LaCE: the observed turn rate carries on, fading with this half-life (s; 0: off). [preset]")] = None,
+    select: Annotated[Optional[str], typer.Option(help="Single output: most-likely, per-horizon, mean, weighted, median or mode." + FROM_PRESET)] = None,
+    select_samples: Annotated[Optional[int], typer.Option(help="Samples drawn for the single output (top-k uses the first --samples of them; 0: --samples)." + FROM_PRESET)] = None,
+    select_temperature: Annotated[Optional[float], typer.Option(help="Temperature (nats) of --select weighted." + FROM_PRESET)] = None,
+    radius: Annotated[Optional[float], typer.Option(help="Map reach r_s (m): farther from every centre is off the map." + FROM_PRESET)] = None,
+    beta_scale: Annotated[Optional[float], typer.Option(help="LaCE: beta = scale * 10 ** KL of the turn Delta * exp(-beta * Delta ** 2) towards a drawn direction; smaller turns more (paper: 1)." + FROM_PRESET)] = None,
+    speed_estimate: Annotated[Optional[str], typer.Option(help="LaCE observed speed: speeds (mean speed, paper) or velocity (length of the mean velocity)." + FROM_PRESET)] = None,
+    stand_speed: Annotated[Optional[float], typer.Option(help="LaCE: persons observed slower than this (m/s) stand still (0: off)." + FROM_PRESET)] = None,
+    speed_relax: Annotated[Optional[float], typer.Option(help="LaCE: speed relaxes to the map's speeds with this time constant (s; 0: off, speed held)." + FROM_PRESET)] = None,
+    turn_half_life: Annotated[Optional[float], typer.Option(help="LaCE: the observed turn rate carries on, fading with this half-life (s; 0: off)." + FROM_PRESET)] = None,
 ) -> None:
     """Score predictors on identical windows: ADE/FDE and top-k against horizon."""
     from laced.commands import evaluate_tracks, load_maps
@@ -206,6 +267,9 @@ def eval_(
     from laced.report import comparison_table, eval_table
     from laced.resources import default_cliff_map, default_map
 
+    _can_write(json_out, plot)
+    if per_window and json_out is None:
+        raise LacedError("--per-window writes into the --json file: give --json OUT too")
     names = parse_methods(methods)
     if protocol not in ("full", "paper", "both"):
         raise LacedError(f"unknown protocol {protocol!r}; choose one of full, paper, both")
@@ -251,8 +315,7 @@ def eval_(
 
         for name, run in runs.items():
             path = plot if len(runs) == 1 else plot.with_name(f"{plot.stem}-{name}{plot.suffix}")
-            plots.curves(run, path)
-            console.print(f"wrote {path}")
+            console.print(f"wrote {plots.curves(run, path)}")
 
 
 @app.command()
@@ -288,9 +351,16 @@ def _setup_logging(level: str) -> None:
 def _effective_config(config_file: Optional[Path], assignments: Optional[list[str]], named: dict):
     from laced.config import load_config, parse_assignment
 
+    from laced.methods import parse_methods, preset
+
     overrides = dict(parse_assignment(a) for a in assignments or [])
     overrides.update({k: v for k, v in named.items() if v is not None})
-    return load_config(config_file, overrides)
+    cfg = load_config(config_file, overrides)
+    # The registry of methods and presets is checked here rather than in Config, which would
+    # import every predictor (a second) into every client of laced.config.
+    parse_methods(cfg.predict.method)
+    preset(cfg.predict.preset)
+    return cfg
 
 
 @config_app.command("show")
@@ -329,7 +399,6 @@ def serve(
     (PredictionFrame out), queryables {prefix}/{site}/status and {prefix}/{site}/map (?format=lace:
     the map file), liveliness {prefix}/{site}/alive/{instance}. Stop with SIGTERM or Ctrl-C.
     """
-    from laced.methods import parse_methods
     from laced.service import serve as run_service
 
     named = {
@@ -342,7 +411,6 @@ def serve(
         "predict.horizon_s": horizon, "limits.track_timeout_s": track_timeout, "limits.max_persons": max_persons,
     }
     cfg = _effective_config(config_file, assignments, named)
-    parse_methods(cfg.predict.method)
     _setup_logging(cfg.log_level)
     run_service(cfg)
 
@@ -350,6 +418,7 @@ def serve(
 @app.command()
 @user_errors
 def replay(
+    ctx: typer.Context,
     logs: Annotated[list[Path], typer.Argument(help="MCAP log(s) (rotated files in order).")],
     map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log, else the bundled default map.")] = None,
     learn: Annotated[Optional[bool], typer.Option("--learn/--no-learn", help="Refine the map while replaying (default: as recorded).")] = None,
@@ -373,6 +442,11 @@ def replay(
     from laced.report import eval_table
 
     _setup_logging("warning")
+    if publish:
+        _refuse_given(ctx, ("map_files", "learn", "json_out", "seed", "method", "assignments"), "scoring settings; --publish only sends the frames")
+    else:
+        _refuse_given(ctx, ("speed", "connect"), "settings of --publish, which is not given")
+    _can_write(json_out)
     log_ = ReplayLog.read(logs)
     if publish:
         from laced.keys import Keys

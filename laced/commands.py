@@ -18,8 +18,8 @@ from laced.geometry import Bounds
 from laced.methods import MethodOptions, make_predictors
 from laced.observations import Observations
 from laced.predictors import History, Prediction
-from laced.tracks import resample
-from laced.windows import Windows
+from laced.tracks import gap_hint, resample
+from laced.windows import Windows, cut_windows, paper_track_filter
 
 
 def load_maps(paths: Sequence[str | Path], cliff_paths: Sequence[str | Path] = ()) -> dict[str, Any]:
@@ -64,13 +64,23 @@ def evaluate_tracks(
 def _windows(track_paths, maps, cfg: EvalConfig, bounds: Bounds | None, max_gap_s: float) -> Windows:
     """The evaluation windows of the protocol, on the maps' time step."""
     dt_s = common_dt(maps)
-    seg = resample(load_tracks(track_paths), dt_s, max_gap_s)
+    tracks = load_tracks(track_paths)
+    seg = resample(tracks, dt_s, max_gap_s)
     windows = prepare_windows(seg, cfg, bounds)
     if len(windows) == 0:
+        need = cfg.obs_steps + 1 + cfg.horizon_steps
+        if cfg.protocol == "paper" and len(cut_windows(seg, cfg.obs_steps, cfg.horizon_steps, bounds)):
+            kept = int(paper_track_filter(seg).sum())
+            raise LacedError(
+                f"no evaluation windows under the paper protocol: it drops every track that pauses (two "
+                f"positions 5 steps apart closer than 1 m), which left {kept} of {seg.n_segments} tracks and "
+                f"none of them with {need} consecutive points at {dt_s:g} s; --protocol full scores them all"
+            )
         raise LacedError(
             f"no evaluation windows in {len(track_paths)} file(s): no track has "
-            f"{cfg.obs_steps + 1 + cfg.horizon_steps} consecutive points at {dt_s:g} s"
+            f"{need} consecutive points at {dt_s:g} s"
             + (f" with its current point inside {bounds}" if bounds else "")
+            + gap_hint(tracks, max_gap_s)
         )
     return windows
 
@@ -104,6 +114,8 @@ def example_predictions(
     ``picks`` chooses windows by index; otherwise ``count`` are drawn (seeded) among those
     whose ground truth ends at least ``min_travel_m`` from the current point.
     """
+    if not picks and count < 1:
+        raise LacedError(f"count must be >= 1 (windows to draw), got {count}")
     predictors = make_predictors(methods, maps, options)
     windows = _windows(track_paths, maps, cfg, bounds, max_gap_s)
     if picks:

@@ -1,0 +1,310 @@
+"""Wrong usage of the offline commands: one line on stderr naming what is wrong, exit code 2."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from laced.cli import app
+from laced.cliff_map import _check_grid_size
+from laced.geometry import Bounds
+from laced.tracks import Tracks
+from tests.faults import immutable
+from tests.test_cli import corridor_csvs, write_csv  # noqa: F401 - the shared fixture
+
+runner = CliRunner()
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+
+
+def one_line_error(r, *fragments: str) -> str:
+    """The single output line of a failed command, checked to hold every fragment."""
+    assert r.exit_code == 2, (r.exit_code, r.output, r.exception)
+    assert "Traceback" not in r.output
+    lines = [line for line in r.output.splitlines() if line.strip()]
+    assert lines and lines[-1].startswith("laced: error:"), r.output
+    for f in fragments:
+        assert f in lines[-1], (f, lines[-1])
+    return lines[-1]
+
+
+@pytest.fixture(scope="module")
+def corridor_map(corridor_csvs, tmp_path_factory):  # noqa: F811
+    train, _ = corridor_csvs
+    out = tmp_path_factory.mktemp("map") / "c.lace"
+    r = runner.invoke(app, ["build", str(train), "-o", str(out), "--clusters", "30"])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_outputs_that_cannot_be_written_are_one_line(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    train, test = corridor_csvs
+    folder = tmp_path / "a folder"
+    folder.mkdir()
+    a_file = tmp_path / "plain.txt"
+    a_file.write_text("x")
+    # a map written onto a folder: the message names the path given, not the temporary file
+    r = runner.invoke(app, ["build", str(train), "-o", str(folder), "--clusters", "10"])
+    one_line_error(r, str(folder), "cannot write the map", "Is a directory")
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--json", str(a_file / "r.json")])
+    one_line_error(r, str(a_file))
+    r = runner.invoke(app, ["plot", "map", str(corridor_map), "-o", str(a_file / "m.png")])
+    one_line_error(r, str(a_file))
+    r = runner.invoke(app, ["config", "show", "--config", str(folder)])
+    one_line_error(r, str(folder), "Is a directory")
+    r = runner.invoke(app, ["plot", "curves", str(folder)])
+    one_line_error(r, str(folder), "Is a directory")
+
+
+def test_eval_help_says_where_method_defaults_come_from():
+    # typer renders option help as rich markup; a bare "[preset]" vanished as a style tag.
+    r = runner.invoke(app, ["eval", "--help"], env={"COLUMNS": "400", "TERMINAL_WIDTH": "400"})
+    assert r.exit_code == 0
+    select = next(line for line in r.output.splitlines() if "--select " in line)
+    assert "[default: from --preset]" in select
+    assert r.output.count("[default: from --preset]") == 9
+    # beta is the inverse width of the turn kernel: it was called the kernel's width
+    beta = next(line for line in r.output.splitlines() if "--beta-scale" in line)
+    assert "smaller turns more" in beta and "width" not in beta
+
+
+def test_bad_eval_settings_name_the_field(corridor_csvs, corridor_map):  # noqa: F811
+    _, test = corridor_csvs
+    base = ["eval", str(test), "--map", str(corridor_map)]
+    for flag, value, message in [
+        ("--obs", "0", "obs_steps must be >= 1, got 0"),
+        ("--horizon", "-5", "horizon_steps must be >= 1, got -5"),
+        ("--samples", "0", "n_samples must be >= 1, got 0"),
+        ("--seeds", "0", "seeds must hold at least one seed"),
+    ]:
+        line = one_line_error(runner.invoke(app, [*base, flag, value]), message)
+        assert "EvalConfig(" not in line
+
+
+def test_negative_beta_scale_is_rejected(corridor_csvs, corridor_map):  # noqa: F811
+    # exp(-beta Delta^2) with beta < 0 grows with the turn: the predictions were silently wild.
+    _, test = corridor_csvs
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--beta-scale", "-1"])
+    one_line_error(r, "beta_scale must be finite and >= 0, got -1.0")
+
+
+def test_paper_protocol_that_drops_every_track_says_so(corridor_map, tmp_path):
+    # People dawdling at 0.1 m/s: long tracks, so the full protocol has windows, but the paper's
+    # pause filter (5 steps apart closer than 1 m) drops every one of them.
+    n, steps = 6, 40
+    t = np.tile(1e9 + np.arange(steps, dtype=float), n)
+    person = np.repeat(np.arange(n), steps)
+    xy = np.column_stack([np.tile(0.1 * np.arange(steps), n), np.repeat(np.arange(n, dtype=float), steps)])
+    csv = write_csv(tmp_path / "slow.csv", Tracks(t, person, xy))
+    base = ["eval", str(csv), "--map", str(corridor_map), "--methods", "cvm"]
+    assert runner.invoke(app, base).exit_code == 0
+    one_line_error(runner.invoke(app, [*base, "--protocol", "paper"]), "paper protocol", f"left 0 of {n} tracks")
+
+
+def test_import_cliff_rejects_a_time_step_that_is_not_positive(tmp_path):
+    csv = tmp_path / "c.csv"
+    np.savetxt(csv, [[0, 0, 0.1, 1.2, 0.05, 0, 0, 0.02, 1.0, 1, 1.0]], delimiter=",")
+    for dt in ("0", "-1"):
+        out = tmp_path / f"dt{dt}.cliff"
+        one_line_error(runner.invoke(app, ["import-cliff", str(csv), "--dt", dt, "-o", str(out)]), "dt_s must be positive")
+        assert not out.exists()
+
+
+def test_config_show_rejects_what_serve_would(tmp_path):
+    one_line_error(runner.invoke(app, ["config", "show", "--set", "predict.method=magic"]), "unknown method 'magic'")
+    toml = tmp_path / "c.toml"
+    toml.write_text('[predict]\npreset = "papr"\n')
+    one_line_error(runner.invoke(app, ["config", "show", "--config", str(toml)]), "unknown preset 'papr'")
+
+
+def test_plot_sizes_are_checked(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    _, test = corridor_csvs
+    kl = ["plot", "kl", str(corridor_map), "-o", str(tmp_path / "kl.png")]
+    one_line_error(runner.invoke(app, [*kl, "--resolution", "0"]), "resolution_m must be positive")
+    one_line_error(runner.invoke(app, [*kl, "--resolution", "0.0001"]), "choose a larger one")
+    one_line_error(runner.invoke(app, [*kl, "--reach", "-1"]), "reach_m must be positive")
+    result = tmp_path / "r.json"
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--json", str(result), "--per-window"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(result.read_text())["per_window"]
+    for size in ("0", "-1"):
+        r = runner.invoke(app, ["plot", "fde", str(result), "--bin", size, "-o", str(tmp_path / "f.png")])
+        one_line_error(r, "bin_m must be positive")
+    r = runner.invoke(app, ["plot", "cluster", "0", str(test), "--map", str(corridor_map), "--max-speed", "0"])
+    one_line_error(r, "max_speed_m_s")
+    r = runner.invoke(app, ["plot", "examples", str(test), "--map", str(corridor_map), "--methods", "cvm", "--count", "-2"])
+    one_line_error(r, "count must be >= 1")
+
+
+def test_cliff_grid_too_fine_for_memory_is_one_line(corridor_csvs, tmp_path):  # noqa: F811
+    train, _ = corridor_csvs
+    base = ["build", str(train), "--kind", "cliff", "-o", str(tmp_path / "x.cliff")]
+    one_line_error(runner.invoke(app, [*base, "--grid", "0.001"]), "grid locations", "choose a larger spacing")
+    # checked without building: before the check, this fit laid out billions of candidates
+    with pytest.raises(ValueError, match="choose a smaller radius"):
+        _check_grid_size(Bounds(0, 50, 0, 50), 0.05, 30.0, 2_000)
+    _check_grid_size(Bounds(0, 50, 0, 50), 1.0, 1.0, 200_000)  # the defaults on a busy area
+
+
+def test_tracks_on_one_line_need_bounds(tmp_path):
+    # Their extent has no area: the build used to fail on an internal radius, or write a map
+    # that could not be loaded again.
+    csv = tmp_path / "line.csv"
+    csv.write_text("".join(f"{1e9 + k},{p},{k * 1.2 + p},0\n" for p in range(3) for k in range(20)))
+    out = tmp_path / "line.lace"
+    one_line_error(runner.invoke(app, ["build", str(csv), "-o", str(out), "--clusters", "2"]), "span no area", "bounds")
+    assert runner.invoke(app, ["build", str(csv), "-o", str(out), "--clusters", "2", "--bounds=0,30,-1,1"]).exit_code == 0
+    assert runner.invoke(app, ["info", str(out)]).exit_code == 0
+
+
+def _csv_to_mcap(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(TOOLS / "csv_to_mcap.py"), *args], capture_output=True, text=True, timeout=120)
+
+
+def test_csv_to_mcap_errors_are_one_line(corridor_csvs, tmp_path):  # noqa: F811
+    train, _ = corridor_csvs
+    out = tmp_path / "x.mcap"
+    for args, message in [
+        ((str(tmp_path / "missing.csv"), "-o", str(out)), "no such file"),
+        ((str(train), "-o", str(out), "--rate", "0"), "--rate must be positive"),
+        ((str(train), "-o", str(out), "--site", "a/b"), "site must be one Zenoh key chunk"),
+        ((str(train), "-o", str(out), "--start", "1e6"), "no samples in the window"),
+        ((str(train), "-o", str(tmp_path)), str(tmp_path)),
+    ]:
+        p = _csv_to_mcap(*args)
+        assert p.returncode == 2, (args, p.stderr)
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("csv_to_mcap: error:") and message in lines[0], (args, p.stderr)
+    assert not out.exists()
+    p = _csv_to_mcap(str(train), "-o", str(out), "--rate", "2.5")
+    assert p.returncode == 0, p.stderr
+    assert "frames at 2.5 Hz" in p.stdout and out.stat().st_size > 0
+
+
+def test_a_figure_named_without_suffix_is_reported_as_written(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    # matplotlib appends ".png" to such a name; the commands said they wrote the name as given.
+    _, test = corridor_csvs
+    r = runner.invoke(app, ["plot", "map", str(corridor_map), "-o", str(tmp_path / "flow")])
+    assert r.exit_code == 0, r.output
+    assert f"wrote {tmp_path / 'flow.png'}" in r.output and (tmp_path / "flow.png").is_file()
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--plot", str(tmp_path / "curves")])
+    assert r.exit_code == 0, r.output
+    assert f"wrote {tmp_path / 'curves.png'}" in r.output and (tmp_path / "curves.png").is_file()
+
+
+def test_info_json_of_an_imported_map_is_valid_json(tmp_path):
+    # An imported map has no time span (NaN), and json.dumps wrote it as NaN, which JSON lacks.
+    csv, out = tmp_path / "c.csv", tmp_path / "c.cliff"
+    np.savetxt(csv, [[0, 0, 0.1, 1.2, 0.05, 0, 0, 0.02, 1.0, 1, 1.0]], delimiter=",")
+    assert runner.invoke(app, ["import-cliff", str(csv), "-o", str(out)]).exit_code == 0
+    r = runner.invoke(app, ["info", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+
+    def refuse(constant):
+        raise ValueError(f"not JSON: {constant}")
+
+    summary = json.loads(r.output, parse_constant=refuse)
+    assert summary["time_span_s"] == [None, None] and summary["kind"] == "cliff"
+
+
+def test_a_max_gap_below_the_sampling_interval_is_named(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    # 1 Hz tracks with --max-gap 0.5 are split at every sample; the error said only that no
+    # track was long enough.
+    train, test = corridor_csvs
+    r = runner.invoke(app, ["build", str(train), "-o", str(tmp_path / "x.lace"), "--max-gap", "0.5"])
+    one_line_error(r, "sampled every 1 s", "max_gap_s = 0.5")
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--max-gap", "0.5"])
+    one_line_error(r, "no evaluation windows", "sampled every 1 s", "max_gap_s = 0.5")
+
+
+def test_an_empty_mcap_log_says_it_is_empty(tmp_path):
+    # The reader's EndOfFile has no text, and the message ended in "()".
+    log = tmp_path / "empty.mcap"
+    log.write_bytes(b"")
+    one_line_error(runner.invoke(app, ["replay", str(log)]), "not a readable MCAP file (empty file)")
+
+
+def test_eval_and_replay_check_their_outputs_before_the_work(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    # An output folder nobody may write into (chattr +i: not even root) failed only after the
+    # whole evaluation, which on a day of data is minutes.
+    _, test = corridor_csvs
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    with immutable(locked):
+        for option in ("--json", "--plot"):
+            r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), option, str(locked / "out")])
+            line = one_line_error(r, str(locked / "out"), "cannot write into")
+            assert "ADE" not in r.output and "wrote" not in r.output, line
+        r = runner.invoke(app, ["replay", str(tmp_path / "missing.mcap"), "--json", str(locked / "r.json")])
+        one_line_error(r, "cannot write into")
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--json", str(tmp_path)])
+    one_line_error(r, "is a folder")
+
+
+def test_a_step_far_too_fine_for_memory_is_one_line(corridor_csvs, tmp_path):  # noqa: F811
+    # A nanosecond time step asks numpy for terabytes, which it refuses at once (a traceback).
+    train, _ = corridor_csvs
+    r = runner.invoke(app, ["build", str(train), "--dt", "1e-9", "-o", str(tmp_path / "x.lace")])
+    one_line_error(r, "out of memory: Unable to allocate")
+
+
+def test_a_missing_cliff_map_is_asked_for_with_an_option_the_command_has(corridor_csvs, corridor_map):  # noqa: F811
+    # The message sent 'laced plot examples' users to --cliff-map, which only eval has.
+    _, test = corridor_csvs
+    r = runner.invoke(app, ["plot", "examples", str(test), "--map", str(corridor_map), "--methods", "cvm,cliff"])
+    line = one_line_error(r, "needs a CLiFF map", "--map")
+    assert "--cliff-map" not in line
+
+
+def test_replay_refuses_a_log_given_twice(tmp_path):
+    # Every frame was replayed, scored and learned from twice, silently.
+    from laced.resources import sample_log
+
+    log = tmp_path / "a.mcap"
+    log.write_bytes(sample_log().read_bytes())
+    r = runner.invoke(app, ["replay", str(log), str(tmp_path / "." / "a.mcap")])
+    one_line_error(r, "given twice")
+
+
+def test_build_refuses_the_other_kinds_settings(corridor_csvs, tmp_path):  # noqa: F811
+    # '--kind cliff --clusters 100' built a CLiFF-map and ignored --clusters without a word.
+    train, _ = corridor_csvs
+    out = str(tmp_path / "x.map")
+    r = runner.invoke(app, ["build", str(train), "--kind", "cliff", "--clusters", "100", "--half-life", "60", "-o", out])
+    one_line_error(r, "--clusters, --half-life: not a setting of a cliff map")
+    one_line_error(runner.invoke(app, ["build", str(train), "--grid", "0.5", "-o", out]), "--grid: not a setting of a lace map")
+    assert runner.invoke(app, ["build", str(train), "--kind", "cliff", "--grid", "2", "-o", out]).exit_code == 0
+
+
+def test_table_i_and_the_curves_figure_name_the_samples_the_single_output_used(
+    corridor_csvs, corridor_map, tmp_path, monkeypatch  # noqa: F811
+):
+    # The default single output is the weighted mean of 20 samples (top-k: the first 5); Table I
+    # and the figure's title said "weighted of 5" while the run's own header said "of 20".
+    import matplotlib.figure
+
+    titles = []
+    suptitle = matplotlib.figure.Figure.suptitle
+    monkeypatch.setattr(matplotlib.figure.Figure, "suptitle", lambda fig, t, **kw: titles.append(t) or suptitle(fig, t, **kw))
+    _, test = corridor_csvs
+    png = tmp_path / "c.png"
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--protocol", "both", "--plot", str(png)])
+    assert r.exit_code == 0, r.output
+    assert "Table I: at 20 s, metres; weighted of 20, top-k: best of 5" in r.output
+    assert len(titles) == 2 and all("weighted of 20" in t for t in titles), titles
+
+
+def test_options_that_would_do_nothing_are_refused(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    # Each of these ran and silently ignored the option the user gave.
+    from laced.resources import sample_log
+
+    _, test = corridor_csvs
+    r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--per-window"])
+    one_line_error(r, "--per-window writes into the --json file")
+    r = runner.invoke(app, ["replay", str(sample_log()), "--speed", "10", "--connect", "tcp/127.0.0.1:9"])
+    one_line_error(r, "--speed, --connect: settings of --publish")
+    r = runner.invoke(app, ["replay", str(sample_log()), "--publish", "--json", str(tmp_path / "r.json"), "--no-learn"])
+    one_line_error(r, "--learn, --json: scoring settings; --publish only sends the frames")
