@@ -428,17 +428,29 @@ class Client:
 
         def on_token(sample: zenoh.Sample) -> None:
             if sample.kind == zenoh.SampleKind.PUT:
-                appeared.put(str(sample.key_expr))
+                appeared.put(str(sample.key_expr).rsplit("/", 1)[1])
 
+        # New tokens come to the subscriber, those already there from a query. Not the
+        # subscriber's own history: with eclipse-zenoh 1.10 a liveliness subscriber declared
+        # with history=True makes the session's later liveliness queries come back empty now
+        # and then (about 1 in 1,000 `daemons()` calls, in bursts), while a daemon is alive.
         handler = zenoh.handlers.Callback(on_token, indirect=False)
-        sub = self.session.liveliness().declare_subscriber(self.keys.alive_all, handler, history=True)
+        sub = self.session.liveliness().declare_subscriber(self.keys.alive_all, handler)
+        deadline = time.monotonic() + timeout_s
         try:
-            key = appeared.get(timeout=timeout_s)
-        except queue.Empty:
-            raise LacedError(f"no laced daemon appeared on {self.keys.alive_all} within {timeout_s:g} s") from None
+            while True:
+                left = deadline - time.monotonic()
+                alive = self.daemons(timeout_s=max(min(left, QUERY_TIMEOUT_S), 0.01))
+                if alive:
+                    return alive[0]
+                try:
+                    # The query again now and then, should a token's arrival have crossed it.
+                    return appeared.get(timeout=max(min(deadline - time.monotonic(), 1.0), 0.0))
+                except queue.Empty:
+                    if time.monotonic() >= deadline:
+                        raise LacedError(f"no laced daemon appeared on {self.keys.alive_all} within {timeout_s:g} s") from None
         finally:
             sub.undeclare()
-        return key.rsplit("/", 1)[1]
 
 
 def predicted_path(person: PersonPrediction) -> list[tuple[float, float]]:

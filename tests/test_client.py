@@ -252,3 +252,16 @@ def test_wait_for_daemon_sees_one_that_starts_later(tmp_path):
             assert c.status(timeout_s=10).instance == "late-daemon"
         finally:
             d.close()
+
+
+def test_the_daemon_stays_listed_after_waiting_for_it(daemon):
+    # eclipse-zenoh 1.10: once a session has declared a liveliness subscriber with history, its
+    # liveliness queries come back empty now and then (in bursts, about 1 in 1,000, seconds
+    # apart); wait_for_daemon must leave the session answering every time.
+    with Client(daemon.endpoint) as c:
+        name = c.wait_for_daemon(10)
+        calls, missed, t0 = 0, 0, time.monotonic()
+        while time.monotonic() - t0 < 6.0:
+            missed += c.daemons() != [name]
+            calls += 1
+        assert missed == 0, f"{missed} of {calls} liveliness queries missed the daemon"
