@@ -122,7 +122,8 @@ def read_atc_csv(path: Path) -> Tracks:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # an empty file is reported below
-            data = np.loadtxt(path, delimiter=",", usecols=(0, 1, 2, 3), comments="#", ndmin=2)
+            # utf-8-sig: spreadsheet programs write a byte-order mark before the first number.
+            data = np.loadtxt(path, delimiter=",", usecols=(0, 1, 2, 3), comments="#", ndmin=2, encoding="utf-8-sig")
     except (ValueError, IndexError):
         raise DataError(_locate_csv_problem(path)) from None
     except (OSError, EOFError, UnicodeDecodeError) as exc:
@@ -146,8 +147,8 @@ def read_atc_csv(path: Path) -> Tracks:
 
 def _open_text(path: Path):
     if path.name.lower().endswith(".gz"):
-        return gzip.open(path, "rt", errors="replace")
-    return open(path, errors="replace")
+        return gzip.open(path, "rt", encoding="utf-8-sig", errors="replace")
+    return open(path, encoding="utf-8-sig", errors="replace")
 
 
 def _row_message(path: Path, row: int, what: str) -> str:

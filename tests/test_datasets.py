@@ -24,6 +24,21 @@ def test_reads_atc_csv_ignoring_extra_columns_and_gz(tmp_path):
         assert tr.person.tolist() == [7, 7] and tr.sources == (str(path),)
 
 
+
+def test_a_byte_order_mark_before_the_first_number_is_read_past(tmp_path):
+    # Spreadsheet programs save "CSV UTF-8" with one; the rows are the same.
+    text = "1.0,7,0.5,1.5\n2.0,7,1.5,1.5\n"
+    p = tmp_path / "bom.csv"
+    p.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    gz = tmp_path / "bom.csv.gz"
+    gz.write_bytes(gzip.compress(b"\xef\xbb\xbf" + text.encode()))
+    for path in (p, gz):
+        tr = load_tracks([path])
+        assert tr.t.tolist() == [1.0, 2.0] and tr.person.tolist() == [7, 7]
+    p.write_bytes(b"\xef\xbb\xbf" + b"1.0,7,abc,1.5\n")
+    with pytest.raises(DataError, match=r"bom\.csv:1: x_m is not a number: 'abc'"):
+        load_tracks([p])
+
 @pytest.mark.parametrize(
     "text, message",
     [
