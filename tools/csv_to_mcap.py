@@ -26,15 +26,15 @@ from laced.tracks import Tracks
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("tracks", nargs="+", type=Path)
-    ap.add_argument("-o", "--output", type=Path, required=True)
-    ap.add_argument("--rate", type=float, default=5.0, help="frames per second (Hz)")
-    ap.add_argument("--max-gap", type=float, default=1.5, help="split tracks at gaps longer than this (s)")
+    ap.add_argument("tracks", nargs="+", type=Path, help="track CSVs (unix_time_s, person_id, x_m, y_m[, ...]; .csv or .csv.gz)")
+    ap.add_argument("-o", "--output", type=Path, required=True, help="the MCAP log to write")
+    ap.add_argument("--rate", type=float, default=5.0, help="frames per second (Hz; default: %(default)s)")
+    ap.add_argument("--max-gap", type=float, default=1.5, help="split tracks at gaps longer than this (s; default: %(default)s)")
     ap.add_argument("--start", type=float, default=0.0, help="skip this many seconds from the first sample")
     ap.add_argument("--duration", type=float, default=None, help="keep this many seconds (default: all)")
-    ap.add_argument("--source", default="tracker")
-    ap.add_argument("--prefix", default="laced")
-    ap.add_argument("--site", default="default")
+    ap.add_argument("--source", default="tracker", help="tracker name: frames go on {prefix}/{site}/tracks/{source} (default: %(default)s)")
+    ap.add_argument("--prefix", default="laced", help="key prefix, as the daemon's (default: %(default)s)")
+    ap.add_argument("--site", default="default", help="site name, as the daemon's (default: %(default)s)")
     args = ap.parse_args()
     try:
         convert(args)
