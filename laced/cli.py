@@ -173,7 +173,9 @@ def info(
         # Imported maps have no time span (NaN): JSON has no NaN, so it is written as null.
         print(json.dumps(_nan_to_null(s), indent=2, allow_nan=False))
         return
-    console.print(f"[bold]{map_file}[/]: {s['kind']} map, version {s['version']}")
+    # The version counts refinement batches (predictions carry it as map_version), not the file format.
+    grows = " (one more with every refinement batch)" if s.get("has_running_sums") else ""
+    console.print(f"[bold]{map_file}[/]: {s['kind']} map, map_version {s['version']}{grows}")
     for key, value in s.items():
         if key in ("kind", "version"):
             continue
