@@ -200,6 +200,8 @@ def fde_heatmap(
     count, _, _ = np.histogram2d(xy[ok, 0], xy[ok, 1], bins=(ex, ey))
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(count >= min_windows, total / count, np.nan)
+    if not np.isfinite(mean).any():
+        raise ValueError(f"no {bin_m:g} m bin holds {min_windows} windows (the busiest holds {int(count.max(initial=0))}): lower --min-windows or widen --bin")
     fig, ax = plt.subplots(figsize=(7.5, 6.2), constrained_layout=True)
     im = ax.imshow(mean.T, origin="lower", extent=(ex[0], ex[-1], ey[0], ey[-1]), cmap="magma_r", interpolation="nearest")
     fig.colorbar(im, ax=ax, shrink=0.85, label=f"mean FDE at {hz[col]:g} s (m)")

@@ -82,6 +82,10 @@ def test_fde_figure(files):
     check_png(out)
     r = runner.invoke(app, ["plot", "fde", str(files["result"]), "--horizon", "33"])
     assert r.exit_code == 2 and "horizon 33 s is not in this result" in r.output
+    # A bin size and threshold that leave every bin blank are an error, not an empty figure.
+    r = runner.invoke(app, ["plot", "fde", str(files["result"]), "--min-windows", "100000", "-o", str(files["dir"] / "none.png")])
+    assert r.exit_code == 2 and "no 1 m bin holds 100000 windows (the busiest holds" in r.output
+    assert not (files["dir"] / "none.png").exists()
 
 
 def test_curves_figure(files):
