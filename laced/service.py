@@ -517,13 +517,17 @@ class Service:
     def _answer(self, item: _Query) -> None:
         q = item.query
         params = q.parameters
+        # Answered on this daemon's own key, never the query's: a query with wildcards
+        # (laced/*/status, laced/hall/**) gets one reply per daemon and queryable, each saying
+        # where it came from; replies on the same wildcard key are consolidated into one.
+        key = self.keys.status if item.kind == "status" else self.keys.map
         try:
             if item.kind == "map" and params.get("format") == "lace":
-                q.reply(q.key_expr, mapfile.to_bytes(self.model), encoding=transport.OCTET)
+                q.reply(key, mapfile.to_bytes(self.model), encoding=transport.OCTET)
             else:
                 obj = self.status() if item.kind == "status" else self.map_summary()
                 data, enc = transport.encode(obj, params.get("encoding") == "msgpack" or transport.is_msgpack(q.encoding))
-                q.reply(q.key_expr, data, encoding=enc)
+                q.reply(key, data, encoding=enc)
         finally:
             q.drop()
 

@@ -139,6 +139,17 @@ def test_status_map_summary_and_the_current_map(daemon):
     assert isinstance(model, LaceMap) and model.n_clusters_ == 500 and model.version_ == summary.version == status.map_version
 
 
+def test_a_wildcard_query_gets_one_reply_per_queryable_on_its_own_key(daemon):
+    # A dashboard asking laced/*/status or laced/default/** (all sites, everything of one site):
+    # each queryable answers on its own key, so no reply is consolidated away and each names its source.
+    base = daemon.keys.base
+    with Client(daemon.endpoint) as c:
+        for selector, expected in ((f"{base}/**", {f"{base}/status", f"{base}/map"}),
+                                   ("laced/*/status", {f"{base}/status"})):
+            keys = [str(r.ok.key_expr) for r in c.session.get(selector, timeout=5) if r.ok]
+            assert sorted(keys) == sorted(expected), selector
+
+
 def _prediction(stamp_s: float) -> PredictionFrame:
     traj = Trajectory(points=[(1.0, 2.0)], log_prob=0.0, probability=1.0)
     person = PersonPrediction(id="a", on_map=True, laminar_dominance=0.5, best=0, trajectories=[traj])
