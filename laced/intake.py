@@ -181,7 +181,11 @@ def _classify_invalid(text: str, payload: bytes, kind: str) -> Rejection:
         return Rejection("unknown_field", f"{path}.{named.group(1)}", message)
     if message.startswith("Number out of range"):  # JSON beyond float64: infinite
         return Rejection("non_finite", path, message)
+    if message.startswith("Integer value out of range"):  # beyond what msgspec reads as an int
+        return Rejection("out_of_range", path, message)
     if _BOUND.match(message):
+        if named:  # a bound checked by the message's own validation names its field
+            path = f"{path}.{named.group(1)}"
         # NaN fails every bound; name it for what it is.
         value = _value_at(payload, kind, path)
         if isinstance(value, float) and not math.isfinite(value):

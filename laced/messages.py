@@ -20,7 +20,8 @@ MAX_ABS_SPEED_M_S = 100.0
 Coord = Annotated[float, msgspec.Meta(ge=-MAX_ABS_COORD_M, le=MAX_ABS_COORD_M, description="metres in frame_id")]
 Velocity = Annotated[float, msgspec.Meta(ge=-MAX_ABS_SPEED_M_S, le=MAX_ABS_SPEED_M_S, description="m/s")]
 Stamp = Annotated[float, msgspec.Meta(gt=0, description="unix time of the observation, seconds")]
-PersonId = Annotated[str, msgspec.Meta(min_length=1, max_length=128)]
+MAX_ID_LENGTH = 128
+PersonId = Annotated[str, msgspec.Meta(min_length=1, max_length=MAX_ID_LENGTH)]
 FrameId = Annotated[str, msgspec.Meta(min_length=1, max_length=128)]
 
 
@@ -35,7 +36,7 @@ class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 class PersonObservation(Message, gc=False):
     """One tracked person in a TrackFrame. ``id`` may be sent as an integer; it is normalised
-    to its decimal string, so 7 and "7" are the same person."""
+    to its decimal string, so 7 and "7" are the same person (at most 128 characters either way)."""
 
     id: Union[PersonId, int]
     x_m: Coord
@@ -45,7 +46,12 @@ class PersonObservation(Message, gc=False):
 
     def __post_init__(self) -> None:
         if isinstance(self.id, int):
-            msgspec.structs.force_setattr(self, "id", str(self.id))
+            text = str(self.id)
+            # The bound of a string id holds for the string an integer becomes: the recorded
+            # frame must decode again (laced replay) and match the TrackFrame schema.
+            if len(text) > MAX_ID_LENGTH:
+                raise ValueError(f"Expected `int` of length <= {MAX_ID_LENGTH} (decimal digits), got {len(text)} digits in field `id`")
+            msgspec.structs.force_setattr(self, "id", text)
 
 
 class TrackFrame(Message):

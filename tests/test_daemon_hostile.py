@@ -55,6 +55,9 @@ def hostile(stamp: float, base: str):
         (f"{base}/cam", m({"stamp_s": stamp, "persons": [person(y=-math.inf)]}), MSGPACK, "non_finite", "$.persons[0].y_m"),
         (f"{base}/cam", j({"stamp_s": stamp, "persons": [person(x=1e12)]}), JSON, "out_of_range", "$.persons[0].x_m"),
         (f"{base}/cam", j({"stamp_s": stamp, "persons": [person(pid="x" * 500)]}), JSON, "out_of_range", "$.persons[0].id"),
+        # an integer id becomes its decimal string, bounded as a string id is (else the recording
+        # holds a frame that does not decode again)
+        (f"{base}/cam", j({"stamp_s": stamp, "persons": [person(pid=10 ** 130)]}), JSON, "out_of_range", "$.persons[0].id"),
         (f"{base}/cam", j({"stamp_s": stamp, "persons": [person(pid=i) for i in range(2000)]}), JSON,
          "payload_too_large", "payload"),
         (f"{base}/cam", j({"stamp_s": stamp, "persons": [person(pid=i) for i in range(60)]}), JSON,
@@ -76,7 +79,7 @@ def hostile_run(tmp_path_factory):
     d = Daemon(tmp, *SETTINGS)
     try:
         base = d.keys.base + "/tracks"
-        good = walker_frames(seed=7, n_persons=10, duration_s=20)
+        good = walker_frames(seed=7, n_persons=10, duration_s=22)  # a bad frame every 4th: each kind twice
         # one accepted frame carries a person twice (a ghost 30 m away): that person is dropped
         k = 60
         p0 = good[k].persons[0]

@@ -97,12 +97,21 @@ def test_rejection_log_once_per_reason_per_interval(caplog):
     (b'{"stamp_s": 1.7e9, "persons": {}}', "wrong_type", "$.persons"),
     (b'{"stamp_s": -1, "persons": []}', "out_of_range", "$.stamp_s"),
     (b'{"stamp_s": 1.7e9, "persons": [{"id": "", "x_m": 0, "y_m": 0}]}', "out_of_range", "$.persons[0].id"),
+    (b'{"stamp_s": 1.7e9, "persons": [{"id": 1%s, "x_m": 0, "y_m": 0}]}' % (b"0" * 128), "out_of_range", "$.persons[0].id"),
+    (b'{"stamp_s": 1.7e9, "persons": [{"id": 1%s, "x_m": 0, "y_m": 0}]}' % (b"0" * 5000), "out_of_range", "$.persons[0].id"),
     (b'[1, 2', "malformed", "payload"),
     (b'', "malformed", "payload"),
 ])
 def test_decode_errors_get_a_reason_and_the_field(payload, reason, field):
     r = admit(Intake(Keys(), Limits()), payload)
     assert (r.reason, r.field) == (reason, field), r
+
+
+def test_an_integer_id_is_bounded_as_its_string_is():
+    ok = admit(Intake(Keys(), Limits()), b'{"stamp_s": 1.7e9, "persons": [{"id": 1%s, "x_m": 0, "y_m": 0}]}' % (b"0" * 127))
+    source, f = ok
+    # what the recorder writes decodes again as a TrackFrame
+    assert msgspec.json.decode(msgspec.json.encode(f), type=type(f)) == f and len(f.persons[0].id) == 128
 
 
 def test_every_reason_is_in_the_deploy_readme():
