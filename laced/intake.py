@@ -144,6 +144,8 @@ class Intake:
             return Rejection("too_many_persons", "$.persons",
                              f"{len(frame.persons)} persons > limits.max_persons_per_frame {lim.max_persons_per_frame}")
         stamp = frame.stamp_s
+        if stamp == math.inf:  # msgpack carries it; it passes the schema's only bound, > 0
+            return Rejection("non_finite", "$.stamp_s", f"{stamp!r}")
         if stamp < lim.min_stamp_s:
             return Rejection("stamp_too_old", "$.stamp_s",
                              f"{stamp!r} is before limits.min_stamp_s {lim.min_stamp_s!r} (time since boot, not unix time?)")

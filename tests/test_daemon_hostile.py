@@ -53,6 +53,7 @@ def hostile(stamp: float, base: str):
          "non_finite", "$.persons[0].x_m"),
         (f"{base}/cam", m({"stamp_s": stamp, "persons": [person(x=math.nan)]}), MSGPACK, "non_finite", "$.persons[0].x_m"),
         (f"{base}/cam", m({"stamp_s": stamp, "persons": [person(y=-math.inf)]}), MSGPACK, "non_finite", "$.persons[0].y_m"),
+        (f"{base}/cam", m({"stamp_s": math.inf, "persons": [person()]}), MSGPACK, "non_finite", "$.stamp_s"),
         (f"{base}/cam", j({"stamp_s": stamp, "persons": [person(x=1e12)]}), JSON, "out_of_range", "$.persons[0].x_m"),
         (f"{base}/cam", j({"stamp_s": stamp, "persons": [person(pid="x" * 500)]}), JSON, "out_of_range", "$.persons[0].id"),
         # an integer id becomes its decimal string, bounded as a string id is (else the recording

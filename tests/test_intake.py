@@ -99,11 +99,13 @@ def test_rejection_log_once_per_reason_per_interval(caplog):
     (b'{"stamp_s": 1.7e9, "persons": [{"id": "", "x_m": 0, "y_m": 0}]}', "out_of_range", "$.persons[0].id"),
     (b'{"stamp_s": 1.7e9, "persons": [{"id": 1%s, "x_m": 0, "y_m": 0}]}' % (b"0" * 128), "out_of_range", "$.persons[0].id"),
     (b'{"stamp_s": 1.7e9, "persons": [{"id": 1%s, "x_m": 0, "y_m": 0}]}' % (b"0" * 5000), "out_of_range", "$.persons[0].id"),
+    (msgspec.msgpack.encode({"stamp_s": float("inf"), "persons": []}), "non_finite", "$.stamp_s"),
     (b'[1, 2', "malformed", "payload"),
     (b'', "malformed", "payload"),
 ])
 def test_decode_errors_get_a_reason_and_the_field(payload, reason, field):
-    r = admit(Intake(Keys(), Limits()), payload)
+    encoding = "application/json" if payload[:1] in (b"{", b"[", b"") else "application/msgpack"
+    r = admit(Intake(Keys(), Limits()), payload, encoding=encoding)
     assert (r.reason, r.field) == (reason, field), r
 
 
