@@ -236,9 +236,19 @@ def _non_finite_path(node: Any, path: str) -> str | None:
     return None
 
 
+# A rejection's detail quotes the sender's key and values, which can be as long as the payload:
+# the log line and the status' last_rejection keep this many characters of it.
+DETAIL_CHARS = 400
+
+
+def _clip(text: str, limit: int = DETAIL_CHARS) -> str:
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text):,} characters)"
+
+
 class RejectionLog:
     """Rejections by reason, each reason logged at most once per ``interval_s`` (the newest one's
-    key and field, and how many of that reason went unlogged since)."""
+    key and field, and how many of that reason went unlogged since; details longer than
+    DETAIL_CHARS are cut)."""
 
     def __init__(self, interval_s: float, clock=time.monotonic) -> None:
         self.interval_s = interval_s
@@ -251,6 +261,7 @@ class RejectionLog:
     def add(self, reason: str, detail: str, n: int = 1) -> bool:
         """Count ``n`` rejections; True when this one was logged."""
         self.counts[reason] += n
+        detail = _clip(detail)
         self.last = f"{reason}: {detail}"
         now = self._clock()
         at = self._logged_at.get(reason)

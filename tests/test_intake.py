@@ -90,6 +90,20 @@ def test_rejection_log_once_per_reason_per_interval(caplog):
     assert rl.counts == {"malformed": 5, "wrong_type": 1} and rl.last == "malformed: k: payload: later"
 
 
+def test_a_huge_value_is_quoted_in_a_bounded_log_line_and_status(caplog):
+    # a tracker's 900 kB frame_id (or unknown field name, or key) must not become a 900 kB log
+    # line, nor make every status reply that long
+    payload = msgspec.json.encode({"stamp_s": NOW, "frame_id": "f" * 900_000, "persons": []})
+    r = admit(Intake(Keys(), Limits()), payload)
+    assert (r.reason, r.field) == ("out_of_range", "$.frame_id")
+    rl = RejectionLog(60.0)
+    with caplog.at_level(logging.WARNING, logger="laced.intake"):
+        rl.add(r.reason, r.detail(KEY))
+    (line,) = [rec.getMessage() for rec in caplog.records]
+    assert line.startswith(f"rejected (out_of_range) {KEY}: $.frame_id: 'fff") and line.endswith(" characters)")
+    assert len(line) < 500 and len(rl.last) < 500
+
+
 @pytest.mark.parametrize("payload, reason, field", [
     (b'{"stamp_s": 1.7e9, "persons": [{"id": 1, "x_m": NaN, "y_m": 0}]}', "non_finite", "$.persons[0].x_m"),
     (b'{"stamp_s": 1.7e9, "persons": [{"id": 1, "x_m": 0, "y_m": -Infinity}]}', "non_finite", "$.persons[0].y_m"),
