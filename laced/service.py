@@ -21,6 +21,7 @@ import gc
 import logging
 import os
 import queue
+import re
 import sys
 import tempfile
 import threading
@@ -50,6 +51,7 @@ from laced.shutdown import stop_on_signals
 log = logging.getLogger(__name__)
 
 SNAPSHOT_GLOB = "snapshot-*.lace"
+_SNAPSHOT_STAMP = re.compile(r"^snapshot-(\d{15})-v\d+\.lace$")
 GIL_SWITCH_S = 0.0005
 # The worker runs the cyclic collector itself, between frames (see Service.start).
 COLLECT_S = 1.0  # young and middle generations
@@ -101,6 +103,16 @@ def load_serving_maps(config: Config) -> tuple[dict[str, Any], str]:
             source = f"snapshot {path}"
             break
     return maps, source
+
+
+def snapshot_path(state: Path, version: int, now_ms: int | None = None) -> Path:
+    """Where the next snapshot goes: named by this host's unix ms, or one ms after the newest
+    name already there when that is later (the clock was stepped back, or a corrupt snapshot
+    bears a later name). The snapshot written last is so always the newest by name: the one
+    loaded at start, and never the one the rotation deletes."""
+    now_ms = time.time_ns() // 1_000_000 if now_ms is None else now_ms
+    taken = [int(m.group(1)) + 1 for p in state.glob(SNAPSHOT_GLOB) if (m := _SNAPSHOT_STAMP.match(p.name))]
+    return state / f"snapshot-{max([now_ms, *taken]):015d}-v{version:09d}.lace"
 
 
 def prepare_state_dir(path: str | Path) -> Path:
@@ -423,15 +435,15 @@ class Service:
         if busy:
             self._snapshot_thread.join()
         data, version = mapfile.to_bytes(model), int(model.version_)
-        path = Path(state) / f"snapshot-{time.time_ns() // 1_000_000:015d}-v{version:09d}.lace"
-        self._snapshot_thread = threading.Thread(target=self._write_snapshot, args=(data, path, version),
+        self._snapshot_thread = threading.Thread(target=self._write_snapshot, args=(data, Path(state), version),
                                                  name="laced-snapshot", daemon=True)
         self._snapshot_thread.start()
         if final:
             self._snapshot_thread.join()
 
-    def _write_snapshot(self, data: bytes, path: Path, version: int) -> None:
+    def _write_snapshot(self, data: bytes, state: Path, version: int) -> None:
         _name_native_thread("laced-snapshot")
+        path = snapshot_path(state, version)
         try:
             mapfile.write_atomic(data, path)
         except OSError as exc:
@@ -442,7 +454,8 @@ class Service:
         self.snapshot_error = None
         self.last_snapshot = str(path)
         self.snapshots_written += 1
-        for old in sorted(path.parent.glob(SNAPSHOT_GLOB), reverse=True)[self.config.snapshot.keep :]:
+        others = sorted((p for p in state.glob(SNAPSHOT_GLOB) if p != path), reverse=True)
+        for old in others[self.config.snapshot.keep - 1 :]:
             old.unlink(missing_ok=True)
         if self.recorder is not None:
             self.recorder.put(map_events_topic(self.keys), MAP_EVENT_SCHEMA,

@@ -140,6 +140,38 @@ def tracker(endpoint: str) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 
+def test_snapshots_named_later_than_the_clock_never_make_the_daemon_delete_its_newest(tmp_path):
+    # Snapshots bearing later names than this host's clock: written while the clock ran ahead
+    # (then stepped back by NTP), two of them corrupt. The snapshot the daemon writes now must
+    # outrank them all: kept by the rotation and loaded at the next start.
+    from laced.resources import default_map
+
+    state = tmp_path / "state"
+    state.mkdir()
+    ahead = mapfile.load(default_map())
+    ahead.version_ = 5
+    mapfile.save(ahead, state / "snapshot-999999999999990-v000000005.lace")
+    (state / "snapshot-999999999999991-v000000006.lace").write_bytes(b"PK\x03\x04 cut short")
+    (state / "snapshot-999999999999992-v000000007.lace").write_bytes(b"")
+    d = Daemon(tmp_path, *LEARN, *SETTINGS)
+    try:
+        assert d.first_status.map_version == 5 and d.first_status.map_source.endswith("v000000005.lace")
+        serving_on(d, walker_frames(seed=21, n_persons=8, duration_s=15))
+        learned = d.status().map_version
+        assert learned > 5
+        assert d.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        d.close()
+    names = sorted(p.name for p in state.glob("snapshot-*.lace"))
+    assert len(names) == 3 and names[-1].startswith("snapshot-999999999999993-")  # snapshot.keep
+    assert mapfile.load(state / names[-1]).version_ >= learned
+    d2 = Daemon(tmp_path, *LEARN, *SETTINGS)
+    try:
+        assert d2.first_status.map_source == f"snapshot {state / names[-1]}" and d2.first_status.map_version >= learned
+    finally:
+        d2.close()
+
+
 def test_tracker_and_router_restarts_are_ridden_out_without_a_restart_of_the_daemon(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     trackers: list[subprocess.Popen] = []
