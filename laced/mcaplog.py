@@ -23,7 +23,7 @@ from typing import IO, Any
 import msgspec
 import numpy as np
 from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -136,6 +136,7 @@ def read_log(path: str | Path, contents: LogContents | None = None) -> Iterator[
         raise DataError(f"{path}: cannot open ({exc.strerror})") from None
     schema_names: dict[int, str] = {}
     channels: dict[int, Channel] = {}
+    header = False
     with fh:
         reader = StreamReader(fh, validate_crcs=True, record_size_limit=1 << 30)
         try:
@@ -157,9 +158,13 @@ def read_log(path: str | Path, contents: LogContents | None = None) -> Iterator[
                     contents.metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, Attachment):
                     contents.attachments[record.name] = bytes(record.data)
+                elif isinstance(record, Header):
+                    header = True
         except _TRUNCATION as exc:
-            if contents.messages == 0 and not schema_names:
-                raise DataError(f"{path}: not a readable MCAP file ({exc or type(exc).__name__})") from None
+            # A file that begins as MCAP and ends early is a cut recording (a daemon killed in
+            # its first moments ends inside its first records), not another format.
+            if not header:
+                raise DataError(f"{path}: not a readable MCAP file ({str(exc) or type(exc).__name__})") from None
             contents.truncated = True
             log.warning("%s: truncated (crash?); read %d messages up to the last complete chunk", path, contents.messages)
 

@@ -92,7 +92,8 @@ class ReplayLog:
             contents.truncated |= part.truncated
             contents.messages += part.messages
         if not frames:
-            raise DataError(f"{', '.join(map(str, paths))}: no track frames in the log")
+            cut = " (it ends early: cut short by a crash?)" if contents.truncated else ""
+            raise DataError(f"{', '.join(map(str, paths))}: no track frames in the log{cut}")
         return cls([Path(p) for p in paths], frames, contents)
 
     def recorded_config(self) -> dict[str, Any] | None:

@@ -16,6 +16,7 @@ from laced.errors import DataError
 from laced.foxglove import scene_update
 from laced.framing import frames_from_tracks, write_track_log
 from laced.mcaplog import LogContents, read_log, read_track_frames
+from laced.replay import ReplayLog
 from laced.resources import sample_log
 from laced.tracks import Tracks
 from tests.test_cli import write_csv
@@ -74,6 +75,15 @@ def test_log_schemas_are_the_wire_schemas_and_a_cut_file_reads_to_the_last_chunk
     garbage.write_bytes(b"not an mcap file at all")
     with pytest.raises(DataError, match="not a readable MCAP"):
         list(read_log(garbage))
+    # cut just after its header (a recorder killed in its first moments): a cut recording
+    # without frames, not another format (it said "not a readable MCAP file ()")
+    header_end = 8 + 1 + 8 + int.from_bytes(data[9:17], "little")
+    early = tmp_path / "early.mcap"
+    early.write_bytes(data[: header_end + 5])
+    contents = LogContents({}, {})
+    assert read_track_frames(early, contents) == [] and contents.truncated
+    with pytest.raises(DataError, match=r"early.mcap: no track frames in the log \(it ends early: cut short by a crash\?\)"):
+        ReplayLog.read([early])
 
 
 def test_eval_accepts_an_mcap_track_log():
