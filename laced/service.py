@@ -201,20 +201,23 @@ class Service:
             "loaded %s: %s map v%d, %d clusters", self.map_source, self.model.kind,
             int(getattr(self.model, "version_", 0)), int(getattr(self.model, "n_clusters_", 0)),
         )
-        if cfg.record.dir:
-            header = {
-                "config": msgspec.json.encode(cfg).decode(),
-                "instance": self.instance,
-                "map_source": self.map_source,
-                "started_unix_s": repr(time.time()),
-            }
-            self.recorder = Recorder(cfg.record, self.instance, header, mapfile.to_bytes(self.model)).start()
         try:
             client = transport.zenoh_mode(cfg.zenoh) == "client"
             if client:
                 self.notifier.extend_timeout(CLIENT_CONNECT_S + STARTUP_EXTEND_S)
                 self.notifier.status(f"connecting to {transport.endpoints(cfg.zenoh)}")
             self.session = transport.open_session(cfg.zenoh, retry_s=CLIENT_CONNECT_S if client else 0.0)
+            # Recording begins once the session is open: a start that fails there (endpoint in
+            # use, bad zenoh config, no router), restarted by a service manager again and again,
+            # must not leave a recording (several MB: the map) each time.
+            if cfg.record.dir:
+                header = {
+                    "config": msgspec.json.encode(cfg).decode(),
+                    "instance": self.instance,
+                    "map_source": self.map_source,
+                    "started_unix_s": repr(time.time()),
+                }
+                self.recorder = Recorder(cfg.record, self.instance, header, mapfile.to_bytes(self.model)).start()
             self._worker.start()
             s, k = self.session, self.keys
             self._entities.append(s.declare_queryable(k.status, lambda q: self._enqueue_query("status", q)))

@@ -318,3 +318,20 @@ def test_state_folder_unwritable_at_start_is_one_clear_error_and_exit_2(tmp_path
     lines = r.stderr.strip().splitlines()
     assert lines[-1] == f"laced: error: state directory {target} is not writable ({expected}): the learned map could not be kept"
     assert "Traceback" not in r.stderr
+
+
+def test_a_second_daemon_on_the_same_endpoint_fails_with_one_line_and_leaves_no_recording(tmp_path):
+    d = Daemon(tmp_path, "--no-learn")
+    try:
+        rec = tmp_path / "second-rec"
+        r = subprocess.run(laced_command("serve", "--listen", d.endpoint, "--record", str(rec)),
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, r.stderr
+        last = r.stderr.strip().splitlines()[-1]
+        assert last.startswith("laced: error: cannot open the zenoh session") and "Address already in use" in last
+        assert "Traceback" not in r.stderr
+        # a service manager restarting it again and again must not fill the disk with recordings
+        assert not list(rec.glob("*.mcap"))
+        assert d.status().instance == d.first_status.instance  # the first one serves on
+    finally:
+        d.close()
