@@ -152,6 +152,8 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
                 data = tomllib.load(fh)
         except FileNotFoundError:
             raise LacedError(f"{path}: no such config file") from None
+        except OSError as exc:  # a folder, no permission
+            raise LacedError(f"{path}: cannot read the config file ({exc.strerror or exc})") from None
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise LacedError(f"{path}: not valid TOML ({exc})") from None
     if any(v is not None for v in (overrides or {}).values()):

@@ -103,3 +103,16 @@ def test_a_zenoh_config_file_without_listen_endpoints_listens_on_loopback_only(t
     f.write_text('{ mode: "peer", listen: { endpoints: ["tcp/0.0.0.0:7448"] } }')  # configured: kept
     z = zenoh_config(load_config(None, {"zenoh.config_file": str(f)}).zenoh)
     assert json.loads(z.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7448"]
+
+
+def test_a_config_path_that_cannot_be_read_is_one_line_and_exit_2(tmp_path):
+    import subprocess
+
+    from tests.netutil import laced_command
+
+    folder = tmp_path / "laced.toml"
+    folder.mkdir()  # e.g. a volume mounted where the file was meant to be
+    for args in (("config", "show"), ("serve",)):
+        r = subprocess.run(laced_command(*args, "--config", str(folder)), capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert r.stderr.strip() == f"laced: error: {folder}: cannot read the config file (Is a directory)"
