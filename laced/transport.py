@@ -22,11 +22,18 @@ ENCODINGS = {"json": JSON, "msgpack": MSGPACK}
 
 # zenoh's errors end with the Rust source location of the failure; users need the message only.
 _RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
+# What its JSON5 parser says about a file, as Rust debug output or as a drawing over several lines.
+_SERDE = re.compile(r'Message \{ msg: "(.*?)", location: Some\(Location \{ line: (\d+), column: (\d+) \}\) \}', re.S)
+_PEST = re.compile(r"-->\s*(\d+):(\d+).*\n\s*=\s*(.+?)\s*$", re.S)
 
 
 def zenoh_message(exc: BaseException) -> str:
-    """A zenoh error's text without its Rust source locations."""
-    return _RUST_LOCATION.sub("", str(exc)).strip()
+    """A zenoh error's text on one line, without its Rust source locations; a JSON5 error as
+    its message and where in the file."""
+    text = _RUST_LOCATION.sub("", str(exc)).strip()
+    text = _SERDE.sub(lambda m: f"{m.group(1)} (line {m.group(2)}, column {m.group(3)})", text)
+    text = _PEST.sub(lambda m: f"line {m.group(1)}, column {m.group(2)}: {m.group(3)}", text)
+    return " ".join(text.split())
 
 
 def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:

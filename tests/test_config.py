@@ -116,3 +116,16 @@ def test_a_config_path_that_cannot_be_read_is_one_line_and_exit_2(tmp_path):
         r = subprocess.run(laced_command(*args, "--config", str(folder)), capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
         assert r.stderr.strip() == f"laced: error: {folder}: cannot read the config file (Is a directory)"
+
+
+def test_a_broken_zenoh_config_file_is_named_on_one_line_with_where(tmp_path):
+    # zenoh's JSON5 parser draws its error over several lines; the CLI prints one
+    f = tmp_path / "zenoh.json5"
+    for text, where in (('{\n  mode: "peer",\n  listen: {\n', "line 4, column 1: expected"),
+                        ('{ mode: "peer", scoutng: {} }', "unknown field `scoutng`")):
+        f.write_text(text)
+        with pytest.raises(LacedError) as info:
+            zenoh_config(load_config(None, {"zenoh.config_file": str(f)}).zenoh)
+        message = str(info.value)
+        assert message.startswith(f"{f}: not a usable zenoh config (") and where in message, message
+        assert "\n" not in message and "Message {" not in message, message
