@@ -27,6 +27,7 @@ import tempfile
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -188,7 +189,9 @@ class Service:
         self._stopped = False
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> "Service":
+    def start(self, alive: Callable[[], bool] | None = None) -> "Service":
+        """Load the map, open the session, declare everything; a client waiting for its router
+        gives up as soon as ``alive()`` no longer holds (a signal came)."""
         cfg = self.config
         if cfg.snapshot.state_dir:
             prepare_state_dir(cfg.snapshot.state_dir)
@@ -206,7 +209,8 @@ class Service:
             if client:
                 self.notifier.extend_timeout(CLIENT_CONNECT_S + STARTUP_EXTEND_S)
                 self.notifier.status(f"connecting to {transport.endpoints(cfg.zenoh)}")
-            self.session = transport.open_session(cfg.zenoh, retry_s=CLIENT_CONNECT_S if client else 0.0)
+                log.info("client mode (%s): waiting up to %g s for the router", transport.endpoints(cfg.zenoh), CLIENT_CONNECT_S)
+            self.session = transport.open_session(cfg.zenoh, retry_s=CLIENT_CONNECT_S if client else 0.0, alive=alive)
             # Recording begins once the session is open: a start that fails there (endpoint in
             # use, bad zenoh config, no router), restarted by a service manager again and again,
             # must not leave a recording (several MB: the map) each time.
@@ -247,15 +251,13 @@ class Service:
         self.notifier.ready(self.status_line())
         return self
 
-    def run(self) -> None:
-        """Serve until SIGTERM/SIGINT (a second one exits at once) or request_stop, then stop.
-        Main thread only."""
-        with stop_on_signals() as signalled:
-            try:
-                while not (signalled.wait(0.2) or self._stop.is_set()):
-                    pass
-            finally:
-                self.stop()
+    def run(self, signalled: threading.Event) -> None:
+        """Serve until ``signalled`` (SIGTERM/SIGINT, see `serve`) or request_stop, then stop."""
+        try:
+            while not (signalled.wait(0.2) or self._stop.is_set()):
+                pass
+        finally:
+            self.stop()
 
     def request_stop(self) -> None:
         self._stop.set()
@@ -549,6 +551,16 @@ class Service:
 
 
 def serve(config: Config) -> None:
-    """Run the daemon until a signal arrives, reporting to systemd when it runs under it."""
-    with Notifier.from_env() as notifier:
-        Service(config, notifier).start().run()
+    """Run the daemon until a signal arrives, reporting to systemd when it runs under it.
+    Signals are caught from the start: one that comes while a client still waits for its
+    router ends the wait, and the daemon exits 0 as after serving."""
+    with Notifier.from_env() as notifier, stop_on_signals() as signalled:
+        service = Service(config, notifier)
+        try:
+            service.start(alive=lambda: not signalled.is_set())
+        except LacedError:
+            if not signalled.is_set():
+                raise
+            log.info("stopped while starting")
+            return
+        service.run(signalled)

@@ -335,3 +335,26 @@ def test_a_second_daemon_on_the_same_endpoint_fails_with_one_line_and_leaves_no_
         assert d.status().instance == d.first_status.instance  # the first one serves on
     finally:
         d.close()
+
+
+@pytest.mark.parametrize("signal_no", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_while_a_client_waits_for_its_router_exits_0_at_once(tmp_path, signal_no):
+    # `systemctl stop` (or Ctrl-C) while the router is down: the wait ends, exit 0, no recording
+    # begun, instead of dying by the signal (or waiting out the 60 s)
+    log_path = tmp_path / "serve.log"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(laced_command("serve", "--mode", "client", "--connect", f"tcp/127.0.0.1:{free_port()}",
+                                              "--record", str(tmp_path / "rec")), stdout=log, stderr=subprocess.STDOUT)
+        try:
+            assert wait_until(lambda: "waiting up to 60 s for the router" in log_path.read_text(), 30)
+            t0 = time.monotonic()
+            proc.send_signal(signal_no)
+            assert proc.wait(10) == 0
+            assert time.monotonic() - t0 < 2.0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    text = log_path.read_text()
+    assert "stopped while starting" in text and "Traceback" not in text, text
+    assert not (tmp_path / "rec").exists()
