@@ -187,6 +187,7 @@ class Service:
         self._next_scene: dict[str, float] = {}  # data time of the next scene per source
         self._started = time.monotonic()
         self._stopped = False
+        self._closing = False  # set when stop() undeclares and closes the session
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, alive: Callable[[], bool] | None = None) -> "Service":
@@ -278,11 +279,14 @@ class Service:
             self._worker.join(max(0.1, deadline - time.monotonic() - 0.5))
             if self._worker.is_alive():
                 log.warning("worker still busy at shutdown; skipping the final snapshot")
+        if self.counts["frames_left_at_stop"]:
+            log.info("%d queued frames left unprocessed at shutdown", self.counts["frames_left_at_stop"])
         if not self._worker.is_alive() and hasattr(self, "pipeline"):
             self._record_events(self.pipeline.flush())
             self._snapshot(final=True)
         if self.recorder is not None:
             self.recorder.close(max(0.2, deadline - time.monotonic()))
+        self._closing = True
         for entity in (*self._publishers.values(), *self._entities):
             try:
                 entity.undeclare()
@@ -331,6 +335,11 @@ class Service:
                 item = None
             if item is _STOP or (item is None and self._stop.is_set()):
                 return
+            if isinstance(item, _Frame) and self._stop.is_set():
+                # Stopping: the frames still queued are left, so that the final learning batch
+                # and snapshot fit in the stop timeout however long the backlog.
+                self.counts["frames_left_at_stop"] += 1
+                continue
             try:
                 if isinstance(item, _Frame):
                     self._handle_frame(item)
@@ -351,6 +360,8 @@ class Service:
                     next_collect = now + COLLECT_S
                     next_full = now + COLLECT_FULL_S if full else next_full
             except Exception:
+                if self._closing:  # the session is closing under a frame that overran the stop timeout
+                    return
                 if self.rejections.add("internal_error", f"{getattr(item, 'key', 'query')}: see the traceback"):
                     log.exception("worker error")
             # The pings come from here, after the work: a frame or a query that hangs stops

@@ -358,3 +358,31 @@ def test_a_signal_while_a_client_waits_for_its_router_exits_0_at_once(tmp_path, 
     text = log_path.read_text()
     assert "stopped while starting" in text and "Traceback" not in text, text
     assert not (tmp_path / "rec").exists()
+
+
+def test_sigterm_with_a_backlog_of_frames_still_writes_the_final_snapshot_in_time(tmp_path):
+    # Frames of 1000 persons queue up faster than the worker predicts them; SIGTERM then must
+    # not wait for the backlog: the queued frames are left (and said so), the learned map is
+    # snapshot, exit 0 within 2 s, and no traceback from a worker still publishing.
+    import numpy as np
+
+    from laced.client import track_frame
+
+    d = Daemon(tmp_path, "--learn")
+    try:
+        pub = d.session.declare_publisher(d.keys.tracks("crowd"))
+        assert wait_until(lambda: pub.matching_status.matching)
+        rng, t0 = np.random.default_rng(0), time.time()
+        for k in range(30):  # persons predictable from the 11th frame on (1 s of track)
+            xy = np.c_[-12.5 + rng.standard_normal(1000), 2.5 + 5 * rng.standard_normal(1000)] + 0.1 * k
+            pub.put(msgspec.json.encode(track_frame(np.arange(1000), xy, t0 + 0.1 * k)), encoding="application/json")
+        time.sleep(0.2)
+        code, took = d.terminate(signal.SIGTERM)
+    finally:
+        d.close()
+    text = d.log_path.read_text()
+    assert code == 0 and took < 2.0, (code, took)
+    assert "queued frames left unprocessed at shutdown" in text
+    assert "worker still busy" not in text and "Traceback" not in text, text
+    (snap,) = d.state_dir.glob("snapshot-*.lace")
+    assert mapfile.load(snap).version_ > 1
