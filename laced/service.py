@@ -205,6 +205,14 @@ class Service:
             "loaded %s: %s map v%d, %d clusters", self.map_source, self.model.kind,
             int(getattr(self.model, "version_", 0)), int(getattr(self.model, "n_clusters_", 0)),
         )
+        if cfg.record.dir:
+            header = {
+                "config": msgspec.json.encode(cfg).decode(),
+                "instance": self.instance,
+                "map_source": self.map_source,
+                "started_unix_s": repr(time.time()),
+            }
+            self.recorder = Recorder(cfg.record, self.instance, header, mapfile.to_bytes(self.model)).start()
         try:
             client = transport.zenoh_mode(cfg.zenoh) == "client"
             if client:
@@ -212,17 +220,6 @@ class Service:
                 self.notifier.status(f"connecting to {transport.endpoints(cfg.zenoh)}")
                 log.info("client mode (%s): waiting up to %g s for the router", transport.endpoints(cfg.zenoh), CLIENT_CONNECT_S)
             self.session = transport.open_session(cfg.zenoh, retry_s=CLIENT_CONNECT_S if client else 0.0, alive=alive)
-            # Recording begins once the session is open: a start that fails there (endpoint in
-            # use, bad zenoh config, no router), restarted by a service manager again and again,
-            # must not leave a recording (several MB: the map) each time.
-            if cfg.record.dir:
-                header = {
-                    "config": msgspec.json.encode(cfg).decode(),
-                    "instance": self.instance,
-                    "map_source": self.map_source,
-                    "started_unix_s": repr(time.time()),
-                }
-                self.recorder = Recorder(cfg.record, self.instance, header, mapfile.to_bytes(self.model)).start()
             self._worker.start()
             s, k = self.session, self.keys
             self._entities.append(s.declare_queryable(k.status, lambda q: self._enqueue_query("status", q)))
@@ -231,6 +228,11 @@ class Service:
             self._token = s.liveliness().declare_token(k.alive(self.instance))
         except BaseException:
             self.stop()
+            # Nothing was served: a start that fails (endpoint in use, bad zenoh config, no
+            # router), restarted by a service manager again and again, must not leave a
+            # recording (the map: several MB) each time.
+            for path in self.recorder.files if self.recorder is not None else ():
+                path.unlink(missing_ok=True)
             raise
         log.info(
             "serving %s (zenoh %s): tracks %s -> predictions %s (learning %s, method %s)",

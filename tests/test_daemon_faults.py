@@ -357,7 +357,7 @@ def test_a_signal_while_a_client_waits_for_its_router_exits_0_at_once(tmp_path, 
                 proc.wait()
     text = log_path.read_text()
     assert "stopped while starting" in text and "Traceback" not in text, text
-    assert not (tmp_path / "rec").exists()
+    assert not list((tmp_path / "rec").glob("*.mcap"))
 
 
 def test_sigterm_with_a_backlog_of_frames_still_writes_the_final_snapshot_in_time(tmp_path):
