@@ -233,6 +233,8 @@ def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Call
             sent += 1
             if on_frame is not None:
                 on_frame(f, t_put)
+        if sent and not any(pub.matching_status.matching for pub in publishers.values()):
+            log.warning("nothing subscribes to %s: no daemon serving %s received the frames", keys.tracks_all, keys.base)
     finally:
         for pub in publishers.values():
             pub.undeclare()

@@ -386,3 +386,28 @@ def test_sigterm_with_a_backlog_of_frames_still_writes_the_final_snapshot_in_tim
     assert "worker still busy" not in text and "Traceback" not in text, text
     (snap,) = d.state_dir.glob("snapshot-*.lace")
     assert mapfile.load(snap).version_ > 1
+
+
+def test_replay_publish_drives_a_live_daemon_and_says_when_nothing_listens(tmp_path):
+    from laced.framing import write_track_log
+
+    frames = walker_frames(seed=23, n_persons=6, duration_s=10)
+    log_file = tmp_path / "tracks.mcap"
+    write_track_log(frames, log_file)
+    elsewhere = tmp_path / "elsewhere.toml"
+    elsewhere.write_text('site = "elsewhere"\n')
+    d = Daemon(tmp_path, "--no-learn", *SETTINGS)
+    try:
+        def publish(*extra: str) -> subprocess.CompletedProcess:
+            return subprocess.run(laced_command("replay", str(log_file), "--publish", "--speed", "20", "--connect",
+                                                d.endpoint, *extra), capture_output=True, text=True, timeout=60)
+
+        r = publish()
+        assert r.returncode == 0 and f"published {len(frames)} frames to {d.endpoint}" in r.stdout, r.stderr
+        assert wait_until(lambda: d.status().frames_accepted == len(frames))
+        assert d.status().predictions_out > len(frames) // 2 and "nothing subscribes" not in r.stderr
+        r = publish("--config", str(elsewhere))  # no daemon serves that site: say so
+        assert r.returncode == 0 and "nothing subscribes to laced/elsewhere/tracks/**" in r.stderr, r.stderr
+        assert d.status().frames_in == len(frames)
+    finally:
+        d.close()
