@@ -114,3 +114,18 @@ def wait_until(fn, timeout_s=10.0):
             return True
         time.sleep(0.1)
     return False
+
+
+def seed_snapshots(state: Path, valid: tuple[str, int], corrupt: dict[str, bytes]) -> Path:
+    """A state folder holding the bundled map as snapshot ``valid[0]`` at version ``valid[1]``,
+    and files named as snapshots but holding ``corrupt`` bytes; the valid snapshot's path."""
+    from laced import mapfile
+    from laced.resources import default_map
+
+    state.mkdir(parents=True, exist_ok=True)
+    model = mapfile.load(default_map())
+    model.version_ = valid[1]
+    mapfile.save(model, state / valid[0])
+    for name, data in corrupt.items():
+        (state / name).write_bytes(data)
+    return state / valid[0]

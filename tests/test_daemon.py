@@ -18,7 +18,7 @@ from laced.cli import app
 from laced.mcaplog import LogContents, read_log
 from laced.messages import MapSummary, PredictionFrame
 from laced.replay import ReplayLog, config_for, replay
-from tests.daemon_proc import Daemon, drive, wait_until
+from tests.daemon_proc import Daemon, drive, seed_snapshots, wait_until
 from tests.walkers import walker_frames
 
 SCHEMAS = Path(__file__).resolve().parents[1] / "schemas"
@@ -164,18 +164,14 @@ def test_learning_daemon_killed_hard_loses_at_most_about_a_second(tmp_path):
 
 def test_newest_valid_snapshot_wins_over_the_map_and_corrupt_ones_are_skipped(served, tmp_path, caplog):
     from laced.config import load_config
-    from laced.resources import default_map
     from laced.service import load_serving_maps
 
     served_file = tmp_path / "served.lace"
     served_file.write_bytes(served["map_bytes"][0])  # the map queryable's bytes are a map file
     assert runner.invoke(app, ["info", str(served_file)]).exit_code == 0
     state = tmp_path / "state"
-    state.mkdir()
-    model = mapfile.load(default_map())
-    model.version_ = 41
-    mapfile.save(model, state / "snapshot-000000000000001-v000000041.lace")
-    (state / "snapshot-000000000000002-v000000042.lace").write_bytes(b"PK\x03\x04 cut short")
+    seed_snapshots(state, ("snapshot-000000000000001-v000000041.lace", 41),
+                   {"snapshot-000000000000002-v000000042.lace": b"PK\x03\x04 cut short"})
     cfg = load_config(None, {"maps": [str(served_file)], "snapshot.state_dir": str(state)})
     maps, source = load_serving_maps(cfg)
     assert maps["lace"].version_ == 41 and source.endswith("v000000041.lace")

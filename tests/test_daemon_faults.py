@@ -17,7 +17,7 @@ from laced import mapfile
 from laced.cli import app
 from laced.messages import PredictionFrame, TrackFrame
 from laced.replay import ReplayLog
-from tests.daemon_proc import Daemon, wait_until
+from tests.daemon_proc import Daemon, seed_snapshots, wait_until
 from tests.faults import immutable, in_private_mount, seen_by
 from tests.netutil import free_port, laced_command, router_process
 from tests.walkers import walker_frames
@@ -144,15 +144,10 @@ def test_snapshots_named_later_than_the_clock_never_make_the_daemon_delete_its_n
     # Snapshots bearing later names than this host's clock: written while the clock ran ahead
     # (then stepped back by NTP), two of them corrupt. The snapshot the daemon writes now must
     # outrank them all: kept by the rotation and loaded at the next start.
-    from laced.resources import default_map
-
     state = tmp_path / "state"
-    state.mkdir()
-    ahead = mapfile.load(default_map())
-    ahead.version_ = 5
-    mapfile.save(ahead, state / "snapshot-999999999999990-v000000005.lace")
-    (state / "snapshot-999999999999991-v000000006.lace").write_bytes(b"PK\x03\x04 cut short")
-    (state / "snapshot-999999999999992-v000000007.lace").write_bytes(b"")
+    seed_snapshots(state, ("snapshot-999999999999990-v000000005.lace", 5),
+                   {"snapshot-999999999999991-v000000006.lace": b"PK\x03\x04 cut short",
+                    "snapshot-999999999999992-v000000007.lace": b""})
     d = Daemon(tmp_path, *LEARN, *SETTINGS)
     try:
         assert d.first_status.map_version == 5 and d.first_status.map_source.endswith("v000000005.lace")
