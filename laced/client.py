@@ -424,6 +424,13 @@ class Client:
         """Wait until a daemon's liveliness token ``{prefix}/{site}/alive/{instance}`` is
         there; its instance name. LacedError after ``timeout_s``."""
         self._check_open()
+        # A daemon already up answers a liveliness query at once. Only otherwise a subscriber
+        # waits for one: a liveliness query right after that subscriber is undeclared can miss
+        # the token (Zenoh 1.x; daemons() then said [] on about one run in ten).
+        deadline = time.monotonic() + timeout_s
+        present = self.daemons(timeout_s)
+        if present:
+            return present[0]
         appeared: queue.Queue[str] = queue.Queue()
 
         def on_token(sample: zenoh.Sample) -> None:
@@ -433,7 +440,7 @@ class Client:
         handler = zenoh.handlers.Callback(on_token, indirect=False)
         sub = self.session.liveliness().declare_subscriber(self.keys.alive_all, handler, history=True)
         try:
-            key = appeared.get(timeout=timeout_s)
+            key = appeared.get(timeout=max(0.0, deadline - time.monotonic()))
         except queue.Empty:
             raise LacedError(f"no laced daemon appeared on {self.keys.alive_all} within {timeout_s:g} s") from None
         finally:
