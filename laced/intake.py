@@ -144,6 +144,8 @@ class Intake:
             return Rejection("too_many_persons", "$.persons",
                              f"{len(frame.persons)} persons > limits.max_persons_per_frame {lim.max_persons_per_frame}")
         stamp = frame.stamp_s
+        if stamp == math.inf:  # msgpack carries it; it passes the schema's only bound, > 0
+            return Rejection("non_finite", "$.stamp_s", f"{stamp!r}")
         if stamp < lim.min_stamp_s:
             return Rejection("stamp_too_old", "$.stamp_s",
                              f"{stamp!r} is before limits.min_stamp_s {lim.min_stamp_s!r} (time since boot, not unix time?)")
@@ -181,7 +183,11 @@ def _classify_invalid(text: str, payload: bytes, kind: str) -> Rejection:
         return Rejection("unknown_field", f"{path}.{named.group(1)}", message)
     if message.startswith("Number out of range"):  # JSON beyond float64: infinite
         return Rejection("non_finite", path, message)
+    if message.startswith("Integer value out of range"):  # beyond what msgspec reads as an int
+        return Rejection("out_of_range", path, message)
     if _BOUND.match(message):
+        if named:  # a bound checked by the message's own validation names its field
+            path = f"{path}.{named.group(1)}"
         # NaN fails every bound; name it for what it is.
         value = _value_at(payload, kind, path)
         if isinstance(value, float) and not math.isfinite(value):
@@ -230,9 +236,19 @@ def _non_finite_path(node: Any, path: str) -> str | None:
     return None
 
 
+# A rejection's detail quotes the sender's key and values, which can be as long as the payload:
+# the log line and the status' last_rejection keep this many characters of it.
+DETAIL_CHARS = 400
+
+
+def _clip(text: str, limit: int = DETAIL_CHARS) -> str:
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text):,} characters)"
+
+
 class RejectionLog:
     """Rejections by reason, each reason logged at most once per ``interval_s`` (the newest one's
-    key and field, and how many of that reason went unlogged since)."""
+    key and field, and how many of that reason went unlogged since; details longer than
+    DETAIL_CHARS are cut)."""
 
     def __init__(self, interval_s: float, clock=time.monotonic) -> None:
         self.interval_s = interval_s
@@ -245,6 +261,7 @@ class RejectionLog:
     def add(self, reason: str, detail: str, n: int = 1) -> bool:
         """Count ``n`` rejections; True when this one was logged."""
         self.counts[reason] += n
+        detail = _clip(detail)
         self.last = f"{reason}: {detail}"
         now = self._clock()
         at = self._logged_at.get(reason)

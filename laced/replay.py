@@ -97,7 +97,8 @@ class ReplayLog:
             contents.truncated |= part.truncated
             contents.messages += part.messages
         if not frames:
-            raise DataError(f"{', '.join(map(str, paths))}: no track frames in the log")
+            cut = " (it ends early: cut short by a crash?)" if contents.truncated else ""
+            raise DataError(f"{', '.join(map(str, paths))}: no track frames in the log{cut}")
         return cls([Path(p) for p in paths], frames, contents)
 
     def recorded_config(self) -> dict[str, Any] | None:
@@ -237,6 +238,8 @@ def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Call
             sent += 1
             if on_frame is not None:
                 on_frame(f, t_put)
+        if sent and not any(pub.matching_status.matching for pub in publishers.values()):
+            log.warning("nothing subscribes to %s: no daemon serving %s received the frames", keys.tracks_all, keys.base)
     finally:
         for pub in publishers.values():
             pub.undeclare()

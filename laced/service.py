@@ -21,11 +21,13 @@ import gc
 import logging
 import os
 import queue
+import re
 import sys
 import tempfile
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,6 +52,7 @@ from laced.shutdown import stop_on_signals
 log = logging.getLogger(__name__)
 
 SNAPSHOT_GLOB = "snapshot-*.lace"
+_SNAPSHOT_STAMP = re.compile(r"^snapshot-(\d{15})-v\d+\.lace$")
 GIL_SWITCH_S = 0.0005
 # The worker runs the cyclic collector itself, between frames (see Service.start).
 COLLECT_S = 1.0  # young and middle generations
@@ -101,6 +104,16 @@ def load_serving_maps(config: Config) -> tuple[dict[str, Any], str]:
             source = f"snapshot {path}"
             break
     return maps, source
+
+
+def snapshot_path(state: Path, version: int, now_ms: int | None = None) -> Path:
+    """Where the next snapshot goes: named by this host's unix ms, or one ms after the newest
+    name already there when that is later (the clock was stepped back, or a corrupt snapshot
+    bears a later name). The snapshot written last is so always the newest by name: the one
+    loaded at start, and never the one the rotation deletes."""
+    now_ms = time.time_ns() // 1_000_000 if now_ms is None else now_ms
+    taken = [int(m.group(1)) + 1 for p in state.glob(SNAPSHOT_GLOB) if (m := _SNAPSHOT_STAMP.match(p.name))]
+    return state / f"snapshot-{max([now_ms, *taken]):015d}-v{version:09d}.lace"
 
 
 def prepare_state_dir(path: str | Path) -> Path:
@@ -174,9 +187,12 @@ class Service:
         self._next_scene: dict[str, float] = {}  # data time of the next scene per source
         self._started = time.monotonic()
         self._stopped = False
+        self._closing = False  # set when stop() undeclares and closes the session
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> "Service":
+    def start(self, alive: Callable[[], bool] | None = None) -> "Service":
+        """Load the map, open the session, declare everything; a client waiting for its router
+        gives up as soon as ``alive()`` no longer holds (a signal came)."""
         cfg = self.config
         if cfg.snapshot.state_dir:
             prepare_state_dir(cfg.snapshot.state_dir)
@@ -202,7 +218,8 @@ class Service:
             if client:
                 self.notifier.extend_timeout(CLIENT_CONNECT_S + STARTUP_EXTEND_S)
                 self.notifier.status(f"connecting to {transport.endpoints(cfg.zenoh)}")
-            self.session = transport.open_session(cfg.zenoh, retry_s=CLIENT_CONNECT_S if client else 0.0)
+                log.info("client mode (%s): waiting up to %g s for the router", transport.endpoints(cfg.zenoh), CLIENT_CONNECT_S)
+            self.session = transport.open_session(cfg.zenoh, retry_s=CLIENT_CONNECT_S if client else 0.0, alive=alive)
             self._worker.start()
             s, k = self.session, self.keys
             self._entities.append(s.declare_queryable(k.status, lambda q: self._enqueue_query("status", q)))
@@ -211,6 +228,11 @@ class Service:
             self._token = s.liveliness().declare_token(k.alive(self.instance))
         except BaseException:
             self.stop()
+            # Nothing was served: a start that fails (endpoint in use, bad zenoh config, no
+            # router), restarted by a service manager again and again, must not leave a
+            # recording (the map: several MB) each time.
+            for path in self.recorder.files if self.recorder is not None else ():
+                path.unlink(missing_ok=True)
             raise
         log.info(
             "serving %s (zenoh %s): tracks %s -> predictions %s (learning %s, method %s)",
@@ -232,15 +254,13 @@ class Service:
         self.notifier.ready(self.status_line())
         return self
 
-    def run(self) -> None:
-        """Serve until SIGTERM/SIGINT (a second one exits at once) or request_stop, then stop.
-        Main thread only."""
-        with stop_on_signals() as signalled:
-            try:
-                while not (signalled.wait(0.2) or self._stop.is_set()):
-                    pass
-            finally:
-                self.stop()
+    def run(self, signalled: threading.Event) -> None:
+        """Serve until ``signalled`` (SIGTERM/SIGINT, see `serve`) or request_stop, then stop."""
+        try:
+            while not (signalled.wait(0.2) or self._stop.is_set()):
+                pass
+        finally:
+            self.stop()
 
     def request_stop(self) -> None:
         self._stop.set()
@@ -261,11 +281,14 @@ class Service:
             self._worker.join(max(0.1, deadline - time.monotonic() - 0.5))
             if self._worker.is_alive():
                 log.warning("worker still busy at shutdown; skipping the final snapshot")
+        if self.counts["frames_left_at_stop"]:
+            log.info("%d queued frames left unprocessed at shutdown", self.counts["frames_left_at_stop"])
         if not self._worker.is_alive() and hasattr(self, "pipeline"):
             self._record_events(self.pipeline.flush())
             self._snapshot(final=True)
         if self.recorder is not None:
             self.recorder.close(max(0.2, deadline - time.monotonic()))
+        self._closing = True
         for entity in (*self._publishers.values(), *self._entities):
             try:
                 entity.undeclare()
@@ -314,6 +337,11 @@ class Service:
                 item = None
             if item is _STOP or (item is None and self._stop.is_set()):
                 return
+            if isinstance(item, _Frame) and self._stop.is_set():
+                # Stopping: the frames still queued are left, so that the final learning batch
+                # and snapshot fit in the stop timeout however long the backlog.
+                self.counts["frames_left_at_stop"] += 1
+                continue
             try:
                 if isinstance(item, _Frame):
                     self._handle_frame(item)
@@ -334,6 +362,8 @@ class Service:
                     next_collect = now + COLLECT_S
                     next_full = now + COLLECT_FULL_S if full else next_full
             except Exception:
+                if self._closing:  # the session is closing under a frame that overran the stop timeout
+                    return
                 if self.rejections.add("internal_error", f"{getattr(item, 'key', 'query')}: see the traceback"):
                     log.exception("worker error")
             # The pings come from here, after the work: a frame or a query that hangs stops
@@ -423,15 +453,15 @@ class Service:
         if busy:
             self._snapshot_thread.join()
         data, version = mapfile.to_bytes(model), int(model.version_)
-        path = Path(state) / f"snapshot-{time.time_ns() // 1_000_000:015d}-v{version:09d}.lace"
-        self._snapshot_thread = threading.Thread(target=self._write_snapshot, args=(data, path, version),
+        self._snapshot_thread = threading.Thread(target=self._write_snapshot, args=(data, Path(state), version),
                                                  name="laced-snapshot", daemon=True)
         self._snapshot_thread.start()
         if final:
             self._snapshot_thread.join()
 
-    def _write_snapshot(self, data: bytes, path: Path, version: int) -> None:
+    def _write_snapshot(self, data: bytes, state: Path, version: int) -> None:
         _name_native_thread("laced-snapshot")
+        path = snapshot_path(state, version)
         try:
             mapfile.write_atomic(data, path)
         except OSError as exc:
@@ -442,7 +472,8 @@ class Service:
         self.snapshot_error = None
         self.last_snapshot = str(path)
         self.snapshots_written += 1
-        for old in sorted(path.parent.glob(SNAPSHOT_GLOB), reverse=True)[self.config.snapshot.keep :]:
+        others = sorted((p for p in state.glob(SNAPSHOT_GLOB) if p != path), reverse=True)
+        for old in others[self.config.snapshot.keep - 1 :]:
             old.unlink(missing_ok=True)
         if self.recorder is not None:
             self.recorder.put(map_events_topic(self.keys), MAP_EVENT_SCHEMA,
@@ -517,18 +548,32 @@ class Service:
     def _answer(self, item: _Query) -> None:
         q = item.query
         params = q.parameters
+        # Answered on this daemon's own key, never the query's: a query with wildcards
+        # (laced/*/status, laced/hall/**) gets one reply per daemon and queryable, each saying
+        # where it came from; replies on the same wildcard key are consolidated into one.
+        key = self.keys.status if item.kind == "status" else self.keys.map
         try:
             if item.kind == "map" and params.get("format") == "lace":
-                q.reply(q.key_expr, mapfile.to_bytes(self.model), encoding=transport.OCTET)
+                q.reply(key, mapfile.to_bytes(self.model), encoding=transport.OCTET)
             else:
                 obj = self.status() if item.kind == "status" else self.map_summary()
                 data, enc = transport.encode(obj, params.get("encoding") == "msgpack" or transport.is_msgpack(q.encoding))
-                q.reply(q.key_expr, data, encoding=enc)
+                q.reply(key, data, encoding=enc)
         finally:
             q.drop()
 
 
 def serve(config: Config) -> None:
-    """Run the daemon until a signal arrives, reporting to systemd when it runs under it."""
-    with Notifier.from_env() as notifier:
-        Service(config, notifier).start().run()
+    """Run the daemon until a signal arrives, reporting to systemd when it runs under it.
+    Signals are caught from the start: one that comes while a client still waits for its
+    router ends the wait, and the daemon exits 0 as after serving."""
+    with Notifier.from_env() as notifier, stop_on_signals() as signalled:
+        service = Service(config, notifier)
+        try:
+            service.start(alive=lambda: not signalled.is_set())
+        except LacedError:
+            if not signalled.is_set():
+                raise
+            log.info("stopped while starting")
+            return
+        service.run(signalled)

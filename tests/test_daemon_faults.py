@@ -17,7 +17,7 @@ from laced import mapfile
 from laced.cli import app
 from laced.messages import PredictionFrame, TrackFrame
 from laced.replay import ReplayLog
-from tests.daemon_proc import Daemon, wait_until
+from tests.daemon_proc import Daemon, seed_snapshots, wait_until
 from tests.faults import immutable, in_private_mount, seen_by
 from tests.netutil import free_port, laced_command, router_process
 from tests.walkers import walker_frames
@@ -138,6 +138,33 @@ class Predictions:
 def tracker(endpoint: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "tests.tracker", endpoint, "cam"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def test_snapshots_named_later_than_the_clock_never_make_the_daemon_delete_its_newest(tmp_path):
+    # Snapshots bearing later names than this host's clock: written while the clock ran ahead
+    # (then stepped back by NTP), two of them corrupt. The snapshot the daemon writes now must
+    # outrank them all: kept by the rotation and loaded at the next start.
+    state = tmp_path / "state"
+    seed_snapshots(state, ("snapshot-999999999999990-v000000005.lace", 5),
+                   {"snapshot-999999999999991-v000000006.lace": b"PK\x03\x04 cut short",
+                    "snapshot-999999999999992-v000000007.lace": b""})
+    d = Daemon(tmp_path, *LEARN, *SETTINGS)
+    try:
+        assert d.first_status.map_version == 5 and d.first_status.map_source.endswith("v000000005.lace")
+        serving_on(d, walker_frames(seed=21, n_persons=8, duration_s=15))
+        learned = d.status().map_version
+        assert learned > 5
+        assert d.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        d.close()
+    names = sorted(p.name for p in state.glob("snapshot-*.lace"))
+    assert len(names) == 3 and names[-1].startswith("snapshot-999999999999993-")  # snapshot.keep
+    assert mapfile.load(state / names[-1]).version_ >= learned
+    d2 = Daemon(tmp_path, *LEARN, *SETTINGS)
+    try:
+        assert d2.first_status.map_source == f"snapshot {state / names[-1]}" and d2.first_status.map_version >= learned
+    finally:
+        d2.close()
 
 
 def test_tracker_and_router_restarts_are_ridden_out_without_a_restart_of_the_daemon(tmp_path):
@@ -286,3 +313,96 @@ def test_state_folder_unwritable_at_start_is_one_clear_error_and_exit_2(tmp_path
     lines = r.stderr.strip().splitlines()
     assert lines[-1] == f"laced: error: state directory {target} is not writable ({expected}): the learned map could not be kept"
     assert "Traceback" not in r.stderr
+
+
+def test_a_second_daemon_on_the_same_endpoint_fails_with_one_line_and_leaves_no_recording(tmp_path):
+    d = Daemon(tmp_path, "--no-learn")
+    try:
+        rec = tmp_path / "second-rec"
+        r = subprocess.run(laced_command("serve", "--listen", d.endpoint, "--record", str(rec)),
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, r.stderr
+        last = r.stderr.strip().splitlines()[-1]
+        assert last.startswith("laced: error: cannot open the zenoh session") and "Address already in use" in last
+        assert "Traceback" not in r.stderr
+        # a service manager restarting it again and again must not fill the disk with recordings
+        assert not list(rec.glob("*.mcap"))
+        assert d.status().instance == d.first_status.instance  # the first one serves on
+    finally:
+        d.close()
+
+
+@pytest.mark.parametrize("signal_no", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_while_a_client_waits_for_its_router_exits_0_at_once(tmp_path, signal_no):
+    # `systemctl stop` (or Ctrl-C) while the router is down: the wait ends, exit 0, no recording
+    # begun, instead of dying by the signal (or waiting out the 60 s)
+    log_path = tmp_path / "serve.log"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(laced_command("serve", "--mode", "client", "--connect", f"tcp/127.0.0.1:{free_port()}",
+                                              "--record", str(tmp_path / "rec")), stdout=log, stderr=subprocess.STDOUT)
+        try:
+            assert wait_until(lambda: "waiting up to 60 s for the router" in log_path.read_text(), 30)
+            t0 = time.monotonic()
+            proc.send_signal(signal_no)
+            assert proc.wait(10) == 0
+            assert time.monotonic() - t0 < 2.0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    text = log_path.read_text()
+    assert "stopped while starting" in text and "Traceback" not in text, text
+    assert not list((tmp_path / "rec").glob("*.mcap"))
+
+
+def test_sigterm_with_a_backlog_of_frames_still_writes_the_final_snapshot_in_time(tmp_path):
+    # Frames of 1000 persons queue up faster than the worker predicts them; SIGTERM then must
+    # not wait for the backlog: the queued frames are left (and said so), the learned map is
+    # snapshot, exit 0 within 2 s, and no traceback from a worker still publishing.
+    import numpy as np
+
+    from laced.client import track_frame
+
+    d = Daemon(tmp_path, "--learn")
+    try:
+        pub = d.session.declare_publisher(d.keys.tracks("crowd"))
+        assert wait_until(lambda: pub.matching_status.matching)
+        rng, t0 = np.random.default_rng(0), time.time()
+        for k in range(30):  # persons predictable from the 11th frame on (1 s of track)
+            xy = np.c_[-12.5 + rng.standard_normal(1000), 2.5 + 5 * rng.standard_normal(1000)] + 0.1 * k
+            pub.put(msgspec.json.encode(track_frame(np.arange(1000), xy, t0 + 0.1 * k)), encoding="application/json")
+        time.sleep(0.2)
+        code, took = d.terminate(signal.SIGTERM)
+    finally:
+        d.close()
+    text = d.log_path.read_text()
+    assert code == 0 and took < 2.0, (code, took)
+    assert "queued frames left unprocessed at shutdown" in text
+    assert "worker still busy" not in text and "Traceback" not in text, text
+    (snap,) = d.state_dir.glob("snapshot-*.lace")
+    assert mapfile.load(snap).version_ > 1
+
+
+def test_replay_publish_drives_a_live_daemon_and_says_when_nothing_listens(tmp_path):
+    from laced.framing import write_track_log
+
+    frames = walker_frames(seed=23, n_persons=6, duration_s=10)
+    log_file = tmp_path / "tracks.mcap"
+    write_track_log(frames, log_file)
+    elsewhere = tmp_path / "elsewhere.toml"
+    elsewhere.write_text('site = "elsewhere"\n')
+    d = Daemon(tmp_path, "--no-learn", *SETTINGS)
+    try:
+        def publish(*extra: str) -> subprocess.CompletedProcess:
+            return subprocess.run(laced_command("replay", str(log_file), "--publish", "--speed", "20", "--connect",
+                                                d.endpoint, *extra), capture_output=True, text=True, timeout=60)
+
+        r = publish()
+        assert r.returncode == 0 and f"published {len(frames)} frames to {d.endpoint}" in r.stdout, r.stderr
+        assert wait_until(lambda: d.status().frames_accepted == len(frames))
+        assert d.status().predictions_out > len(frames) // 2 and "nothing subscribes" not in r.stderr
+        r = publish("--config", str(elsewhere))  # no daemon serves that site: say so
+        assert r.returncode == 0 and "nothing subscribes to laced/elsewhere/tracks/**" in r.stderr, r.stderr
+        assert d.status().frames_in == len(frames)
+    finally:
+        d.close()

@@ -90,6 +90,20 @@ def test_rejection_log_once_per_reason_per_interval(caplog):
     assert rl.counts == {"malformed": 5, "wrong_type": 1} and rl.last == "malformed: k: payload: later"
 
 
+def test_a_huge_value_is_quoted_in_a_bounded_log_line_and_status(caplog):
+    # a tracker's 900 kB frame_id (or unknown field name, or key) must not become a 900 kB log
+    # line, nor make every status reply that long
+    payload = msgspec.json.encode({"stamp_s": NOW, "frame_id": "f" * 900_000, "persons": []})
+    r = admit(Intake(Keys(), Limits()), payload)
+    assert (r.reason, r.field) == ("out_of_range", "$.frame_id")
+    rl = RejectionLog(60.0)
+    with caplog.at_level(logging.WARNING, logger="laced.intake"):
+        rl.add(r.reason, r.detail(KEY))
+    (line,) = [rec.getMessage() for rec in caplog.records]
+    assert line.startswith(f"rejected (out_of_range) {KEY}: $.frame_id: 'fff") and line.endswith(" characters)")
+    assert len(line) < 500 and len(rl.last) < 500
+
+
 @pytest.mark.parametrize("payload, reason, field", [
     (b'{"stamp_s": 1.7e9, "persons": [{"id": 1, "x_m": NaN, "y_m": 0}]}', "non_finite", "$.persons[0].x_m"),
     (b'{"stamp_s": 1.7e9, "persons": [{"id": 1, "x_m": 0, "y_m": -Infinity}]}', "non_finite", "$.persons[0].y_m"),
@@ -97,12 +111,23 @@ def test_rejection_log_once_per_reason_per_interval(caplog):
     (b'{"stamp_s": 1.7e9, "persons": {}}', "wrong_type", "$.persons"),
     (b'{"stamp_s": -1, "persons": []}', "out_of_range", "$.stamp_s"),
     (b'{"stamp_s": 1.7e9, "persons": [{"id": "", "x_m": 0, "y_m": 0}]}', "out_of_range", "$.persons[0].id"),
+    (b'{"stamp_s": 1.7e9, "persons": [{"id": 1%s, "x_m": 0, "y_m": 0}]}' % (b"0" * 128), "out_of_range", "$.persons[0].id"),
+    (b'{"stamp_s": 1.7e9, "persons": [{"id": 1%s, "x_m": 0, "y_m": 0}]}' % (b"0" * 5000), "out_of_range", "$.persons[0].id"),
+    (msgspec.msgpack.encode({"stamp_s": float("inf"), "persons": []}), "non_finite", "$.stamp_s"),
     (b'[1, 2', "malformed", "payload"),
     (b'', "malformed", "payload"),
 ])
 def test_decode_errors_get_a_reason_and_the_field(payload, reason, field):
-    r = admit(Intake(Keys(), Limits()), payload)
+    encoding = "application/json" if payload[:1] in (b"{", b"[", b"") else "application/msgpack"
+    r = admit(Intake(Keys(), Limits()), payload, encoding=encoding)
     assert (r.reason, r.field) == (reason, field), r
+
+
+def test_an_integer_id_is_bounded_as_its_string_is():
+    ok = admit(Intake(Keys(), Limits()), b'{"stamp_s": 1.7e9, "persons": [{"id": 1%s, "x_m": 0, "y_m": 0}]}' % (b"0" * 127))
+    source, f = ok
+    # what the recorder writes decodes again as a TrackFrame
+    assert msgspec.json.decode(msgspec.json.encode(f), type=type(f)) == f and len(f.persons[0].id) == 128
 
 
 def test_every_reason_is_in_the_deploy_readme():
