@@ -56,6 +56,10 @@ class Limits(Section):
     max_stamp_age_s: Annotated[Union[Annotated[float, msgspec.Meta(gt=0)], None], _f(
         "frames stamped more than this behind this host's clock are rejected (s); unset: no limit, "
         "so recorded logs can be replayed")] = None
+    restart_after_s: Annotated[float, _f(
+        "a source whose frames are all stamped before its previous accepted one for this long (s, "
+        "this host's clock) is taken as restarted (a tracker restarted, a log replayed again, a "
+        "clock stepped back): its persons are forgotten and its new times accepted", gt=0)] = 2.0
     source_idle_s: Annotated[float, _f(
         "a source silent this long (s, this host's clock) is forgotten: its persons and its place "
         "among max_sources are freed", gt=0)] = 60.0

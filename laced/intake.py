@@ -4,7 +4,8 @@ The checks run cheapest first, so a flood of junk costs little: the key (one sou
 ``{prefix}/{site}/tracks/``), the payload size, the number of sources, the source's frame rate,
 the payload's encoding, decoding into a `TrackFrame` (schema, types, ranges, finite numbers),
 the persons per frame and the stamp (after the source's last one, within a window around this
-host's clock). A frame that fails one is dropped with a `Rejection`: a reason (the keys of
+host's clock; a source that stays behind its own last stamp for ``limits.restart_after_s`` is
+taken as restarted and starts over). A frame that fails one is dropped with a `Rejection`: a reason (the keys of
 `REASONS`), the field and a message. `RejectionLog` counts them by reason and logs each reason
 at most once per interval. Persons the buffers refuse inside an accepted frame are counted there
 too, under ``person_<reason>``.
@@ -23,7 +24,7 @@ import re
 import time
 from collections import Counter
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgspec
 
@@ -51,7 +52,7 @@ REASONS = {
     "too_many_persons": "more persons in one frame than limits.max_persons_per_frame",
     "stamp_too_old": "stamped before limits.min_stamp_s, or more than limits.max_stamp_age_s behind this host's clock",
     "stamp_in_future": "stamped more than limits.max_stamp_ahead_s ahead of this host's clock",
-    "out_of_order": "stamped at or before the previous accepted frame of its source",
+    "out_of_order": "stamped at or before the previous accepted frame of its source (for limits.restart_after_s at most: then it starts over)",
     "internal_error": "the frame made the worker fail (a bug: the log has the traceback)",
 }
 PERSON_REASONS = {
@@ -87,10 +88,21 @@ class _Source:
     refilled_s: float
     last_stamp_s: float = -math.inf
     last_seen_s: float = 0.0
+    behind_since_s: float | None = None  # first of the frames behind last_stamp_s since the last accepted one
+
+
+class Admitted(NamedTuple):
+    """An accepted frame of ``source``; ``restarted``: the source went back in time (its frames
+    have been stamped before its previous one for ``limits.restart_after_s``) and this frame
+    starts its new timeline, so what was tracked of it before must be forgotten first."""
+
+    source: str
+    frame: TrackFrame
+    restarted: bool = False
 
 
 class Intake:
-    """Admits track frames for one daemon: ``admit`` returns ``(source, frame)`` or a Rejection.
+    """Admits track frames for one daemon: ``admit`` returns an Admitted frame or a Rejection.
 
     Times: ``now_s`` is this host's unix time (stamp window), ``mono_s`` a monotonic clock
     (rates, idleness). Not thread-safe: the worker owns it.
@@ -110,7 +122,7 @@ class Intake:
         return list(self._sources)
 
     def admit(self, key: str, payload: bytes | None, size: int, encoding: str, now_s: float,
-              mono_s: float) -> tuple[str, TrackFrame] | Rejection:
+              mono_s: float) -> Admitted | Rejection:
         """``payload`` None means it was over the size limit (``size`` bytes) and not kept."""
         lim = self.limits
         try:
@@ -155,10 +167,18 @@ class Intake:
         if stamp > now_s + lim.max_stamp_ahead_s:
             return Rejection("stamp_in_future", "$.stamp_s",
                              f"{stamp!r} is {stamp - now_s:.0f} s ahead of this host's clock (limits.max_stamp_ahead_s {lim.max_stamp_ahead_s:g})")
-        if stamp <= state.last_stamp_s:
-            return Rejection("out_of_order", "$.stamp_s", f"{stamp!r} is not after the source's previous frame {state.last_stamp_s!r}")
+        restarted = stamp <= state.last_stamp_s
+        if restarted:
+            # One frame out of order is dropped; a source that stays behind its own past has
+            # restarted (or its clock stepped back), and would otherwise be refused until its new
+            # times pass the old ones: up to max_stamp_ahead_s after one frame stamped ahead.
+            if state.behind_since_s is None:
+                state.behind_since_s = mono_s
+            if mono_s - state.behind_since_s < lim.restart_after_s:
+                return Rejection("out_of_order", "$.stamp_s", f"{stamp!r} is not after the source's previous frame {state.last_stamp_s!r}")
+        state.behind_since_s = None
         state.last_stamp_s = stamp
-        return source, frame
+        return Admitted(source, frame, restarted)
 
     def forget_idle(self, mono_s: float) -> list[str]:
         """Forget the sources silent for ``limits.source_idle_s``; their names."""

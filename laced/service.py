@@ -383,7 +383,11 @@ class Service:
         admitted = self.intake.admit(item.key, item.payload, item.size, item.encoding, time.time(), item.t_recv)
         if isinstance(admitted, Rejection):
             return self._reject(item.key, admitted)
-        source, frame = admitted
+        source, frame, restarted = admitted
+        if restarted:
+            log.warning("source %s went back in time (frames stamped before its previous one for %g s): taken as "
+                        "restarted, its %d persons forgotten", source, self.config.limits.restart_after_s,
+                        self.pipeline.forget_source(source))
         index = self.counts["frames_processed"]
         self.counts["frames_processed"] += 1
         out = self.pipeline.process(source, frame, index)

@@ -204,6 +204,34 @@ def test_tracker_and_router_restarts_are_ridden_out_without_a_restart_of_the_dae
             d.close()
 
 
+def test_a_tracker_that_goes_back_in_time_is_taken_as_restarted_after_restart_after_s(tmp_path):
+    # The same log published twice (or a tracker restarted with its clock behind): the second
+    # pass is behind the first's last stamp, refused for limits.restart_after_s, then served.
+    d = Daemon(tmp_path, "--no-learn", *SETTINGS, "--set", "limits.restart_after_s=1.0")
+    try:
+        frames = walker_frames(seed=5, n_persons=8, duration_s=12)
+        preds = Predictions(d.session, d.keys.predictions("cam"))
+        first = Feeder(d, frames, pause_s=0.005)
+        assert wait_until(lambda: len(first.sent) == len(frames))
+        assert wait_until(lambda: d.status().frames_accepted == len(frames)), d.log_text()
+        while not preds.got.empty():
+            preds.got.get()
+        again = Feeder(d, frames, pause_s=0.02)
+        t0 = time.monotonic()
+        got = preds.got.get(timeout=10)
+        assert wait_until(lambda: len(again.sent) == len(frames))
+        # The first prediction after the jump back: of a frame behind the first pass's end, once
+        # the second pass has been behind for the 1 s.
+        assert got[1] < frames[-1].stamp_s and 0.8 < got[0] - t0 < 5.0, (got, t0)
+        done = lambda: (st := d.status()).frames_accepted + st.rejected.get("out_of_order", 0) == 2 * len(frames)
+        assert wait_until(done), d.status()
+        status = d.status()
+        assert 20 <= status.rejected["out_of_order"] <= 90 and set(status.rejected) == {"out_of_order"}, status
+        assert status.persons_tracked <= 8
+        assert "source cam went back in time (frames stamped before its previous one for 1 s): taken as restarted, its" in d.log_text()
+    finally:
+        d.close()
+
 def rec_settings(retry_s: float = 0.3) -> tuple[str, ...]:
     return ("--no-learn", *SETTINGS, "--set", f"record.retry_s={retry_s}", "--set", "record.flush_interval_s=0.1",
             "--set", "record.chunk_bytes=4096")

@@ -47,12 +47,26 @@ def test_stamp_window_around_the_host_clock():
     assert admit(intake, frame(NOW - 61)).reason == "stamp_too_old"
     assert admit(intake, frame(NOW + 11)).reason == "stamp_in_future"
     assert admit(intake, frame(5e8)).reason == "stamp_too_old"  # before limits.min_stamp_s
-    source, f = admit(intake, frame(NOW - 59))
-    assert source == "cam" and f.stamp_s == NOW - 59
+    source, f, restarted = admit(intake, frame(NOW - 59))
+    assert source == "cam" and f.stamp_s == NOW - 59 and not restarted
     assert admit(intake, frame(NOW - 59)).reason == "out_of_order"
     # the default: no age limit, so recorded logs replay
     assert not isinstance(admit(Intake(Keys(), Limits()), frame(1.35e9)), Rejection)
 
+
+def test_a_source_that_stays_behind_its_past_starts_over():
+    intake = Intake(Keys(), Limits(restart_after_s=2.0))
+    assert admit(intake, frame(NOW), t=0.0).restarted is False
+    # One frame out of order among good ones is dropped and changes nothing.
+    assert admit(intake, frame(NOW - 5), t=0.1).reason == "out_of_order"
+    assert admit(intake, frame(NOW + 0.2), t=0.2).restarted is False
+    assert admit(intake, frame(NOW - 5), t=3.0).reason == "out_of_order"  # 2.8 s later: a new episode
+    # A tracker restarted (or a log replayed again): refused for restart_after_s, then accepted.
+    late = [admit(intake, frame(NOW - 100 + k * 0.125), t=3.0 + k * 0.125) for k in range(1, 21)]
+    refused = [isinstance(r, Rejection) for r in late]
+    assert refused == [True] * 15 + [False] * 5  # 2 s from t = 3.0, the first frame behind
+    assert [r.restarted for r in late[15:]] == [True] + [False] * 4
+    assert late[-1].frame.stamp_s == NOW - 100 + 2.5
 
 def test_oversized_payloads_are_rejected_without_being_read():
     intake = Intake(Keys(), Limits(max_payload_bytes=1000))
@@ -125,7 +139,7 @@ def test_decode_errors_get_a_reason_and_the_field(payload, reason, field):
 
 def test_an_integer_id_is_bounded_as_its_string_is():
     ok = admit(Intake(Keys(), Limits()), b'{"stamp_s": 1.7e9, "persons": [{"id": 1%s, "x_m": 0, "y_m": 0}]}' % (b"0" * 127))
-    source, f = ok
+    source, f, _ = ok
     # what the recorder writes decodes again as a TrackFrame
     assert msgspec.json.decode(msgspec.json.encode(f), type=type(f)) == f and len(f.persons[0].id) == 128
 
