@@ -70,7 +70,7 @@ class Limits(Section):
 class PredictSettings(Section):
     method: Annotated[str, _f("prediction method from the registry (laced.methods): lace, cvm, cliff, ...")] = "lace"
     preset: Annotated[str, _f("method settings preset (laced.methods.PRESETS): default or paper")] = "default"
-    horizon_s: Annotated[float, _f("prediction horizon (s); rounded to steps of the map's dt", gt=0)] = 20.0
+    horizon_s: Annotated[float, _f("prediction horizon (s, at most 600); rounded to steps of the map's dt", gt=0, le=600)] = 20.0
     obs_steps: Annotated[int, _f("observed velocities O_p before the current position", ge=1, le=50)] = 3
     samples: Annotated[int, _f("sampled trajectories per person (published; top-k)", ge=1, le=100)] = 5
     select_samples: Annotated[int, _f(
@@ -97,7 +97,7 @@ class LearnSettings(Section):
 class SnapshotSettings(Section):
     state_dir: Annotated[Union[str, None], _f(
         "folder of map snapshots; the newest valid one is loaded at start, over --map")] = None
-    interval_s: Annotated[float, _f("seconds between snapshots (and one at shutdown)", gt=0)] = 300.0
+    interval_s: Annotated[float, _f("seconds between snapshots (and one at shutdown); skipped while the map is unchanged", gt=0)] = 300.0
     keep: Annotated[int, _f("snapshots kept in state_dir", ge=1)] = 3
 
 

@@ -52,6 +52,7 @@ from laced.shutdown import stop_on_signals
 log = logging.getLogger(__name__)
 
 SNAPSHOT_GLOB = "snapshot-*.lace"
+SNAPSHOT_SOURCE = "snapshot "  # how map_source begins when the map came from the state dir
 _SNAPSHOT_STAMP = re.compile(r"^snapshot-(\d{15})-v\d+\.lace$")
 GIL_SWITCH_S = 0.0005
 # The worker runs the cyclic collector itself, between frames (see Service.start).
@@ -101,7 +102,7 @@ def load_serving_maps(config: Config) -> tuple[dict[str, Any], str]:
                 log.warning("skipping snapshot: %s", exc)
                 continue
             maps[snap.kind] = snap
-            source = f"snapshot {path}"
+            source = f"{SNAPSHOT_SOURCE}{path}"
             break
     return maps, source
 
@@ -174,6 +175,9 @@ class Service:
         self.last_snapshot: str | None = None
         self.snapshot_error: str | None = None
         self.snapshots_written = 0
+        # The map version the state dir holds (loaded from it, or written last): unchanged, the
+        # next snapshot would be a copy (a frozen map every interval, megabytes of wear each).
+        self._saved_version: int | None = None
         self.snapshot_errors = 0
         self._snapshot_thread: threading.Thread | None = None
         ping = self.notifier.watchdog_interval_s
@@ -201,6 +205,8 @@ class Service:
         self.maps, self.map_source = load_serving_maps(cfg)
         self.pipeline = Pipeline(self.maps, cfg)
         self.model = self.maps.get("lace") or next(iter(self.maps.values()))
+        if self.map_source.startswith(SNAPSHOT_SOURCE):
+            self._saved_version = int(self.model.version_)
         log.info(
             "loaded %s: %s map v%d, %d clusters", self.map_source, self.model.kind,
             int(getattr(self.model, "version_", 0)), int(getattr(self.model, "n_clusters_", 0)),
@@ -450,6 +456,8 @@ class Service:
         model = self.maps.get("lace")
         if not state or model is None or not getattr(model, "has_running_sums_", False):
             return
+        if int(model.version_) == self._saved_version:
+            return
         busy = self._snapshot_thread is not None and self._snapshot_thread.is_alive()
         if busy and not final:
             log.warning("the previous snapshot is still being written; skipping this one")
@@ -474,6 +482,7 @@ class Service:
             log.error("snapshot failed (%d so far): %s", self.snapshot_errors, self.snapshot_error)
             return
         self.snapshot_error = None
+        self._saved_version = version
         self.last_snapshot = str(path)
         self.snapshots_written += 1
         others = sorted((p for p in state.glob(SNAPSHOT_GLOB) if p != path), reverse=True)

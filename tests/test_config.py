@@ -37,6 +37,9 @@ def test_printed_toml_reads_back_to_the_same_config():
         ({"limits.nonsense": 1}, "unknown field `nonsense`"),
         ({"site": "a/b"}, "one Zenoh key chunk"),
         ({"zenoh.mode": "satellite"}, "$.zenoh.mode"),
+        # every frame would otherwise fail, allocating the roll-out
+        ({"predict.horizon_s": 1e9}, "<= 600.0 - at `$.predict.horizon_s`"),
+        ({"limits.restart_after_s": 0}, "$.limits.restart_after_s"),
     ],
 )
 def test_bad_settings_name_the_field(overrides, message):

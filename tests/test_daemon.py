@@ -117,6 +117,29 @@ def test_sigterm_leaves_a_readable_mcap_and_a_loadable_snapshot(served):
     assert "snapshot" in d.log_text() and "stopped" in d.log_text()
 
 
+def test_a_frozen_map_is_snapshot_once_not_every_interval(tmp_path):
+    # The state dir then holds it; a copy every interval would only wear the disk.
+    fast = ("--no-learn", *SETTINGS, "--set", "snapshot.interval_s=0.2")
+    d = Daemon(tmp_path, *fast)
+    try:
+        assert wait_until(lambda: d.status().snapshots_written == 1), d.log_text()
+        time.sleep(1.0)  # five more intervals
+        assert d.status().snapshots_written == 1
+        assert d.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        d.close()
+    (snap,) = d.state_dir.glob("snapshot-*.lace")
+    again = Daemon(tmp_path, *fast)  # the same state dir: its snapshot is what it loads
+    try:
+        status = again.status()
+        assert status.map_source == f"snapshot {snap}" and status.last_snapshot is None
+        time.sleep(1.0)
+        assert again.status().snapshots_written == 0
+        assert again.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        again.close()
+    assert list(d.state_dir.glob("snapshot-*.lace")) == [snap]
+
 def test_replay_reproduces_the_published_predictions(served):
     d = served["d"]
     (rec,) = d.recordings()

@@ -232,8 +232,8 @@ def test_a_tracker_that_goes_back_in_time_is_taken_as_restarted_after_restart_af
     finally:
         d.close()
 
-def rec_settings(retry_s: float = 0.3) -> tuple[str, ...]:
-    return ("--no-learn", *SETTINGS, "--set", f"record.retry_s={retry_s}", "--set", "record.flush_interval_s=0.1",
+def rec_settings(retry_s: float = 0.3, learn: bool = False) -> tuple[str, ...]:
+    return (*(LEARN if learn else ("--no-learn",)), *SETTINGS, "--set", f"record.retry_s={retry_s}", "--set", "record.flush_interval_s=0.1",
             "--set", "record.chunk_bytes=4096")
 
 
@@ -290,8 +290,9 @@ def test_recording_folder_read_only_from_the_start_leaves_serving_alone(tmp_path
 
 
 def test_recording_and_state_folders_made_unwritable_mid_run_then_writable_again(tmp_path):
-    # chattr +i: even root cannot write the open file or create the next one (or a snapshot)
-    d = Daemon(tmp_path, *rec_settings(), "--snapshot-interval", "0.3")
+    # chattr +i: even root cannot write the open file or create the next one (or a snapshot;
+    # learning, so that every interval has a new map to write)
+    d = Daemon(tmp_path, *rec_settings(learn=True), "--snapshot-interval", "0.3")
     try:
         frames = walker_frames(seed=14, n_persons=8, duration_s=40)
         serving_on(d, frames[:100])
