@@ -390,8 +390,8 @@ def serve(
     record: Annotated[Optional[Path], typer.Option(help="Record MCAP files into this folder.")] = None,
     learn: Annotated[Optional[bool], typer.Option("--learn/--no-learn", help="Refine the map online (default on).")] = None,
     method: Annotated[Optional[str], typer.Option(help="Prediction method (default lace).")] = None,
-    horizon: Annotated[Optional[float], typer.Option(help="Prediction horizon in seconds (default 20).")] = None,
-    track_timeout: Annotated[Optional[float], typer.Option(help="Forget persons unseen for this long, s (default 3).")] = None,
+    horizon: Annotated[Optional[float], typer.Option(help="Prediction horizon in seconds (default 20, at most 600).")] = None,
+    track_timeout: Annotated[Optional[float], typer.Option(help="Forget persons unseen for this long, s of their source's stamps (default 3); a source that goes silent altogether is forgotten after limits.source_idle_s (60 s).")] = None,
     max_persons: Annotated[Optional[int], typer.Option(help="Persons tracked at once at most (default 2000).")] = None,
     assignments: SetOpt = None,
 ) -> None:
