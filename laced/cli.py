@@ -352,7 +352,6 @@ def _setup_logging(level: str) -> None:
 
 def _effective_config(config_file: Optional[Path], assignments: Optional[list[str]], named: dict):
     from laced.config import load_config, parse_assignment
-
     from laced.methods import parse_methods, preset
 
     overrides = dict(parse_assignment(a) for a in assignments or [])

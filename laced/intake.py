@@ -5,10 +5,10 @@ The checks run cheapest first, so a flood of junk costs little: the key (one sou
 the payload's encoding, decoding into a `TrackFrame` (schema, types, ranges, finite numbers),
 the persons per frame and the stamp (after the source's last one, within a window around this
 host's clock; a source that stays behind its own last stamp for ``limits.restart_after_s`` is
-taken as restarted and starts over). A frame that fails one is dropped with a `Rejection`: a reason (the keys of
-`REASONS`), the field and a message. `RejectionLog` counts them by reason and logs each reason
-at most once per interval. Persons the buffers refuse inside an accepted frame are counted there
-too, under ``person_<reason>``.
+taken as restarted and starts over). A frame that fails one is dropped with a `Rejection`: a
+reason (the keys of `REASONS`), the field and a message. `RejectionLog` counts them by reason
+and logs each reason at most once per interval. Persons the buffers refuse inside an accepted
+frame are counted there too, under ``person_<reason>``.
 
 Per-source state (rate tokens, last stamp) is bounded by ``limits.max_sources``; a source silent
 for ``limits.source_idle_s`` is forgotten (`Intake.forget_idle`), so a tracker that went away
@@ -88,7 +88,7 @@ class _Source:
     refilled_s: float
     last_stamp_s: float = -math.inf
     last_seen_s: float = 0.0
-    behind_since_s: float | None = None  # first of the frames behind last_stamp_s since the last accepted one
+    behind_since_s: float | None = None  # since when its frames have all been behind last_stamp_s
 
 
 class Admitted(NamedTuple):

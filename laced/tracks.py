@@ -172,4 +172,3 @@ def gap_hint(tracks: Tracks, max_gap_s: float) -> str:
         return ""
     return (f"; the tracks are sampled every {float(np.median(dt)):g} s (median), longer than the "
             f"largest gap kept within a track, max_gap_s = {max_gap_s:g}")
-
