@@ -164,6 +164,10 @@ class Service:
         # A SimpleQueue hands an item to the waiting worker in half the time of queue.Queue; it is
         # unbounded, so the callbacks bound it themselves (check and put under one lock).
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        # Every query is in the inbox too (it wakes an idle worker) but is answered from here,
+        # before the next frame: under a backlog of frames, status is what an operator asks for,
+        # and behind a few hundred heavy frames it would time out.
+        self._queries: deque[_Query] = deque()
         self._stop = threading.Event()
         self._lock = threading.Lock()  # guards the counters the Zenoh threads touch
         self._in = Counter()  # frames_in, frames_dropped, queries_dropped
@@ -329,7 +333,14 @@ class Service:
             if self._inbox.qsize() >= limit:
                 self._in[dropped] += 1
                 return
+            if isinstance(item, _Query):
+                self._queries.append(item)
             self._inbox.put(item)
+
+    def _answer_queries(self) -> None:
+        """Every query waiting, whatever frames came before it (its inbox entry then finds none)."""
+        while self._queries:
+            self._answer(self._queries.popleft())
 
     # ------------------------------------------------------------------ worker
     def _work(self) -> None:
@@ -349,10 +360,9 @@ class Service:
                 self.counts["frames_left_at_stop"] += 1
                 continue
             try:
+                self._answer_queries()
                 if isinstance(item, _Frame):
                     self._handle_frame(item)
-                elif isinstance(item, _Query):
-                    self._answer(item)
                 now = time.monotonic()
                 if now >= self._next_snapshot:
                     self._snapshot()

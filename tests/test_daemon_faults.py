@@ -412,6 +412,29 @@ def test_sigterm_with_a_backlog_of_frames_still_writes_the_final_snapshot_in_tim
     assert mapfile.load(snap).version_ > 1
 
 
+def test_status_is_answered_ahead_of_a_backlog_of_frames(tmp_path):
+    # Under overload is when an operator asks: the query must not wait behind queued frames.
+    import numpy as np
+
+    from laced.client import track_frame
+
+    d = Daemon(tmp_path, "--no-learn")
+    try:
+        pub = d.session.declare_publisher(d.keys.tracks("crowd"))
+        assert wait_until(lambda: pub.matching_status.matching)
+        rng, t0, n = np.random.default_rng(0), time.time(), 80
+        for k in range(n):
+            xy = np.c_[-12.5 + rng.standard_normal(1000), 2.5 + 5 * rng.standard_normal(1000)] + 0.1 * k
+            pub.put(msgspec.json.encode(track_frame(np.arange(1000), xy, t0 + 0.1 * k)), encoding="application/json")
+        # (a query can overtake the last frames on their way: asked until all are in)
+        seen = []
+        assert wait_until(lambda: seen.append(d.status()) or seen[-1].frames_in == n, 5), seen[-1:]
+        during = seen[-1]
+        assert during.frames_dropped == 0 and during.frames_accepted < n / 2, during  # most still queued
+        assert wait_until(lambda: d.status().frames_accepted == n, 60)
+    finally:
+        d.close()
+
 def test_replay_publish_drives_a_live_daemon_and_says_when_nothing_listens(tmp_path):
     from laced.framing import write_track_log
 
