@@ -340,7 +340,16 @@ class Service:
     def _answer_queries(self) -> None:
         """Every query waiting, whatever frames came before it (its inbox entry then finds none)."""
         while self._queries:
-            self._answer(self._queries.popleft())
+            item = self._queries.popleft()
+            try:
+                self._answer(item)
+            except Exception:
+                if self._closing:
+                    raise
+                # Counted and logged as the worker's other failures, and the frame at hand still
+                # goes through.
+                if self.rejections.add("internal_error", f"{item.kind} query: see the traceback"):
+                    log.exception("worker error")
 
     # ------------------------------------------------------------------ worker
     def _work(self) -> None:

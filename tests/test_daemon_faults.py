@@ -11,6 +11,7 @@ import time
 
 import msgspec
 import pytest
+import zenoh
 from typer.testing import CliRunner
 
 from laced import mapfile
@@ -420,7 +421,8 @@ def test_status_is_answered_ahead_of_a_backlog_of_frames(tmp_path):
 
     d = Daemon(tmp_path, "--no-learn")
     try:
-        pub = d.session.declare_publisher(d.keys.tracks("crowd"))
+        # BLOCK: Zenoh drops puts that find its queue full (its default), and this fills it
+        pub = d.session.declare_publisher(d.keys.tracks("crowd"), congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_until(lambda: pub.matching_status.matching)
         rng, t0, n = np.random.default_rng(0), time.time(), 80
         for k in range(n):
