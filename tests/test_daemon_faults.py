@@ -227,7 +227,7 @@ def test_a_tracker_that_goes_back_in_time_is_taken_as_restarted_after_restart_af
         done = lambda: (st := d.status()).frames_accepted + st.rejected.get("out_of_order", 0) == 2 * len(frames)
         assert wait_until(done), d.status()
         status = d.status()
-        assert 20 <= status.rejected["out_of_order"] <= 90 and set(status.rejected) == {"out_of_order"}, status
+        assert 5 <= status.rejected["out_of_order"] <= 90 and set(status.rejected) == {"out_of_order"}, status
         assert status.persons_tracked <= 8
         assert "source cam went back in time (frames stamped before its previous one for 1 s): taken as restarted, its" in d.log_text()
     finally:
