@@ -167,8 +167,8 @@ class Intake:
         if stamp > now_s + lim.max_stamp_ahead_s:
             return Rejection("stamp_in_future", "$.stamp_s",
                              f"{stamp!r} is {stamp - now_s:.0f} s ahead of this host's clock (limits.max_stamp_ahead_s {lim.max_stamp_ahead_s:g})")
-        restarted = stamp <= state.last_stamp_s
-        if restarted:
+        behind = stamp <= state.last_stamp_s
+        if behind:
             # One frame out of order is dropped; a source that stays behind its own past has
             # restarted (or its clock stepped back), and would otherwise be refused until its new
             # times pass the old ones: up to max_stamp_ahead_s after one frame stamped ahead.
@@ -178,7 +178,7 @@ class Intake:
                 return Rejection("out_of_order", "$.stamp_s", f"{stamp!r} is not after the source's previous frame {state.last_stamp_s!r}")
         state.behind_since_s = None
         state.last_stamp_s = stamp
-        return Admitted(source, frame, restarted)
+        return Admitted(source, frame, restarted=behind)
 
     def forget_idle(self, mono_s: float) -> list[str]:
         """Forget the sources silent for ``limits.source_idle_s``; their names."""

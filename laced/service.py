@@ -346,10 +346,13 @@ class Service:
             except Exception:
                 if self._closing:
                     raise
-                # Counted and logged as the worker's other failures, and the frame at hand still
-                # goes through.
-                if self.rejections.add("internal_error", f"{item.kind} query: see the traceback"):
-                    log.exception("worker error")
+                self._worker_failed(f"{item.kind} query")  # and the frame at hand still goes through
+
+    def _worker_failed(self, what: str) -> None:
+        """Count a failure of the worker's work on ``what`` (with the exception being handled);
+        its traceback is logged once per interval."""
+        if self.rejections.add("internal_error", f"{what}: see the traceback"):
+            log.exception("worker error")
 
     # ------------------------------------------------------------------ worker
     def _work(self) -> None:
@@ -389,8 +392,7 @@ class Service:
             except Exception:
                 if self._closing:  # the session is closing under a frame that overran the stop timeout
                     return
-                if self.rejections.add("internal_error", f"{getattr(item, 'key', 'query')}: see the traceback"):
-                    log.exception("worker error")
+                self._worker_failed(getattr(item, "key", "query"))
             # The pings come from here, after the work: a frame or a query that hangs stops
             # them, and systemd restarts the daemon.
             now = time.monotonic()

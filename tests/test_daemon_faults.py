@@ -10,12 +10,14 @@ import threading
 import time
 
 import msgspec
+import numpy as np
 import pytest
 import zenoh
 from typer.testing import CliRunner
 
 from laced import mapfile
 from laced.cli import app
+from laced.client import track_frame
 from laced.messages import PredictionFrame, TrackFrame
 from laced.replay import ReplayLog
 from tests.daemon_proc import Daemon, seed_snapshots, wait_until
@@ -385,22 +387,24 @@ def test_a_signal_while_a_client_waits_for_its_router_exits_0_at_once(tmp_path, 
     assert not list((tmp_path / "rec").glob("*.mcap"))
 
 
+def put_crowd(d: Daemon, n_frames: int) -> None:
+    """Frames of 1000 persons at 10 Hz of data time, put at once: faster than the worker predicts
+    them, so they queue up (persons predictable from the 11th frame on, 1 s of track). BLOCK:
+    Zenoh's default drops puts that find its queue full, and this fills it."""
+    pub = d.session.declare_publisher(d.keys.tracks("crowd"), congestion_control=zenoh.CongestionControl.BLOCK)
+    assert wait_until(lambda: pub.matching_status.matching)
+    rng, t0 = np.random.default_rng(0), time.time()
+    for k in range(n_frames):
+        xy = np.c_[-12.5 + rng.standard_normal(1000), 2.5 + 5 * rng.standard_normal(1000)] + 0.1 * k
+        pub.put(msgspec.json.encode(track_frame(np.arange(1000), xy, t0 + 0.1 * k)), encoding="application/json")
+
+
 def test_sigterm_with_a_backlog_of_frames_still_writes_the_final_snapshot_in_time(tmp_path):
-    # Frames of 1000 persons queue up faster than the worker predicts them; SIGTERM then must
-    # not wait for the backlog: the queued frames are left (and said so), the learned map is
-    # snapshot, exit 0 within 2 s, and no traceback from a worker still publishing.
-    import numpy as np
-
-    from laced.client import track_frame
-
+    # SIGTERM with a backlog must not wait for it: the queued frames are left (and said so), the
+    # learned map is snapshot, exit 0 within 2 s, and no traceback from a worker still publishing.
     d = Daemon(tmp_path, "--learn")
     try:
-        pub = d.session.declare_publisher(d.keys.tracks("crowd"))
-        assert wait_until(lambda: pub.matching_status.matching)
-        rng, t0 = np.random.default_rng(0), time.time()
-        for k in range(30):  # persons predictable from the 11th frame on (1 s of track)
-            xy = np.c_[-12.5 + rng.standard_normal(1000), 2.5 + 5 * rng.standard_normal(1000)] + 0.1 * k
-            pub.put(msgspec.json.encode(track_frame(np.arange(1000), xy, t0 + 0.1 * k)), encoding="application/json")
+        put_crowd(d, 30)
         time.sleep(0.2)
         code, took = d.terminate(signal.SIGTERM)
     finally:
@@ -415,19 +419,10 @@ def test_sigterm_with_a_backlog_of_frames_still_writes_the_final_snapshot_in_tim
 
 def test_status_is_answered_ahead_of_a_backlog_of_frames(tmp_path):
     # Under overload is when an operator asks: the query must not wait behind queued frames.
-    import numpy as np
-
-    from laced.client import track_frame
-
     d = Daemon(tmp_path, "--no-learn")
     try:
-        # BLOCK: Zenoh drops puts that find its queue full (its default), and this fills it
-        pub = d.session.declare_publisher(d.keys.tracks("crowd"), congestion_control=zenoh.CongestionControl.BLOCK)
-        assert wait_until(lambda: pub.matching_status.matching)
-        rng, t0, n = np.random.default_rng(0), time.time(), 80
-        for k in range(n):
-            xy = np.c_[-12.5 + rng.standard_normal(1000), 2.5 + 5 * rng.standard_normal(1000)] + 0.1 * k
-            pub.put(msgspec.json.encode(track_frame(np.arange(1000), xy, t0 + 0.1 * k)), encoding="application/json")
+        n = 80
+        put_crowd(d, n)
         # (a query can overtake the last frames on their way: asked until all are in)
         seen = []
         assert wait_until(lambda: seen.append(d.status()) or seen[-1].frames_in == n, 5), seen[-1:]
@@ -436,6 +431,7 @@ def test_status_is_answered_ahead_of_a_backlog_of_frames(tmp_path):
         assert wait_until(lambda: d.status().frames_accepted == n, 60)
     finally:
         d.close()
+
 
 def test_replay_publish_drives_a_live_daemon_and_says_when_nothing_listens(tmp_path):
     from laced.framing import write_track_log
