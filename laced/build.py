@@ -40,11 +40,20 @@ def observations_from_files(paths: Sequence[str | Path], dt_s: float, max_gap_s:
     return obs
 
 
+def _observations(paths: Sequence[str | Path], opts, stage: Stage) -> Observations:
+    """The tracks' observations on the map's time step; bounds that miss all of them are an error
+    that says where the data is."""
+    stage("reading and resampling tracks")
+    obs = observations_from_files(paths, opts.dt_s, opts.max_gap_s)
+    if opts.bounds is not None:
+        opts.bounds.require_some(obs.xy, "observations")
+    return obs
+
+
 def build_lace_map(paths: Sequence[str | Path], opts: BuildOptions = BuildOptions(), stage: Stage | None = None) -> LaceMap:
     """Build a LaCE map from track files (the `laced build` command)."""
     stage = stage or (lambda _: None)
-    stage("reading and resampling tracks")
-    obs = observations_from_files(paths, opts.dt_s, opts.max_gap_s)
+    obs = _observations(paths, opts, stage)
     stage(f"clustering and filtering {len(obs):,} observations")
     model = LaceMap(
         opts.clusters,
@@ -76,8 +85,7 @@ def build_cliff_map(
 ) -> CliffMap:
     """Build a CLiFF-map from track files (`laced build --kind cliff`)."""
     stage = stage or (lambda _: None)
-    stage("reading and resampling tracks")
-    obs = observations_from_files(paths, opts.dt_s, opts.max_gap_s)
+    obs = _observations(paths, opts, stage)
     stage(f"mean shift and EM on {len(obs):,} observations")
     model = CliffMap(
         grid_spacing_m=opts.grid_spacing_m,

@@ -167,6 +167,8 @@ def info(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Describe a map file: kind, clusters, bounds, provenance, whether it can be refined."""
+    from laced.report import summary_lines
+
     model = mapfile.load(map_file)
     s = model.summary()
     if as_json:
@@ -176,10 +178,8 @@ def info(
     # The version counts refinement batches (predictions carry it as map_version), not the file format.
     grows = " (one more with every refinement batch)" if s.get("has_running_sums") else ""
     console.print(f"[bold]{map_file}[/]: {s['kind']} map, map_version {s['version']}{grows}")
-    for key, value in s.items():
-        if key in ("kind", "version"):
-            continue
-        console.print(f"  {key}: {value}", highlight=False)
+    for line in summary_lines({k: v for k, v in s.items() if k not in ("kind", "version")}):
+        console.print(f"  {line}", highlight=False)
     if not s.get("has_running_sums", True):
         console.print("  [yellow]no running sums: this map predicts but cannot be refined (partial_fit)[/]")
 

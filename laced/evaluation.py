@@ -65,7 +65,9 @@ class EvalConfig:
 @dataclass
 class MethodResult:
     """Per-seed curves, each (n_seeds, T); errors (n_seeds, W, T) of the chosen output (NaN where
-    a trajectory was not predicted); topk_* None for deterministic methods."""
+    a trajectory was not predicted); topk_* None for deterministic methods; on_map_start
+    (n_seeds,), the fraction of windows whose current point is on the method's map (within reach
+    of it), None for a method without a map."""
 
     ade: np.ndarray
     fde: np.ndarray
@@ -73,6 +75,7 @@ class MethodResult:
     topk_ade: np.ndarray | None
     topk_fde: np.ndarray | None
     errors: np.ndarray = field(repr=False)
+    on_map_start: np.ndarray | None = None
 
     def summary(self) -> dict[str, Any]:
         def mean(a):
@@ -88,6 +91,7 @@ class MethodResult:
             "fde_std": std(self.fde),
             "topk_ade": mean(self.topk_ade),
             "topk_fde": mean(self.topk_fde),
+            "on_map_start": None if self.on_map_start is None else round(float(self.on_map_start.mean()), 4),
         }
 
 
@@ -169,7 +173,7 @@ def evaluate(
                 if progress is not None:
                     progress(done, total)
             per_seed.append(_merge(parts))
-        results[name] = _combine(per_seed, len(cfg.seeds), stochastic=not predictor.deterministic)
+        results[name] = _combine(per_seed, len(cfg.seeds), not predictor.deterministic, predictor.uses_map)
     return EvalResult(windows=windows, config=cfg, methods=results)
 
 
@@ -194,12 +198,13 @@ def score_prediction(pred: Prediction, future: np.ndarray, cfg: EvalConfig, stoc
         "valid": chosen_valid,
         "err_s": err_s,
         "valid_s": None if valid is None else valid[:, :k],
+        "start_on": pred.on_map[:, 0, 0],
     }
 
 
-def method_result(parts: list[dict], stochastic: bool) -> MethodResult:
+def method_result(parts: list[dict], stochastic: bool, uses_map: bool) -> MethodResult:
     """One seed's scored batches (from `score_prediction`) as a MethodResult."""
-    return _combine([_merge(parts)], 1, stochastic)
+    return _combine([_merge(parts)], 1, stochastic, uses_map)
 
 
 def _merge(parts: list[dict]) -> dict:
@@ -209,10 +214,12 @@ def _merge(parts: list[dict]) -> dict:
     valid_s = None if parts[0]["valid_s"] is None else np.concatenate([p["valid_s"] for p in parts])
     ade, fde, scored = ade_fde(np.nan_to_num(err), None if valid.all() else valid)
     tk_ade, tk_fde = topk_ade_fde(err_s, valid_s)
-    return {"ade": ade, "fde": fde, "scored": scored, "topk_ade": tk_ade, "topk_fde": tk_fde, "errors": err}
+    start_on = np.concatenate([p["start_on"] for p in parts]).mean()
+    return {"ade": ade, "fde": fde, "scored": scored, "topk_ade": tk_ade, "topk_fde": tk_fde, "errors": err,
+            "start_on": start_on}
 
 
-def _combine(per_seed: list[dict], n_seeds: int, stochastic: bool) -> MethodResult:
+def _combine(per_seed: list[dict], n_seeds: int, stochastic: bool, uses_map: bool) -> MethodResult:
     # A deterministic method gives the same numbers for every seed: repeat its single run.
     reps = per_seed if len(per_seed) == n_seeds else per_seed * n_seeds
 
@@ -226,6 +233,7 @@ def _combine(per_seed: list[dict], n_seeds: int, stochastic: bool) -> MethodResu
         topk_ade=stack("topk_ade") if stochastic else None,
         topk_fde=stack("topk_fde") if stochastic else None,
         errors=stack("errors"),
+        on_map_start=stack("start_on") if uses_map else None,
     )
 
 

@@ -69,5 +69,16 @@ class Bounds(NamedTuple):
         y = xy[..., 1]
         return (x >= self.xmin) & (x <= self.xmax) & (y >= self.ymin) & (y <= self.ymax)
 
+    def require_some(self, xy: np.ndarray, what: str) -> None:
+        """Raise ValueError naming the points' extent when none of xy (N, 2) lies inside: given
+        bounds that miss every point of a map describe nothing of it (often swapped axes or
+        another unit)."""
+        if len(xy) and not self.contains(xy).any():
+            lo, hi = xy.min(axis=0), xy.max(axis=0)
+            raise ValueError(
+                f"bounds {self} hold none of the {len(xy):,} {what} (they lie in x {lo[0]:.1f}..{hi[0]:.1f} m, "
+                f"y {lo[1]:.1f}..{hi[1]:.1f} m)"
+            )
+
     def __str__(self) -> str:
         return f"{self.xmin:g},{self.xmax:g},{self.ymin:g},{self.ymax:g}"

@@ -65,6 +65,8 @@ def import_cliff_csv(path: str | Path, dt_s: float = 1.0, bounds: Bounds | None 
     cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1] = rows[:, 4], rows[:, 5], rows[:, 5], rows[:, 7]
     cov, n_lifted = _lift(cov)
     spacing = _spacing(locations)
+    if bounds is not None:
+        bounds.require_some(locations, "map locations")
     model = CliffMap(grid_spacing_m=spacing, dt_s=dt_s, bounds=None if bounds is None else tuple(bounds))
     model._validate_params()  # fit() would; an imported map is never fitted (dt_s <= 0 got saved)
     if bounds is None:

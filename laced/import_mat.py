@@ -45,6 +45,8 @@ def import_lace_mat(mat_path: str | Path, divergences_csv: str | Path, bounds: B
         raise MapFileError(f"{divergences_csv}: cluster_number must run 1..{k}")
     if np.abs(table[:, 3:5] - centers).max() > 1e-3:
         raise MapFileError(f"{divergences_csv}: x, y do not match the centres of {mat_path.name}")
+    if bounds is not None:
+        bounds.require_some(centers, "cluster centres")
     n_speed, n_direction = hist.shape[0], hist.shape[1]
     laminar = np.transpose(hist, (2, 0, 1))
     laminar = laminar / laminar.reshape(k, -1).sum(axis=1)[:, None, None]

@@ -205,7 +205,7 @@ def replay(
         # CVM on the very same histories: the reference row of the table, as in laced eval.
         cvm = make_predictors(["cvm"], maps, pipeline.options)
         methods.update(evaluate(cvm, windows, cfg).methods)
-    methods[pipeline.method] = method_result(parts, stochastic)
+    methods[pipeline.method] = method_result(parts, stochastic, pipeline.predictor.uses_map)
     result = EvalResult(windows=windows, config=cfg, methods=methods)
     out.map_version_end = pipeline.map_version
     result.extra_config.update(

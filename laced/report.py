@@ -1,12 +1,16 @@
-"""Terminal tables of evaluation results (from the JSON shape of `EvalResult.to_json`)."""
+"""Terminal text of results: evaluation tables (from the JSON shape of `EvalResult.to_json`) and
+map summaries (from a map's ``summary()``)."""
 
 from __future__ import annotations
 
+import math
+from datetime import datetime, timezone
 from typing import Any
 
 from rich.console import Group
 from rich import box
 from rich.table import Table
+from rich.text import Text
 
 LABELS = {"cvm": "CVM", "lace": "LaCE-LHMP", "cliff": "CLiFF-LHMP"}
 
@@ -77,7 +81,22 @@ def eval_table(result: dict[str, Any]) -> Group:
         curve.add_column(f"{hz[i]:g} s", justify="right", no_wrap=True)
     for name, m in result["methods"].items():
         curve.add_row(label(name), *(f"{_num(m['ade'][i], 2)}/{_num(m['fde'][i], 2)}" for i in cols))
-    return Group(main, curve)
+    return Group(main, *coverage_line(result), curve)
+
+
+def coverage_line(result: dict[str, Any]) -> list[Text]:
+    """How many windows start on each method's map: a map of another place (or of part of this
+    one) leaves most of them to CVM steps, which the table alone does not show."""
+    on = {name: m["on_map_start"] for name, m in result["methods"].items() if m.get("on_map_start") is not None}
+    if not on:
+        return []
+    radius = result["config"].get("radius_m")
+    reach = f"within {radius:g} m of a centre" if radius is not None else "within reach"
+    return [Text(
+        f"windows starting on the map ({reach}; off it a method steps as CVM): "
+        + ", ".join(f"{label(name)} {100 * v:.0f} %" for name, v in on.items()),
+        style="dim",
+    )]
 
 
 # ---- the paper's Table I under several protocols (issue 5)
@@ -112,3 +131,34 @@ def comparison_table(runs: dict[str, dict[str, Any]]) -> Table:
                 end_section=i == len(run["methods"]) - 1,
             )
     return table
+
+
+# ---- laced info
+def summary_lines(summary: dict[str, Any]) -> list[str]:
+    """``key: value`` lines of a map summary, values written for a reader (units, separators,
+    UTC times); `laced info --json` gives the raw numbers."""
+    return [f"{key}: {_summary_value(key, value)}" for key, value in summary.items()]
+
+
+def _summary_value(key: str, value: Any) -> str:
+    if key == "bounds_m":
+        x0, x1, y0, y1 = value
+        return f"x {x0:g}..{x1:g} m, y {y0:g}..{y1:g} m ({x1 - x0:g} x {y1 - y0:g} m)"
+    if key == "time_span_s":
+        t0, t1 = value
+        if not (math.isfinite(t0) and math.isfinite(t1)):
+            return "unknown (the source files do not say)"
+        start, end = (datetime.fromtimestamp(t, timezone.utc) for t in (t0, t1))
+        end_text = end.strftime("%H:%M:%S" if end.date() == start.date() else "%Y-%m-%d %H:%M:%S")
+        return f"{start:%Y-%m-%d %H:%M:%S} .. {end_text} UTC ({(t1 - t0) / 3600:.1f} h)"
+    if isinstance(value, dict) and key != "params":
+        return ", ".join(f"{k} {_summary_value(k, v)}" for k, v in value.items())
+    if isinstance(value, bool):
+        return str(value)
+    if isinstance(value, int):
+        return f"{value:,}"
+    if isinstance(value, float):
+        return f"{value:.4g}" if abs(value) < 1e4 else f"{value:,.0f}"
+    if isinstance(value, list) and key == "sources":
+        return ", ".join(map(str, value)) or "-"
+    return str(value)

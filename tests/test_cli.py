@@ -1,4 +1,5 @@
 import json
+from datetime import datetime, timezone
 
 import numpy as np
 import pytest
@@ -34,7 +35,17 @@ def test_build_info_eval_round_trip(corridor_csvs, tmp_path):
     assert "60 clusters" in r.output
     r = runner.invoke(app, ["info", str(out), "--json"])
     assert r.exit_code == 0, r.output
-    assert json.loads(r.output)["clusters"] == 60
+    summary = json.loads(r.output)
+    assert summary["clusters"] == 60
+    # The text form is for reading: units, thousands separators, the time span in UTC.
+    r = runner.invoke(app, ["info", str(out)])
+    x0, x1, y0, y1 = summary["bounds_m"]
+    assert f"bounds_m: x {x0:g}..{x1:g} m, y {y0:g}..{y1:g} m ({x1 - x0:g} x {y1 - y0:g} m)" in r.output
+    assert f"observations: {summary['observations']:,}" in r.output and summary["observations"] >= 1000
+    t0 = summary["time_span_s"][0]
+    assert f"time_span_s: {datetime.fromtimestamp(t0, timezone.utc):%Y-%m-%d %H:%M:%S} .. " in r.output
+    kl = summary["kl_nats"]
+    assert f"kl_nats: min {kl['min']:.4g}, median {kl['median']:.4g}, max {kl['max']:.4g}" in r.output
     js, png = tmp_path / "r.json", tmp_path / "r.png"
     r = runner.invoke(
         app, ["eval", str(test), "--map", str(out), "--seeds", "2", "--json", str(js), "--plot", str(png)]
@@ -88,6 +99,7 @@ def test_import_mat_command(tmp_path):
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["info", str(out)])
     assert r.exit_code == 0 and "cannot be refined" in r.output
+    assert "time_span_s: unknown" in r.output  # the authors' files carry no times
 
 
 def test_eval_presets_and_overrides(corridor_csvs, tmp_path):

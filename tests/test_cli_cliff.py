@@ -88,8 +88,11 @@ def test_import_cliff_command(tmp_path):
 
 
 def test_build_cliff_without_usable_locations_is_one_line(corridor_csvs, tmp_path):  # noqa: F811
+    # One person walking 8 s at 1 m/s: observations 1 m apart, never 5 within 1 m of a location.
+    few = tmp_path / "few.csv"
+    np.savetxt(few, [[1e9 + t, 1, float(t), 0.1 * t] for t in range(9)], delimiter=",", fmt=["%.3f", "%d", "%.3f", "%.3f"])
+    r = runner.invoke(app, ["build", str(few), "--kind", "cliff", "-o", str(tmp_path / "x.cliff")])
+    assert r.exit_code == 2 and "no grid location has 5 moving observations" in r.output, r.output
     train, _ = corridor_csvs
-    r = runner.invoke(app, ["build", str(train), "--kind", "cliff", "--bounds", "100,110,100,110", "-o", str(tmp_path / "x.cliff")])
-    assert r.exit_code == 2 and "no grid location has 5 moving observations" in r.output
     r = runner.invoke(app, ["build", str(train), "--kind", "magic"])
     assert r.exit_code == 2 and "unknown map kind 'magic'" in r.output

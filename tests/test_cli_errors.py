@@ -308,3 +308,26 @@ def test_options_that_would_do_nothing_are_refused(corridor_csvs, corridor_map, 
     one_line_error(r, "--speed, --connect: settings of --publish")
     r = runner.invoke(app, ["replay", str(sample_log()), "--publish", "--json", str(tmp_path / "r.json"), "--no-learn"])
     one_line_error(r, "--learn, --json: scoring settings; --publish only sends the frames")
+
+
+def test_bounds_that_miss_every_point_say_where_the_points_are(corridor_csvs, tmp_path):  # noqa: F811
+    # They were accepted by the importers, and a map "of" an empty area was written.
+    from tests.test_import_mat import write_reference
+
+    train, _ = corridor_csvs
+    mat, div, centers, _, _ = write_reference(tmp_path)
+    cliff = tmp_path / "c.csv"
+    np.savetxt(cliff, [[0, 0, 0.1, 1.2, 0.05, 0, 0, 0.02, 1.0, 1, 1.0]], delimiter=",")
+    far = "--bounds=100,200,100,200"
+    for args, what in (
+        (["import-mat", str(mat), str(div)], "4 cluster centres"),
+        (["import-cliff", str(cliff)], "1 map locations"),
+        (["build", str(train), "--clusters", "5"], "observations"),
+        (["build", "--kind", "cliff", str(train)], "observations"),
+    ):
+        out = tmp_path / "out.map"
+        one_line_error(runner.invoke(app, [*args, far, "-o", str(out)]), f"bounds 100,200,100,200 hold none of the", what, "they lie in x")
+        assert not out.exists()
+    lo, hi = centers.min(axis=0), centers.max(axis=0)
+    inside = f"--bounds={lo[0] - 1},{hi[0] + 1},{lo[1] - 1},{hi[1] + 1}"
+    assert runner.invoke(app, ["import-mat", str(mat), str(div), inside, "-o", str(tmp_path / "ok.lace")]).exit_code == 0

@@ -1,7 +1,10 @@
 import numpy as np
+from rich.console import Console
+from scipy.spatial import cKDTree
 
 from laced.evaluation import EvalConfig, evaluate, prepare_windows
 from laced.predictors import CvmPredictor, LacePredictor
+from laced.report import eval_table
 from laced.tracks import resample
 from tests.synthetic import l_corridor_tracks
 
@@ -15,12 +18,32 @@ def test_json_shape_and_deterministic_methods(corridor_map):
     assert out["windows"] == len(w) and out["persons"] == 12
     assert out["horizons_s"] == [float(h) for h in range(1, 11)]
     for name in ("cvm", "lace"):
-        assert set(out["methods"][name]) == {"ade", "fde", "ade_std", "fde_std", "topk_ade", "topk_fde"}
+        assert set(out["methods"][name]) == {"ade", "fde", "ade_std", "fde_std", "topk_ade", "topk_fde", "on_map_start"}
         assert len(out["methods"][name]["ade"]) == 10
     assert out["methods"]["cvm"]["topk_ade"] is None
     assert out["methods"]["cvm"]["ade_std"] == [0.0] * 10
     assert out["methods"]["lace"]["ade_std"][-1] > 0
     assert out["config"]["seeds"] == [0, 1, 2]
+
+
+def test_the_share_of_windows_starting_on_the_map_is_reported(corridor_map):
+    seg = resample(l_corridor_tracks(n_persons=12, seed=4, t0=3e9))
+    cfg = EvalConfig(horizon_steps=10, seeds=(0, 1))
+    w = prepare_windows(seg, cfg, None)
+    # Every third window moved 500 m away, off the map: a map of another place for those.
+    away = np.zeros(len(w), dtype=bool)
+    away[::3] = True
+    w.history[away] += 500.0
+    w.future[away] += 500.0
+    m = corridor_map
+    near = cKDTree(m.cluster_centers_[m.usable_]).query(w.current)[0] <= 1.0
+    assert 0.4 < near.mean() < 0.67  # the moved ones are off, most of the others on
+    out = evaluate({"cvm": CvmPredictor(), "lace": LacePredictor(m, radius_m=1.0)}, w, cfg).to_json()
+    assert out["methods"]["lace"]["on_map_start"] == round(float(near.mean()), 4)
+    assert out["methods"]["cvm"]["on_map_start"] is None  # no map to be on
+    console = Console(width=200, record=True)
+    console.print(eval_table(out))
+    assert f"windows starting on the map (within reach; off it a method steps as CVM): LaCE-LHMP {100 * near.mean():.0f} %" in console.export_text()
 
 
 def test_same_seeds_same_numbers_and_every_method_on_identical_windows(corridor_map):

@@ -77,6 +77,8 @@ class Predictor(Protocol):
 
     name: str
     deterministic: bool
+    # Whether it reads a map (on_map can be True): evaluation reports how many windows start on it.
+    uses_map: bool
 
     def predict(
         self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator

@@ -25,6 +25,7 @@ class CliffPredictor:
 
     name = "cliff"
     deterministic = False
+    uses_map = True
 
     def __init__(
         self,

@@ -16,6 +16,7 @@ class CvmPredictor:
 
     name = "cvm"
     deterministic = True
+    uses_map = False
 
     def __init__(self, sigma_obs_steps: float = 1.5) -> None:
         self.sigma_obs_steps = sigma_obs_steps

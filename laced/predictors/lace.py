@@ -67,6 +67,7 @@ class LacePredictor:
 
     name = "lace"
     deterministic = False
+    uses_map = True
 
     def __init__(
         self,
