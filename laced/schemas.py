@@ -37,12 +37,38 @@ def schema(struct_type: type) -> dict[str, Any]:
     return s
 
 
+def self_contained(s: dict[str, Any], title: str) -> dict[str, Any]:
+    """``s`` with every ``$ref`` replaced by its definition and every object given its
+    ``properties`` (empty for a free-form one): the same schema in the form Foxglove's JSON
+    Schema reader takes, which needs "type": "object" at the root and follows no ``$ref``
+    (with msgspec's layout it refused the whole channel). Not for recursive types."""
+    defs = s.get("$defs", {})
+
+    def inline(node: Any) -> Any:
+        if isinstance(node, list):
+            return [inline(v) for v in node]
+        if not isinstance(node, dict):
+            return node
+        if "$ref" in node:
+            return inline(defs[node["$ref"].rsplit("/", 1)[-1]])
+        out = {k: inline(v) for k, v in node.items() if k != "$defs"}
+        if out.get("type") == "object":
+            out.setdefault("properties", {})
+        return out
+
+    out = inline(s)
+    out["title"] = title
+    return out
+
+
 def generate_one(name: str) -> dict[str, Any]:
-    return schema(WIRE_TYPES[name])
+    s = schema(WIRE_TYPES[name])
+    # Foxglove reads the schemas of its own types (the 3D panel draws foxglove.SceneUpdate).
+    return self_contained(s, name) if name.startswith("foxglove.") else s
 
 
 def generate() -> dict[str, dict[str, Any]]:
-    return {name: schema(t) for name, t in WIRE_TYPES.items()}
+    return {name: generate_one(name) for name in WIRE_TYPES}
 
 
 def render(s: dict[str, Any]) -> str:

@@ -112,6 +112,19 @@ def test_sigterm_leaves_a_readable_mcap_and_a_loadable_snapshot(served):
                 expected, due = expected + 1, t + 1.0 / hz
     assert kinds["foxglove.SceneUpdate"] == expected < kinds["laced.TrackFrame"]
     assert kinds["laced.MapEvent"] == 1  # the snapshot
+    from mcap.reader import make_reader
+
+    with open(rec, "rb") as fh:
+        reader = make_reader(fh)
+        # every message against the schema stored in the file, as a reader of the file would check
+        stored = {s.id: (s.encoding, jsonschema.Draft202012Validator(json.loads(s.data)))
+                  for s in reader.get_summary().schemas.values()}
+        checked = defaultdict(int)
+        for schema, channel, message in reader.iter_messages():
+            assert (stored[schema.id][0], channel.message_encoding) == ("jsonschema", "json")
+            if checked[schema.id] < 50:  # enough of each kind, and fast
+                stored[schema.id][1].validate(json.loads(message.data))
+                checked[schema.id] += 1
     (snap,) = d.state_dir.glob("snapshot-*.lace")
     assert mapfile.load(snap).n_clusters_ == 500
     assert "snapshot" in d.log_text() and "stopped" in d.log_text()

@@ -104,3 +104,50 @@ def test_scene_update_is_valid_foxglove_json():
     assert entity["id"] == f"cam/{tf.persons[0].id}" and len(entity["lines"]) == 2
     assert entity["lines"][1]["points"][1] == {"x": 1.0, "y": 2.0, "z": 0.0}
     assert {"arrows", "cubes", "cylinders", "triangles", "texts", "models", "metadata"} <= set(entity)
+
+
+def foxglove_reads(schema: dict, where: str = "$") -> None:
+    """Raise unless Foxglove's JSON Schema reader takes ``schema`` (the rules of its
+    parseJsonSchema, packages/mcap-support): every object, the root too, says "type": "object"
+    and has "properties"; a field is a boolean, string, number, integer, object, an array of
+    one of those, or a oneOf of numeric consts. No $ref, anyOf or null."""
+    assert schema.get("type") == "object", f"{where}: expected type object, got {schema.get('type')!r}"
+    assert isinstance(schema.get("properties"), dict), f"{where}: no properties"
+    for name, field in schema["properties"].items():
+        at = f"{where}.{name}"
+        if isinstance(field.get("oneOf"), list):
+            assert all(isinstance(a.get("const"), (int, float)) for a in field["oneOf"]), f"{at}: oneOf of non-numbers"
+            continue
+        if field.get("type") == "array":
+            field, at = field.get("items", {}), at + "[]"
+        if field.get("type") == "object":
+            foxglove_reads(field, at)
+        else:
+            assert field.get("type") in ("boolean", "string", "number", "integer"), f"{at}: type {field.get('type')!r}"
+
+
+def test_the_recorded_scene_channel_opens_in_foxglove_and_its_messages_match_its_schema(tmp_path):
+    from mcap.reader import make_reader
+
+    from laced.config import RecordSettings
+    from laced.recorder import Recorder
+
+    frames = list(frames_from_tracks(l_corridor_tracks(n_persons=3, seed=2), rate_hz=1.0))[4:8]
+    rec = Recorder(RecordSettings(dir=str(tmp_path)), "test", {}).start()
+    for i, tf in enumerate(frames):
+        paths = np.full((1, 3, 2), float(i))
+        rec.put("laced/default/scene", "foxglove.SceneUpdate", scene_update("cam", tf, [tf.persons[0].id], paths, [i % 2 == 0], np.ones((1, 4, 2))))
+    rec.close(5.0)
+    (path,) = rec.files
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        (schema,) = reader.get_summary().schemas.values()
+        assert (schema.name, schema.encoding) == ("foxglove.SceneUpdate", "jsonschema")
+        stored = json.loads(schema.data)
+        foxglove_reads(stored)
+        n = 0
+        for _, channel, message in reader.iter_messages():
+            assert channel.message_encoding == "json"
+            jsonschema.validate(json.loads(message.data), stored)
+            n += 1
+    assert n == len(frames)
