@@ -122,7 +122,10 @@ LIFETIME = Time(1, 0)
 
 def stamp(t_s: float) -> Time:
     sec = int(np.floor(t_s))
-    return Time(sec, int(round((t_s - sec) * 1e9)) % 1_000_000_000)
+    # The fraction apart keeps the nanoseconds a unix-time float has; one that rounds up to a
+    # whole second carries into the seconds.
+    extra, nsec = divmod(int(round((t_s - sec) * 1e9)), 1_000_000_000)
+    return Time(sec + extra, nsec)
 
 
 def _points(xy) -> list[Point3]:

@@ -106,6 +106,13 @@ def test_scene_update_is_valid_foxglove_json():
     assert {"arrows", "cubes", "cylinders", "triangles", "texts", "models", "metadata"} <= set(entity)
 
 
+def test_scene_stamps_carry_a_fraction_that_rounds_to_a_whole_second():
+    from laced.foxglove import Time, stamp
+
+    assert stamp(12345.9999999999) == Time(12346, 0)  # was Time(12345, 0): a second early
+    assert stamp(1.5e9 + 0.25) == Time(1_500_000_000, 250_000_000)
+
+
 def foxglove_reads(schema: dict, where: str = "$") -> None:
     """Raise unless Foxglove's JSON Schema reader takes ``schema`` (the rules of its
     parseJsonSchema, packages/mcap-support): every object, the root too, says "type": "object"
