@@ -120,7 +120,13 @@ def config_for(log_: ReplayLog, base: Config | None = None, overrides: dict[str,
 
 def run_pipeline(frames: Sequence[LoggedFrame], pipeline: Pipeline, on_events: Callable[[list[MapEvent]], None] | None = None) -> Iterator[FrameOutput]:
     """Every logged frame through the pipeline, in log order, as the daemon's worker does."""
+    last: dict[str, float] = {}
     for f in frames:
+        # The daemon admits a frame stamped at or before its source's previous one only once it
+        # takes the source as restarted, and then forgets its persons first.
+        if f.frame.stamp_s <= last.get(f.source, -np.inf):
+            pipeline.forget_source(f.source)
+        last[f.source] = f.frame.stamp_s
         out = pipeline.process(f.source, f.frame, f.sequence)
         yield out
         events = pipeline.learn(out.observations)

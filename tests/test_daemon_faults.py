@@ -19,7 +19,7 @@ from laced import mapfile
 from laced.cli import app
 from laced.client import track_frame
 from laced.messages import PredictionFrame, TrackFrame
-from laced.replay import ReplayLog
+from laced.replay import ReplayLog, config_for, replay
 from tests.daemon_proc import Daemon, seed_snapshots, wait_until
 from tests.faults import immutable, in_private_mount, seen_by
 from tests.netutil import free_port, laced_command, router_process
@@ -120,9 +120,14 @@ class Predictions:
 
     def __init__(self, session, key: str):
         self.got: queue.Queue = queue.Queue()
+        self.raw: list[bytes] = []  # every payload, in order
         decoder = msgspec.json.Decoder(PredictionFrame)
-        self.sub = session.declare_subscriber(
-            key, lambda s: self.got.put((time.monotonic(), decoder.decode(s.payload.to_bytes()).stamp_s)))
+
+        def on_sample(s) -> None:
+            self.raw.append(s.payload.to_bytes())
+            self.got.put((time.monotonic(), decoder.decode(self.raw[-1]).stamp_s))
+
+        self.sub = session.declare_subscriber(key, on_sample)
 
     def first_after(self, stamp_s: float, timeout_s: float) -> float | None:
         """Seconds until a prediction of a frame stamped after ``stamp_s`` arrives, or None."""
@@ -232,6 +237,13 @@ def test_a_tracker_that_goes_back_in_time_is_taken_as_restarted_after_restart_af
         assert 5 <= status.rejected["out_of_order"] <= 90 and set(status.rejected) == {"out_of_order"}, status
         assert status.persons_tracked <= 8
         assert "source cam went back in time (frames stamped before its previous one for 1 s): taken as restarted, its" in d.log_text()
+        # Replay forgets the source where the daemon did: the same predictions (replay took the
+        # second pass's persons for stale samples of the first and predicted none of them).
+        assert wait_until(lambda: len(preds.raw) == status.predictions_out)
+        assert d.terminate(signal.SIGTERM)[0] == 0
+        log_ = ReplayLog.read(d.recordings())
+        out = replay(log_, {"lace": log_.start_map()}, config_for(log_), learn=False, keep_predictions=True)
+        assert [msgspec.json.encode(p) for p in out.predictions] == preds.raw
     finally:
         d.close()
 
