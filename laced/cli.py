@@ -420,7 +420,7 @@ def serve(
 @user_errors
 def replay(
     ctx: typer.Context,
-    logs: Annotated[list[Path], typer.Argument(help="MCAP log(s) (rotated files in order).")],
+    logs: Annotated[list[Path], typer.Argument(help="MCAP log(s) (rotated files of one daemon run, in order).")],
     map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log, else the bundled default map.")] = None,
     learn: Annotated[Optional[bool], typer.Option("--learn/--no-learn", help="Refine the map while replaying (default: as recorded).")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here (the shape of laced eval --json).")] = None,

@@ -26,7 +26,7 @@ from laced.evaluation import EvalConfig, EvalResult, evaluate, method_result, sc
 from laced.methods import make_predictors
 from laced.keys import Keys
 from laced.mcaplog import (
-    MAP_ATTACHMENT, LogContents, LoggedFrame, frames_to_tracks, read_track_frames, recorded_settings,
+    MAP_ATTACHMENT, METADATA_NAME, LogContents, LoggedFrame, frames_to_tracks, read_track_frames, recorded_settings,
 )
 from laced.messages import MapEvent, PredictionFrame
 from laced.pipeline import FrameOutput, Pipeline
@@ -87,9 +87,15 @@ class ReplayLog:
                 raise DataError(f"{paths[i]}: given twice; give each rotated log file once, in order")
         contents = LogContents({}, {})
         frames: list[LoggedFrame] = []
+        previous: tuple[str | Path, dict[str, str]] | None = None
         for p in paths:
             part = LogContents({}, {})
             frames += read_track_frames(p, part)
+            header = part.metadata.get(METADATA_NAME)
+            if header is not None:
+                if previous is not None:
+                    _check_follows(previous, (p, header))
+                previous = (p, header)
             for k, v in part.metadata.items():
                 contents.metadata.setdefault(k, v)
             for k, v in part.attachments.items():
@@ -106,7 +112,31 @@ class ReplayLog:
 
     def start_map(self) -> Any | None:
         data = self.contents.attachments.get(MAP_ATTACHMENT)
-        return None if data is None else mapfile.from_bytes(data, f"{self.paths[0]}:{MAP_ATTACHMENT}")
+        if data is None:
+            index = int(self.contents.metadata.get(METADATA_NAME, {}).get("file_index", 0))
+            if index > 0:
+                # Silently, a later file alone replayed on the bundled map (maybe of another dt).
+                log.warning("%s is file %d of its recording: the map the daemon served is attached to file 0, "
+                            "so this replay's predictions are not the ones it published (give the files from "
+                            "the first, or the map with --map)", self.paths[0], index)
+            return None
+        return mapfile.from_bytes(data, f"{self.paths[0]}:{MAP_ATTACHMENT}")
+
+
+def _check_follows(before: tuple[str | Path, dict[str, str]], after: tuple[str | Path, dict[str, str]]) -> None:
+    """Refuse a recorded file that does not continue the one before: of another daemon run
+    (replayed with the first run's settings and map, not its own) or of the same run but not
+    later (its frames would go back in time)."""
+    (p0, h0), (p1, h1) = before, after
+    run0, run1 = (h0.get("instance"), h0.get("started_unix_s")), (h1.get("instance"), h1.get("started_unix_s"))
+    if run0 != run1:
+        raise DataError(
+            f"{p1}: recorded by another daemon run ({run1[0]}) than {p0} ({run0[0]}); replay each run's files on "
+            f"their own, since a replay uses the settings and map of its first file"
+        )
+    i0, i1 = int(h0.get("file_index", 0)), int(h1.get("file_index", 0))
+    if i1 <= i0:
+        raise DataError(f"{p1}: file {i1} of its recording, given after file {i0} ({p0}); give rotated files in order")
 
 
 def config_for(log_: ReplayLog, base: Config | None = None, overrides: dict[str, Any] | None = None) -> Config:

@@ -1,6 +1,7 @@
 import time
 
 import msgspec
+import numpy as np
 from typer.testing import CliRunner
 
 from laced.cli import app
@@ -49,3 +50,34 @@ def test_demo_runs_the_daemon_on_a_log_and_leaves_a_replayable_recording(tmp_pat
     kinds = {m.schema for m in read_log(rec)}
     assert {"laced.TrackFrame", "laced.PredictionFrame", "foxglove.SceneUpdate"} <= kinds
     assert list((out / "state").glob("snapshot-*.lace"))
+
+
+def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_map_is_missing(tmp_path, caplog):
+    import pytest
+
+    from laced.errors import DataError
+    from laced.replay import ReplayLog
+
+    settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.02)
+    rng = np.random.default_rng(0)  # positions that do not compress: several files
+    runs = []
+    for run in ("a", "b"):
+        rec = Recorder(settings, run, {"instance": run, "started_unix_s": "1.5e9"}, start_map=b"map").start()
+        for i in range(120):
+            frame = TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id=str(j), x_m=x, y_m=y) for j, (x, y) in enumerate(rng.uniform(-50, 50, (60, 2)).tolist())])
+            rec.put("laced/default/tracks/cam", "laced.TrackFrame", frame, sequence=i, metadata={"source": "cam"})
+            if i % 20 == 0:
+                time.sleep(0.05)  # let the writer rotate
+        rec.close(5.0)
+        assert len(rec.files) >= 3
+        runs.append(rec.files)
+    a, b = runs
+    assert len(ReplayLog.read(a).frames) == 120
+    with pytest.raises(DataError, match=r"-001.mcap: file 1 of its recording, given after file 2 .*give rotated files in order"):
+        ReplayLog.read([a[0], a[2], a[1]])  # a reversed pair replayed as a restart of every source
+    with pytest.raises(DataError, match=r"recorded by another daemon run \(b\) than .* \(a\); replay each run's files on their own"):
+        ReplayLog.read([*a, *b])  # b would have been replayed with a's settings and map
+    later = ReplayLog.read(a[1:])
+    with caplog.at_level("WARNING", logger="laced.replay"):
+        assert later.start_map() is None  # replayed on the bundled map, silently, before
+    assert "-001.mcap is file 1 of its recording: the map the daemon served is attached to file 0" in caplog.text
