@@ -3,8 +3,8 @@
 Starts `laced serve` as a subprocess on a free loopback port (default map, recording on),
 replays the bundled sample log into it over Zenoh at a high pace, and follows the predictions
 coming back: frames, persons, end-to-end latency (track put -> prediction received) and the
-rolling ADE/FDE of the live best trajectories against where each person really went (from the
-log). At the end the daemon is stopped with SIGTERM, leaving the MCAP recording it wrote.
+rolling ADE/FDE of the live predictions (their single output, as `laced replay` scores
+them) against where each person really went (from the log). At the end the daemon is stopped with SIGTERM, leaving the MCAP recording it wrote.
 """
 
 from __future__ import annotations
@@ -180,8 +180,9 @@ def _follow(session, keys: Keys, log_: ReplayLog, speed: float, truth: TrackTrut
 
 
 def _score(msg: PredictionFrame, truth: TrackTruth, number: dict, state: DemoState) -> None:
-    """ADE/FDE at the full horizon of each person's best trajectory, where the log shows the
-    person long enough."""
+    """ADE/FDE at the full horizon of each person's single ``output`` (as `laced replay` scores
+    the recording; the best sample where a frame has none), where the log shows the person long
+    enough."""
     if not msg.persons:
         return
     who = np.array([number.get((msg.source, p.id), -1) for p in msg.persons])
@@ -190,7 +191,7 @@ def _score(msg: PredictionFrame, truth: TrackTruth, number: dict, state: DemoSta
     ok &= who >= 0
     for i in np.flatnonzero(ok):
         p = msg.persons[i]
-        best = np.asarray(p.trajectories[p.best].points)
-        err = np.linalg.norm(best - future[i], axis=1)
+        path = np.asarray(p.output if p.output is not None else p.trajectories[p.best].points)
+        err = np.linalg.norm(path - future[i], axis=1)
         state.ade.append(float(err.mean()))
         state.fde.append(float(err[-1]))

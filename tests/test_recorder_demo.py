@@ -81,3 +81,20 @@ def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_m
     with caplog.at_level("WARNING", logger="laced.replay"):
         assert later.start_map() is None  # replayed on the bundled map, silently, before
     assert "-001.mcap is file 1 of its recording: the map the daemon served is attached to file 0" in caplog.text
+
+
+def test_demo_scores_the_single_output_as_replay_does():
+    from laced.demo import DemoState, _score
+    from laced.messages import PersonPrediction, PredictionFrame, Trajectory
+    from laced.replay import TrackTruth
+    from laced.tracks import Tracks
+
+    t = np.arange(0.0, 4.0)
+    truth = TrackTruth(Tracks(1e9 + t, np.zeros(4, dtype=np.int64), np.column_stack([t, 0 * t])), 1.5)
+    sample = Trajectory(points=[(1.0, 5.0), (2.0, 5.0)], log_prob=-1.0, probability=1.0)
+    person = PersonPrediction(id="7", on_map=True, laminar_dominance=None, best=0, trajectories=[sample],
+                              output=[(1.0, 1.0), (2.0, 2.0)])
+    frame = PredictionFrame(stamp_s=1e9, frame_id="map", map_version=1, dt_s=1.0, horizon_s=2.0, persons=[person], source="cam")
+    state = DemoState()
+    _score(frame, truth, {("cam", "7"): 0}, state)
+    assert (list(state.ade), list(state.fde)) == ([1.5], [2.0])  # the output's errors; the sample's are 5
