@@ -49,6 +49,18 @@ def test_converter_tool_writes_a_log_that_reads_back(tmp_path):
     assert abs(frames[0].frame.stamp_s - raw.t.min()) < 0.1
 
 
+@pytest.mark.parametrize("arg, message", [
+    (("--max-gap", "0"), "--max-gap must be positive and finite (s), got 0"),
+    (("--rate", "inf"), "--rate must be positive and finite (Hz), got inf"),
+])
+def test_converter_refuses_a_rate_or_gap_that_leaves_one_frame(tmp_path, arg, message):
+    csv = write_csv(tmp_path / "c.csv", l_corridor_tracks(n_persons=2, seed=0))
+    r = subprocess.run([sys.executable, str(ROOT / "tools" / "csv_to_mcap.py"), str(csv), "-o", str(tmp_path / "c.mcap"), *arg],
+                       capture_output=True, text=True)
+    assert (r.returncode, r.stderr) == (2, f"csv_to_mcap: error: {message}\n")  # it wrote one frame
+    assert not (tmp_path / "c.mcap").exists()
+
+
 def test_log_schemas_are_the_wire_schemas_and_a_cut_file_reads_to_the_last_chunk(tmp_path):
     frames = list(frames_from_tracks(l_corridor_tracks(n_persons=8, seed=1), rate_hz=10.0))
     path = tmp_path / "x.mcap"

@@ -53,8 +53,10 @@ def fail(message: str) -> None:
 def convert(args: argparse.Namespace) -> None:
     # Checked before any work: a bad key or rate would otherwise fail after the output was opened.
     keys = Keys(args.prefix, args.site)
-    if not args.rate > 0:
-        raise ValueError(f"--rate must be positive (Hz), got {args.rate:g}")
+    # inf or a gap of 0 would write a single frame without a word
+    for name, value, unit in (("--rate", args.rate, "Hz"), ("--max-gap", args.max_gap, "s")):
+        if not 0 < value < np.inf:
+            raise ValueError(f"{name} must be positive and finite ({unit}), got {value:g}")
     tracks = load_tracks(args.tracks)
     t0 = float(tracks.t.min()) + args.start
     t1 = np.inf if args.duration is None else t0 + args.duration
