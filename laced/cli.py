@@ -470,10 +470,8 @@ def replay(
     if map_files:
         maps = load_maps(map_files)
     else:
-        start = log_.start_map()
-        if start is not None:
-            maps = {start.kind: start}
-        else:
+        maps = log_.start_maps()
+        if not maps:
             from laced.resources import default_map
 
             maps = load_maps([default_map()])

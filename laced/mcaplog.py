@@ -5,8 +5,8 @@ A log holds JSON messages (message encoding ``json``) whose schemas are the JSON
 ``{prefix}/{site}/tracks/{source}``, the Zenoh key they came in on), predictions likewise,
 map events on ``{prefix}/{site}/map/events`` and optionally a ``foxglove.SceneUpdate`` channel.
 Track messages carry the daemon's frame number in ``sequence`` (it seeds that frame's sampler).
-A file may carry the settings it was recorded with (metadata ``laced``) and the map served at
-its start (attachment ``map.lace``).
+A file may carry the settings it was recorded with (metadata ``laced``) and the maps served at
+its start (attachments ``map.<kind>``: ``map.lace``, ``map.cliff``).
 """
 
 from __future__ import annotations
@@ -39,11 +39,15 @@ SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 PROFILE = "laced"
 METADATA_NAME = "laced"
-MAP_ATTACHMENT = "map.lace"
 TRACK_SCHEMA = "laced.TrackFrame"
 PREDICTION_SCHEMA = "laced.PredictionFrame"
 MAP_EVENT_SCHEMA = "laced.MapEvent"
 SCENE_SCHEMA = "foxglove.SceneUpdate"
+
+
+def map_attachment(kind: str) -> str:
+    """The name of the attachment holding the served map of ``kind`` (map.lace, map.cliff)."""
+    return f"map.{kind}"
 
 
 def map_events_topic(keys: Keys) -> str:

@@ -26,7 +26,7 @@ from typing import Any, BinaryIO
 import msgspec
 
 from laced.config import RecordSettings
-from laced.mcaplog import MAP_ATTACHMENT, METADATA_NAME, LogWriter
+from laced.mcaplog import METADATA_NAME, LogWriter, map_attachment
 
 log = logging.getLogger(__name__)
 
@@ -48,17 +48,19 @@ class Recorder:
     """Writes MCAP files ``laced-<UTC time>-<instance>-<n>.mcap`` into ``settings.dir``.
 
     header: metadata written into every file (``laced`` record: config, instance, ...);
-    start_map: map file bytes attached to the first file, so the log replays on its own.
+    start_maps: map file bytes by kind, attached to the first file (``map.<kind>``), so the log
+    replays on its own.
     """
 
-    def __init__(self, settings: RecordSettings, instance: str, header: dict[str, str], start_map: bytes | None = None) -> None:
+    def __init__(self, settings: RecordSettings, instance: str, header: dict[str, str],
+                 start_maps: dict[str, bytes] | None = None) -> None:
         if settings.dir is None:
             raise ValueError("recording needs record.dir")
         self.settings = settings
         self.dir = Path(settings.dir)
         self.instance = instance
         self.header = header
-        self._start_map = start_map
+        self._start_maps = start_maps or {}
         self._queue: queue.Queue = queue.Queue(maxsize=settings.queue_messages)
         self._thread = threading.Thread(target=self._run, name="laced-recorder", daemon=True)
         self._encoder = msgspec.json.Encoder()
@@ -180,8 +182,8 @@ class Recorder:
             self._fh = open(path, "xb")
             self._writer = LogWriter(self._fh, self.settings.chunk_bytes)
             self._writer.metadata(METADATA_NAME, {**self.header, "file_index": str(len(self.files))})
-            if self._start_map is not None:
-                self._writer.attach(MAP_ATTACHMENT, self._start_map, time.time_ns())
+            for kind, data in self._start_maps.items():
+                self._writer.attach(map_attachment(kind), data, time.time_ns())
             self._writer.flush()
         except Exception as exc:
             opened = self._fh is not None
@@ -189,8 +191,8 @@ class Recorder:
             if opened:
                 path.unlink(missing_ok=True)  # not even a header: nothing to keep
             return False
-        # The start map goes into the first file that gets written, so the log replays on its own.
-        self._start_map = None
+        # The start maps go into the first file that gets written, so the log replays on its own.
+        self._start_maps = {}
         self._opened_at = time.time()
         self.files.append(path)
         if self._failing:

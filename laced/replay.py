@@ -26,7 +26,7 @@ from laced.evaluation import EvalConfig, EvalResult, evaluate, method_result, sc
 from laced.methods import make_predictors
 from laced.keys import Keys
 from laced.mcaplog import (
-    MAP_ATTACHMENT, METADATA_NAME, LogContents, LoggedFrame, frames_to_tracks, read_track_frames, recorded_settings,
+    METADATA_NAME, LogContents, LoggedFrame, frames_to_tracks, map_attachment, read_track_frames, recorded_settings,
 )
 from laced.messages import MapEvent, PredictionFrame
 from laced.pipeline import FrameOutput, Pipeline
@@ -34,6 +34,8 @@ from laced.tracks import Tracks
 from laced.windows import Windows
 
 log = logging.getLogger(__name__)
+
+MAP_PREFIX = map_attachment("")
 
 
 class TrackTruth:
@@ -110,17 +112,22 @@ class ReplayLog:
     def recorded_config(self) -> dict[str, Any] | None:
         return recorded_settings(self.contents)
 
-    def start_map(self) -> Any | None:
-        data = self.contents.attachments.get(MAP_ATTACHMENT)
-        if data is None:
+    def start_maps(self) -> dict[str, Any]:
+        """The maps the daemon served at its start, by kind (empty if the log has none)."""
+        maps = {}
+        for name, data in self.contents.attachments.items():
+            if name.startswith(MAP_PREFIX):
+                # keyed by what the file holds: before map.<kind>, a CLiFF map went as map.lace
+                m = mapfile.from_bytes(data, f"{self.paths[0]}:{name}")
+                maps[m.kind] = m
+        if not maps:
             index = int(self.contents.metadata.get(METADATA_NAME, {}).get("file_index", 0))
             if index > 0:
                 # Silently, a later file alone replayed on the bundled map (maybe of another dt).
-                log.warning("%s is file %d of its recording: the map the daemon served is attached to file 0, "
+                log.warning("%s is file %d of its recording: the maps the daemon served are attached to file 0, "
                             "so this replay's predictions are not the ones it published (give the files from "
                             "the first, or the map with --map)", self.paths[0], index)
-            return None
-        return mapfile.from_bytes(data, f"{self.paths[0]}:{MAP_ATTACHMENT}")
+        return maps
 
 
 def _check_follows(before: tuple[str | Path, dict[str, str]], after: tuple[str | Path, dict[str, str]]) -> None:

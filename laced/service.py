@@ -222,7 +222,9 @@ class Service:
                 "map_source": self.map_source,
                 "started_unix_s": repr(time.time()),
             }
-            self.recorder = Recorder(cfg.record, self.instance, header, mapfile.to_bytes(self.model)).start()
+            # Every map served, not only the LaCE one: the method may use another (cliff).
+            start_maps = {kind: mapfile.to_bytes(m) for kind, m in self.maps.items()}
+            self.recorder = Recorder(cfg.record, self.instance, header, start_maps).start()
         try:
             client = transport.zenoh_mode(cfg.zenoh) == "client"
             if client:

@@ -159,7 +159,7 @@ def test_replay_reproduces_the_published_predictions(served):
     log_ = ReplayLog.read([rec])
     cfg = config_for(log_)
     assert cfg.predict.samples == 3 and not cfg.learn.enabled
-    out = replay(log_, {"lace": log_.start_map()}, cfg, learn=False, keep_predictions=True)
+    out = replay(log_, log_.start_maps(), cfg, learn=False, keep_predictions=True)
     by_source = defaultdict(list)
     for p in out.predictions:
         by_source[p.source].append(p)
@@ -191,7 +191,7 @@ def test_learning_daemon_killed_hard_loses_at_most_about_a_second(tmp_path):
         assert log_.contents.truncated and len(log_.frames) == len(frames)
         # online refinement depends on the data only: replaying with learning on gives the same
         # predictions, map versions included
-        out = replay(log_, {"lace": log_.start_map()}, config_for(log_), learn=True, keep_predictions=True)
+        out = replay(log_, log_.start_maps(), config_for(log_), learn=True, keep_predictions=True)
         assert [data for _, data in got["cam"]] == [msgspec.json.encode(p) for p in out.predictions]
         assert out.map_version_end == status.map_version
     finally:
@@ -214,3 +214,27 @@ def test_newest_valid_snapshot_wins_over_the_map_and_corrupt_ones_are_skipped(se
     assert "skipping snapshot" in caplog.text and "v000000042" in caplog.text
     maps, source = load_serving_maps(load_config(None, {"maps": [str(served_file)]}))
     assert source == str(served_file) and maps["lace"].n_clusters_ == 500
+
+
+def test_a_recording_replays_on_its_own_whatever_maps_the_daemon_served(tmp_path):
+    # Serving a LaCE and a CLiFF map with method cliff: only the LaCE map was attached, and
+    # laced replay REC failed "method 'cliff' needs a CLiFF map".
+    from laced.resources import default_map
+
+    cliff = default_map().with_suffix(".cliff")
+    d = Daemon(tmp_path, "--no-learn", *SETTINGS, "--map", str(default_map()), "--map", str(cliff),
+               "--set", "predict.method=cliff")
+    try:
+        got, sub, _ = drive(d, {"cam": (walker_frames(seed=4, n_persons=5, duration_s=12), "application/json")})
+        assert wait_until(lambda: d.status().predictions_out == len(got["cam"]) > 50)
+        sub.undeclare()
+        assert d.terminate(signal.SIGTERM)[0] == 0
+        log_ = ReplayLog.read(d.recordings())
+        maps = log_.start_maps()
+        assert sorted(maps) == ["cliff", "lace"]
+        out = replay(log_, maps, config_for(log_), learn=False, keep_predictions=True)
+        assert [data for _, data in got["cam"]] == [msgspec.json.encode(p) for p in out.predictions]
+        r = runner.invoke(app, ["replay", *map(str, d.recordings())])
+        assert r.exit_code == 0 and "CLiFF-LHMP" in r.output, r.output
+    finally:
+        d.close()

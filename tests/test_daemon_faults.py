@@ -242,7 +242,7 @@ def test_a_tracker_that_goes_back_in_time_is_taken_as_restarted_after_restart_af
         assert wait_until(lambda: len(preds.raw) == status.predictions_out)
         assert d.terminate(signal.SIGTERM)[0] == 0
         log_ = ReplayLog.read(d.recordings())
-        out = replay(log_, {"lace": log_.start_map()}, config_for(log_), learn=False, keep_predictions=True)
+        out = replay(log_, log_.start_maps(), config_for(log_), learn=False, keep_predictions=True)
         assert [msgspec.json.encode(p) for p in out.predictions] == preds.raw
     finally:
         d.close()

@@ -17,7 +17,7 @@ runner = CliRunner()
 
 def test_recorder_rotates_by_size_and_every_file_reads_back(tmp_path):
     settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.05)
-    rec = Recorder(settings, "test", {"config": "{}"}, start_map=b"map bytes").start()
+    rec = Recorder(settings, "test", {"config": "{}"}, start_maps={"lace": b"map bytes"}).start()
     frames = [TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id=str(j), x_m=j * 1.5 + i, y_m=-j * 0.7) for j in range(40)])
               for i in range(400)]
     for i, f in enumerate(frames):
@@ -62,7 +62,7 @@ def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_m
     rng = np.random.default_rng(0)  # positions that do not compress: several files
     runs = []
     for run in ("a", "b"):
-        rec = Recorder(settings, run, {"instance": run, "started_unix_s": "1.5e9"}, start_map=b"map").start()
+        rec = Recorder(settings, run, {"instance": run, "started_unix_s": "1.5e9"}, start_maps={"lace": b"map"}).start()
         for i in range(120):
             frame = TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id=str(j), x_m=x, y_m=y) for j, (x, y) in enumerate(rng.uniform(-50, 50, (60, 2)).tolist())])
             rec.put("laced/default/tracks/cam", "laced.TrackFrame", frame, sequence=i, metadata={"source": "cam"})
@@ -79,8 +79,8 @@ def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_m
         ReplayLog.read([*a, *b])  # b would have been replayed with a's settings and map
     later = ReplayLog.read(a[1:])
     with caplog.at_level("WARNING", logger="laced.replay"):
-        assert later.start_map() is None  # replayed on the bundled map, silently, before
-    assert "-001.mcap is file 1 of its recording: the map the daemon served is attached to file 0" in caplog.text
+        assert later.start_maps() == {}  # replayed on the bundled map, silently, before
+    assert "-001.mcap is file 1 of its recording: the maps the daemon served are attached to file 0" in caplog.text
 
 
 def test_demo_scores_the_single_output_as_replay_does():
