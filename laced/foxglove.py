@@ -116,8 +116,6 @@ _PERSON = Color(0.2, 0.6, 1.0, 1.0)
 _HISTORY = Color(0.6, 0.6, 0.6, 0.8)
 _BEST = Color(1.0, 0.45, 0.1, 0.9)
 _OFF_MAP = Color(0.8, 0.2, 0.8, 0.9)
-# A person not in a later frame disappears after this long.
-LIFETIME = Time(1, 0)
 
 
 def stamp(t_s: float) -> Time:
@@ -134,12 +132,14 @@ def _points(xy) -> list[Point3]:
 
 def scene_update(
     source: str, tracks: TrackFrame, ids: list[str] = (), paths: np.ndarray | None = None,
-    on_map: list[bool] = (), history: np.ndarray | None = None,
+    on_map: list[bool] = (), history: np.ndarray | None = None, lifetime_s: float = 1.0,
 ) -> SceneUpdate:
     """Entities of one frame: every tracked person, and for the predicted ones (``ids`` (P,),
     with ``paths`` (P, T, 2) m, the method's single predicted path, ``on_map`` (P,) and
-    ``history`` (P, O + 1, 2) m) their history and predicted path."""
+    ``history`` (P, O + 1, 2) m) their history and predicted path. A person not in a later
+    scene disappears after ``lifetime_s``."""
     ts = stamp(tracks.stamp_s)
+    lifetime = stamp(lifetime_s)
     predicted = {pid: i for i, pid in enumerate(ids)} if paths is not None else {}
     entities = []
     for person in tracks.persons:
@@ -155,7 +155,7 @@ def scene_update(
             lines.append(LinePrimitive(0, _ORIGIN, 0.1, False, _points(path), _BEST if on_map[i] else _OFF_MAP))
         entities.append(
             SceneEntity(
-                timestamp=ts, frame_id=tracks.frame_id, id=f"{source}/{person.id}", lifetime=LIFETIME,
+                timestamp=ts, frame_id=tracks.frame_id, id=f"{source}/{person.id}", lifetime=lifetime,
                 frame_locked=False, spheres=spheres, lines=lines,
             )
         )

@@ -463,8 +463,11 @@ class Service:
             self._next_scene[source] = frame.stamp_s + 1.0 / rc.scene_max_hz
             o = out.outgoing
             predicted = () if o is None else (o.ids, o.output, o.on_map, out.history)
-            rec.put(scene_topic(self.keys), SCENE_SCHEMA, lambda: foxglove.scene_update(source, frame, *predicted),
-                    now, out.index)
+            # Two scene intervals: a person drawn in one scene stays until the next (it vanished
+            # between scenes below 1 Hz with a fixed 1 s).
+            life = 2.0 / rc.scene_max_hz
+            rec.put(scene_topic(self.keys), SCENE_SCHEMA,
+                    lambda: foxglove.scene_update(source, frame, *predicted, lifetime_s=life), now, out.index)
 
     def _record_events(self, events) -> None:
         for e in events:

@@ -223,7 +223,7 @@ def test_a_recording_replays_on_its_own_whatever_maps_the_daemon_served(tmp_path
 
     cliff = default_map().with_suffix(".cliff")
     d = Daemon(tmp_path, "--no-learn", *SETTINGS, "--map", str(default_map()), "--map", str(cliff),
-               "--set", "predict.method=cliff")
+               "--set", "predict.method=cliff", "--set", "record.scene_max_hz=0.25")
     try:
         got, sub, _ = drive(d, {"cam": (walker_frames(seed=4, n_persons=5, duration_s=12), "application/json")})
         assert wait_until(lambda: d.status().predictions_out == len(got["cam"]) > 50)
@@ -236,5 +236,9 @@ def test_a_recording_replays_on_its_own_whatever_maps_the_daemon_served(tmp_path
         assert [data for _, data in got["cam"]] == [msgspec.json.encode(p) for p in out.predictions]
         r = runner.invoke(app, ["replay", *map(str, d.recordings())])
         assert r.exit_code == 0 and "CLiFF-LHMP" in r.output, r.output
+        # a scene every 4 s: each person drawn until the next (a fixed 1 s left it blank 3 s in 4)
+        scenes = [json.loads(m.data) for m in read_log(d.recordings()[0]) if m.schema == "foxglove.SceneUpdate"]
+        assert len(scenes) >= 2
+        assert {e["lifetime"]["sec"] for s in scenes for e in s["entities"]} == {8}
     finally:
         d.close()
