@@ -249,6 +249,9 @@ class Client:
             connect, listen, mode, str(zenoh_config) if zenoh_config else None, multicast_scouting
         )
         self._publishers: dict[str, Any] = {}
+        # Held around every use of a publisher: undeclaring one in the middle of another
+        # thread's put raises RuntimeError (the binding's object is borrowed).
+        self._publishing = threading.Lock()
         self._subscriptions: set[Subscription] = set()
         self._lock = threading.Lock()
         self._closed = False
@@ -263,15 +266,18 @@ class Client:
                 return
             self._closed = True
         _OPEN.discard(self)
-        for sub in list(self._subscriptions):
-            sub.close()
-        for pub in self._publishers.values():
-            try:
-                pub.undeclare()
-            except zenoh.ZError:
-                pass
-        self._publishers.clear()
-        self.session.close()
+        try:
+            for sub in list(self._subscriptions):
+                sub.close()
+            with self._publishing:
+                for pub in self._publishers.values():
+                    try:
+                        pub.undeclare()
+                    except zenoh.ZError:
+                        pass
+                self._publishers.clear()
+        finally:
+            self.session.close()
 
     @property
     def closed(self) -> bool:
@@ -294,11 +300,17 @@ class Client:
         self._check_open()
         data, enc = transport.encode(frame, self.msgpack)
         decode(data, enc, TrackFrame)
+        with self._publishing:
+            self._publisher(source).put(data, encoding=enc)
+
+    def _publisher(self, source: str | None) -> Any:
+        """The publisher of ``source``'s track key, declared on first use; with ``_publishing`` held."""
+        self._check_open()  # again: a close may have come since the caller's check
         src = self.source if source is None else source
         pub = self._publishers.get(src)
         if pub is None:
             pub = self._publishers[src] = self.session.declare_publisher(self.keys.tracks(src))
-        pub.put(data, encoding=enc)
+        return pub
 
     def publish_tracks(
         self,
@@ -319,15 +331,14 @@ class Client:
     def wait_for_subscriber(self, timeout_s: float = 10.0, source: str | None = None) -> None:
         """Wait until a subscriber (a daemon) matches this client's track key: frames put
         before that are lost. LacedError after ``timeout_s``."""
-        self._check_open()
-        src = self.source if source is None else source
-        pub = self._publishers.get(src)
-        if pub is None:
-            pub = self._publishers[src] = self.session.declare_publisher(self.keys.tracks(src))
         deadline = time.monotonic() + timeout_s
-        while not pub.matching_status.matching:
+        while True:
+            with self._publishing:
+                if self._publisher(source).matching_status.matching:
+                    return
             if time.monotonic() >= deadline:
-                raise LacedError(f"nothing subscribes to {self.keys.tracks(src)} within {timeout_s:g} s")
+                key = self.keys.tracks(self.source if source is None else source)
+                raise LacedError(f"nothing subscribes to {key} within {timeout_s:g} s")
             time.sleep(0.05)
 
     # ------------------------------------------------------------------ predictions in

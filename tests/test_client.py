@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -276,3 +277,27 @@ def test_the_daemon_stays_listed_after_waiting_for_it(daemon):
             missed += c.daemons() != [name]
             calls += 1
         assert missed == 0, f"{missed} of {calls} liveliness queries missed the daemon"
+
+
+def test_closing_while_another_thread_publishes():
+    # A tracker publishing from its own thread, closed from the main one (a signal handler):
+    # close() used to raise RuntimeError 'Already borrowed' from undeclaring the publisher in
+    # the middle of a put, leaving the session open.
+    for _ in range(5):
+        c = Client(listen=f"tcp/127.0.0.1:{free_port()}", source="busy")
+        ended: list[BaseException] = []
+
+        def publish_until_closed() -> None:
+            try:
+                for k in range(10**7):
+                    c.publish_tracks(["a"], [[0.0, 0.0]], stamp_s=1e9 + k)
+            except BaseException as exc:
+                ended.append(exc)
+
+        t = threading.Thread(target=publish_until_closed)
+        t.start()
+        time.sleep(0.05)
+        c.close()
+        t.join(5)
+        assert c.session.is_closed()
+        assert len(ended) == 1 and isinstance(ended[0], LacedError) and str(ended[0]) == "the client is closed", ended
