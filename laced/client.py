@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import queue
 import threading
 import time
@@ -298,6 +299,7 @@ class Client:
         """Put one TrackFrame on ``{prefix}/{site}/tracks/{source}``. It is validated as the
         daemon will decode it, so a bad value fails here, naming the field."""
         self._check_open()
+        _finite_stamp(frame.stamp_s)
         data, enc = transport.encode(frame, self.msgpack)
         decode(data, enc, TrackFrame)
         with self._publishing:
@@ -500,24 +502,52 @@ def track_frame(
 ) -> TrackFrame:
     """A validated TrackFrame from arrays: ``ids`` (n, strings or integers), ``positions``
     (n x 2, metres), ``velocities`` (n x 2, m/s, optional). LacedError names the bad field."""
-    xy = np.asarray(positions, dtype=float).reshape(-1, 2) if len(positions) else np.empty((0, 2))
-    ids = np.asarray(ids).tolist() if isinstance(ids, np.ndarray) else list(ids)
+    ids = np.asarray(ids).tolist() if isinstance(ids, np.ndarray) else [int(i) if isinstance(i, np.integer) else i for i in ids]
+    xy = _per_person(positions, "positions", "x_m, y_m", len(ids))
     if len(ids) != len(xy):
         raise LacedError(f"{len(ids)} ids but {len(xy)} positions")
-    bad = np.flatnonzero(~np.isfinite(xy).all(axis=1))
-    if len(bad):
-        raise LacedError(f"position of person {ids[bad[0]]!r} is not finite: {xy[bad[0]].tolist()}")
+    _check_finite(xy, ids, "position")
+    stamp_s = _finite_stamp(float(stamp_s))
     persons: list[dict[str, Any]] = [{"id": i, "x_m": x, "y_m": y} for i, (x, y) in zip(ids, xy.tolist())]
     if velocities is not None:
-        v = np.asarray(velocities, dtype=float).reshape(-1, 2)
+        v = _per_person(velocities, "velocities", "vx_m_s, vy_m_s", len(ids))
         if len(v) != len(xy):
             raise LacedError(f"{len(xy)} positions but {len(v)} velocities")
         for p, (vx, vy) in zip(persons, v.tolist()):
             p["vx_m_s"], p["vy_m_s"] = vx, vy
+        _check_finite(v, ids, "velocity")
     try:
-        return msgspec.convert({"stamp_s": float(stamp_s), "frame_id": frame_id, "persons": persons}, TrackFrame)
+        return msgspec.convert({"stamp_s": stamp_s, "frame_id": frame_id, "persons": persons}, TrackFrame)
     except msgspec.ValidationError as exc:
         raise LacedError(f"not a valid TrackFrame: {exc}") from None
+
+
+def _per_person(values: Any, what: str, columns: str, n: int) -> np.ndarray:
+    """``values`` as an n x 2 float array. Only that shape: x and y given as two rows (2 x n),
+    or flat, would otherwise be read as pairs of the wrong numbers."""
+    try:
+        a = np.asarray(values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise LacedError(f"{what} are not numbers in n x 2 ({columns} of each id): {exc}") from None
+    if n == 0 and a.size == 0:
+        return np.empty((0, 2))
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise LacedError(f"{what} must be n x 2 ({columns} of each id), got shape {a.shape}")
+    return a
+
+
+def _finite_stamp(stamp_s: float) -> float:
+    # JSON writes inf as null, a decoding error far from the cause; msgpack carries it to the
+    # daemon, which rejects the frame unseen by the sender.
+    if not math.isfinite(stamp_s):
+        raise LacedError(f"stamp_s is not finite: {stamp_s!r}")
+    return stamp_s
+
+
+def _check_finite(a: np.ndarray, ids: list, what: str) -> None:
+    bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
+    if len(bad):
+        raise LacedError(f"{what} of person {ids[bad[0]]!r} is not finite: {a[bad[0]].tolist()}")
 
 
 # ---------------------------------------------------------------------------- command-line tools

@@ -59,12 +59,21 @@ def test_track_frames_from_arrays_are_validated_naming_the_field():
     assert frame == TrackFrame(stamp_s=1.4e9, persons=frame.persons)
     assert [p.id for p in frame.persons] == ["7", "8"] and frame.persons[1].vy_m_s == -1.2
     assert track_frame([], [], 1.0).persons == []
+    # numpy integers, as iterating an id array gives them, are integers
+    assert [p.id for p in track_frame(list(np.array([7, 8])), np.zeros((2, 2)), 1.0).persons] == ["7", "8"]
     for args, message in [
         ((["a"], [[np.nan, 0.0]], 1.0), r"position of person 'a' is not finite: \[nan, 0.0\]"),
         ((["a"], [[2e6, 0.0]], 1.0), r"Expected `float` <= 1000000.0 - at `\$.persons\[0\].x_m`"),
         ((["a", "b"], [[0.0, 0.0]], 1.0), "2 ids but 1 positions"),
         ((["a"], [[0.0, 0.0]], -5.0), r"Expected `float` > 0.0 - at `\$.stamp_s`"),
         (([""], [[0.0, 0.0]], 1.0), r"at `\$.persons\[0\].id`"),
+        # x and y as two rows (2 x n): reading it as n pairs scrambled the positions silently
+        (([1, 2, 3], [[0.0, 1.0, 2.0], [5.0, 6.0, 7.0]], 1.0), r"^positions must be n x 2 \(x_m, y_m of each id\), got shape \(2, 3\)$"),
+        ((["a"], [[0.0, 1.0, 2.0]], 1.0), r"^positions must be n x 2 \(x_m, y_m of each id\), got shape \(1, 3\)$"),
+        ((["a", "b"], [0.0, 1.0, 2.0, 3.0], 1.0), r"^positions must be n x 2 .* got shape \(4,\)$"),
+        ((["a"], [[0.0, 1.0]], 1.0, [[0.5, 0.0, 0.0]]), r"^velocities must be n x 2 \(vx_m_s, vy_m_s of each id\), got shape \(1, 3\)$"),
+        ((["a"], [[0.0, 1.0]], 1.0, [[np.nan, 0.0]]), r"^velocity of person 'a' is not finite: \[nan, 0.0\]$"),
+        ((["a"], [[0.0, 1.0]], np.inf), r"^stamp_s is not finite: inf$"),
     ]:
         with pytest.raises(LacedError, match=message):
             track_frame(*args)
@@ -173,6 +182,16 @@ def test_every_wait_times_out_with_a_clear_error(daemon):
         Client(f"tcp/127.0.0.1:{free_port()}")
     with pytest.raises(LacedError, match="the client is closed"):
         c.publish(_prediction(1.0))
+
+
+@pytest.mark.parametrize("encoding", ["json", "msgpack"])
+def test_publish_refuses_an_infinite_stamp_in_either_encoding(encoding):
+    # JSON turned it into null ('Expected `float`, got `null`'); msgpack sent it, and the
+    # daemon dropped the frame as non_finite without the tracker knowing.
+    frame = TrackFrame(stamp_s=float("inf"), persons=[])
+    with Client(listen=f"tcp/127.0.0.1:{free_port()}", encoding=encoding) as c:
+        with pytest.raises(LacedError, match=r"^stamp_s is not finite: inf$"):
+            c.publish(frame)
 
 
 def test_undecodable_replies_and_samples_are_errors_not_values(daemon):
