@@ -594,7 +594,14 @@ def watch(
     with Client(connect, listen=listen, mode=mode, site=site, prefix=prefix, zenoh_config=zenoh_config,
                 open_timeout_s=wait) as client, stop_on_signals() as stop:
         if json_lines:
-            echo(client, sys.stdout, count, timeout, stop)
+            try:
+                echo(client, sys.stdout, count, timeout, stop)
+            except BrokenPipeError:
+                # The reader stopped reading (`| head -n 1`): done, as after --count. Python's
+                # own flush of stdout at exit would fail on the pipe again.
+                import os
+
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
             return
         import time
 

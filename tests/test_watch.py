@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -104,3 +105,17 @@ def test_render_joins_tracks_and_predictions(daemon):
         line = next(line for line in text.splitlines() if f" {r.id} " in line)
         assert f"{r.position[0]:.1f},{r.position[1]:.1f}" in line and f"{r.speed_m_s:.2f}" in line
         assert all(f"{e[0]:.1f},{e[1]:.1f}" in line for e in r.ends)
+
+
+def test_json_into_a_reader_that_stops_early_ends_quietly(daemon):
+    # `laced watch --json | head -n 1`: the reader goes away; watch used to print
+    # 'laced: error: [Errno 32] Broken pipe' and exit 2.
+    proc = watch(daemon, "--json", "--timeout", "30")
+    with Client(daemon.endpoint, source="head") as c:
+        c.wait_for_subscriber(10)
+        tracker = threading.Thread(target=feed, args=(c, walker_frames(seed=9, duration_s=60), lambda: proc.poll() is not None))
+        tracker.start()
+        first = proc.stdout.readline()
+        proc.stdout.close()
+        tracker.join(30)
+    assert proc.wait(10) == 0 and proc.stderr.read() == "" and json.loads(first)["source"] == "head"
