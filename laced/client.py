@@ -78,13 +78,15 @@ getattr(threading, "_register_atexit", lambda fn: None)(_close_open_clients)
 
 
 class Subscription:
-    """A declared subscriber; ``received`` and ``invalid`` count its samples. Undeclared by
-    ``close()``, by its client's close, or as a context manager."""
+    """A declared subscriber; ``received`` and ``invalid`` count its samples, ``failed`` the
+    calls of its callback that raised. Undeclared by ``close()``, by its client's close, or as
+    a context manager."""
 
     def __init__(self, client: "Client", key: str) -> None:
         self.key = key
         self.received = 0
         self.invalid = 0
+        self.failed = 0
         self.last_error: str | None = None
         self._client = client
         self._subscriber: Any = None
@@ -100,6 +102,17 @@ class Subscription:
         if self.invalid == 1 or self.invalid % 1000 == 0:
             log.warning("%s: %s (%d undecodable so far)", key, exc, self.invalid)
         self.last_error = f"{key}: {exc}"
+
+    def _callback(self, callback: Callable[..., Any], *args: Any) -> None:
+        """``callback(*args)``; what it raises is counted and its traceback logged the first
+        time and every 1000th (a callback failing on every frame would fill the log)."""
+        try:
+            callback(*args)
+        except Exception as exc:
+            self.failed += 1
+            self.last_error = f"{self.key}: the callback raised {exc!r}"
+            if self.failed == 1 or self.failed % 1000 == 0:
+                log.exception("%s: the callback raised (%d failed calls so far)", self.key, self.failed)
 
     def close(self) -> None:
         sub, self._subscriber = self._subscriber, None
@@ -360,10 +373,7 @@ class Client:
                 sub._invalid(str(sample.key_expr), exc)
                 return
             sub.received += 1
-            try:
-                callback(frame)
-            except Exception:
-                log.exception("prediction callback failed")
+            sub._callback(callback, frame)
 
         return sub._declare(on_sample, indirect=True)
 
@@ -387,10 +397,7 @@ class Client:
                 sub._invalid(key, LacedError(str(exc)))
                 return
             sub.received += 1
-            try:
-                callback(source, frame)
-            except Exception:
-                log.exception("track callback failed")
+            sub._callback(callback, source, frame)
 
         return sub._declare(on_sample, indirect=True)
 

@@ -207,6 +207,21 @@ def test_undecodable_replies_and_samples_are_errors_not_values(daemon):
         assert stream.invalid == 1 and "Expected `float`, got `str` - at `$.stamp_s`" in stream.last_error
 
 
+def test_a_callback_that_raises_is_counted_and_logged_once(daemon, caplog):
+    # It used to be logged with its traceback on every frame and counted nowhere.
+    with Client(daemon.endpoint, site="fake") as c:
+        sub = c.on_predictions(lambda frame: 1 / 0)
+        time.sleep(0.3)
+        for k in range(1, 6):
+            c.session.put(c.keys.predictions("x"), msgspec.json.encode(_prediction(float(k))))
+        deadline = time.monotonic() + 5
+        while sub.failed < 5 and time.monotonic() < deadline:
+            time.sleep(0.02)
+    assert sub.received == sub.failed == 5 and sub.last_error == "laced/fake/predictions/**: the callback raised ZeroDivisionError('division by zero')"
+    logged = [r for r in caplog.records if r.name == "laced.client"]
+    assert len(logged) == 1 and logged[0].exc_info and "the callback raised (1 failed calls so far)" in logged[0].getMessage()
+
+
 def test_a_full_stream_drops_the_oldest_and_ends_when_closed(daemon):
     with Client(daemon.endpoint, site="fake") as c:
         stream = c.predictions(queue_size=3)
