@@ -571,6 +571,7 @@ PrefixOpt = Annotated[str, typer.Option(help="Key prefix.")]
 @app.command()
 @user_errors
 def watch(
+    ctx: typer.Context,
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     mode: ModeOpt = None,
@@ -590,6 +591,8 @@ def watch(
     from laced.shutdown import stop_on_signals
     from laced.watch import WatchState, echo, follow, render
 
+    if not json_lines:
+        _refuse_given(ctx, ("timeout",), "only with --json (the live view runs until Ctrl-C or --count)")
     _setup_logging("warning")
     with Client(connect, listen=listen, mode=mode, site=site, prefix=prefix, zenoh_config=zenoh_config,
                 open_timeout_s=wait) as client, stop_on_signals() as stop:

@@ -18,7 +18,7 @@ from laced.client import Client, predicted_path
 from laced.messages import PredictionFrame
 from laced.watch import WatchState, render
 from tests.daemon_proc import Daemon
-from tests.netutil import laced_command
+from tests.netutil import free_port, laced_command
 from tests.walkers import feed, walker_frames
 
 SCHEMA = json.loads((Path(__file__).resolve().parents[1] / "schemas" / "laced.PredictionFrame.schema.json").read_text())
@@ -57,6 +57,14 @@ def test_json_gives_up_after_the_timeout_with_one_line(daemon):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.strip() == "laced: error: no prediction on laced/nobody/predictions/** within 0.5 s"
+
+
+def test_timeout_without_json_is_refused():
+    # The live view ignored it and ran on, for a user who asked it to give up.
+    r = subprocess.run(laced_command("watch", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.5"),
+                       capture_output=True, text=True, timeout=20)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip() == "laced: error: --timeout: only with --json (the live view runs until Ctrl-C or --count)"
 
 
 def test_the_live_view_shows_persons_positions_speeds_and_ends(daemon):
