@@ -344,8 +344,10 @@ class Client:
         return frame
 
     def wait_for_subscriber(self, timeout_s: float = 10.0, source: str | None = None) -> None:
-        """Wait until a subscriber (a daemon) matches this client's track key: frames put
-        before that are lost. LacedError after ``timeout_s``."""
+        """Wait until a subscriber matches this client's track key: frames put before that are
+        lost. Any subscriber counts, a daemon's or another consumer's (`laced watch` subscribes
+        to the tracks too): `wait_for_daemon` first to know a daemon is there. LacedError after
+        ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
         while True:
             with self._publishing:

@@ -14,6 +14,7 @@ from laced.client import Client
 from laced.mcaplog import read_track_frames
 from laced.resources import sample_log
 from tests.daemon_proc import Daemon
+from tests.netutil import free_port
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "tools" / "examples"
 ROBOT, RADIUS, SPEED_M_S, X0, T0 = (-12.5, 2.5), 1.5, 1.2, -28.0, 1.36e9
@@ -123,3 +124,15 @@ def test_the_bridge_reports_a_bad_log_in_one_line(tmp_path):
     bad.write_text("1.0,1,2.0\n")
     r = subprocess.run([sys.executable, str(EXAMPLES / "tracker_bridge.py"), str(bad)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.startswith(f"tracker_bridge: error: {bad}") and "Traceback" not in r.stderr
+
+
+def test_the_bridge_waits_for_a_daemon_not_for_any_subscriber(tmp_path):
+    # `laced watch` (or any consumer of the tracks) was up but no daemon: the bridge took the
+    # watcher's subscriber for the daemon's and published every frame into the void.
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Client(listen=endpoint) as watcher:
+        watcher.on_tracks(lambda source, frame: None)
+        r = subprocess.run([sys.executable, str(EXAMPLES / "tracker_bridge.py"), str(sample_log()), "--connect", endpoint,
+                            "--duration", "1", "--wait", "1"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr == "tracker_bridge: error: no laced daemon appeared on laced/default/alive/* within 1 s\n"

@@ -67,8 +67,11 @@ def main(argv: list[str] | None = None) -> int:
         if not frames:
             raise LacedError(f"{args.log}: no track frames to send")
         with from_arguments(args, encoding="msgpack" if args.msgpack else "json") as client:
+            # The daemon first: any consumer of the tracks (laced watch) matches the publisher too.
+            deadline = time.monotonic() + args.wait
+            client.wait_for_daemon(args.wait)
             for source in sorted({s for s, _ in frames}):
-                client.wait_for_subscriber(args.wait, source)
+                client.wait_for_subscriber(max(deadline - time.monotonic(), 0.0), source)
             offset = 0.0 if args.keep_stamps else time.time() - frames[0][1].stamp_s
             persons = 0
             t_start = time.perf_counter()
