@@ -56,9 +56,21 @@ def decode(payload: bytes, encoding: Any, type_: type) -> Any:
     is not one, naming the field."""
     json_dec, msgpack_dec = _DECODERS[type_]
     try:
-        return (msgpack_dec if transport.is_msgpack(encoding) else json_dec).decode(payload)
+        obj = (msgpack_dec if transport.is_msgpack(encoding) else json_dec).decode(payload)
     except msgspec.DecodeError as exc:
         raise LacedError(f"not a {type_.__name__}: {exc}") from None
+    if type_ is PredictionFrame:
+        _check_best(obj)
+    return obj
+
+
+def _check_best(frame: PredictionFrame) -> None:
+    """``best`` indexes one of the person's trajectories (the schema bounds it below only):
+    checked here, once, instead of an IndexError in `predicted_path` or `laced watch`."""
+    for i, p in enumerate(frame.persons):
+        if p.trajectories and p.best >= len(p.trajectories):
+            raise LacedError(f"not a PredictionFrame: best {p.best} is not the index of one of its "
+                             f"{len(p.trajectories)} trajectories - at `$.persons[{i}].best`")
 
 
 # Zenoh runs Python callbacks on its own non-daemon thread, which the interpreter joins at exit

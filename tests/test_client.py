@@ -205,6 +205,15 @@ def test_undecodable_replies_and_samples_are_errors_not_values(daemon):
             c.session.put(c.keys.predictions("x"), msgspec.json.encode(_prediction(7.0)))
             assert stream.get() == _prediction(7.0)
         assert stream.invalid == 1 and "Expected `float`, got `str` - at `$.stamp_s`" in stream.last_error
+        # a best index past the trajectories was passed on, an IndexError in predicted_path
+        frame = _prediction(8.0)
+        beyond = msgspec.structs.replace(frame, persons=[msgspec.structs.replace(frame.persons[0], best=1)])
+        with c.predictions(timeout_s=2) as stream:
+            c.session.put(c.keys.predictions("x"), msgspec.json.encode(beyond))
+            c.session.put(c.keys.predictions("x"), msgspec.json.encode(frame))
+            assert stream.get() == frame
+        assert stream.invalid == 1 and stream.last_error == (
+            "laced/fake/predictions/x: not a PredictionFrame: best 1 is not the index of one of its 1 trajectories - at `$.persons[0].best`")
 
 
 def test_a_callback_that_raises_is_counted_and_logged_once(daemon, caplog):
