@@ -6,6 +6,7 @@ import functools
 import inspect
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -602,8 +603,6 @@ def watch(
             except BrokenPipeError:
                 # The reader stopped reading (`| head -n 1`): done, as after --count. Python's
                 # own flush of stdout at exit would fail on the pipe again.
-                import os
-
                 os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
             return
         import time
