@@ -6,6 +6,7 @@ import functools
 import inspect
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -569,6 +570,7 @@ PrefixOpt = Annotated[str, typer.Option(help="Key prefix.")]
 @app.command()
 @user_errors
 def watch(
+    ctx: typer.Context,
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     mode: ModeOpt = None,
@@ -588,11 +590,18 @@ def watch(
     from laced.shutdown import stop_on_signals
     from laced.watch import WatchState, echo, follow, render
 
+    if not json_lines:
+        _refuse_given(ctx, ("timeout",), "only with --json (the live view runs until Ctrl-C or --count)")
     _setup_logging("warning")
     with Client(connect, listen=listen, mode=mode, site=site, prefix=prefix, zenoh_config=zenoh_config,
                 open_timeout_s=wait) as client, stop_on_signals() as stop:
         if json_lines:
-            echo(client, sys.stdout, count, timeout, stop)
+            try:
+                echo(client, sys.stdout, count, timeout, stop)
+            except BrokenPipeError:
+                # The reader stopped reading (`| head -n 1`): done, as after --count. Python's
+                # own flush of stdout at exit would fail on the pipe again.
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
             return
         import time
 

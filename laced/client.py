@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import queue
 import threading
 import time
@@ -55,9 +56,21 @@ def decode(payload: bytes, encoding: Any, type_: type) -> Any:
     is not one, naming the field."""
     json_dec, msgpack_dec = _DECODERS[type_]
     try:
-        return (msgpack_dec if transport.is_msgpack(encoding) else json_dec).decode(payload)
+        obj = (msgpack_dec if transport.is_msgpack(encoding) else json_dec).decode(payload)
     except msgspec.DecodeError as exc:
         raise LacedError(f"not a {type_.__name__}: {exc}") from None
+    if type_ is PredictionFrame:
+        _check_best(obj)
+    return obj
+
+
+def _check_best(frame: PredictionFrame) -> None:
+    """``best`` indexes one of the person's trajectories (the schema bounds it below only):
+    checked here, once, instead of an IndexError in `predicted_path` or `laced watch`."""
+    for i, p in enumerate(frame.persons):
+        if p.trajectories and p.best >= len(p.trajectories):
+            raise LacedError(f"not a PredictionFrame: best {p.best} is not the index of one of its "
+                             f"{len(p.trajectories)} trajectories - at `$.persons[{i}].best`")
 
 
 # Zenoh runs Python callbacks on its own non-daemon thread, which the interpreter joins at exit
@@ -77,13 +90,15 @@ getattr(threading, "_register_atexit", lambda fn: None)(_close_open_clients)
 
 
 class Subscription:
-    """A declared subscriber; ``received`` and ``invalid`` count its samples. Undeclared by
-    ``close()``, by its client's close, or as a context manager."""
+    """A declared subscriber; ``received`` and ``invalid`` count its samples, ``failed`` the
+    calls of its callback that raised. Undeclared by ``close()``, by its client's close, or as
+    a context manager."""
 
     def __init__(self, client: "Client", key: str) -> None:
         self.key = key
         self.received = 0
         self.invalid = 0
+        self.failed = 0
         self.last_error: str | None = None
         self._client = client
         self._subscriber: Any = None
@@ -99,6 +114,17 @@ class Subscription:
         if self.invalid == 1 or self.invalid % 1000 == 0:
             log.warning("%s: %s (%d undecodable so far)", key, exc, self.invalid)
         self.last_error = f"{key}: {exc}"
+
+    def _callback(self, callback: Callable[..., Any], *args: Any) -> None:
+        """``callback(*args)``; what it raises is counted and its traceback logged the first
+        time and every 1000th (a callback failing on every frame would fill the log)."""
+        try:
+            callback(*args)
+        except Exception as exc:
+            self.failed += 1
+            self.last_error = f"{self.key}: the callback raised {exc!r}"
+            if self.failed == 1 or self.failed % 1000 == 0:
+                log.exception("%s: the callback raised (%d failed calls so far)", self.key, self.failed)
 
     def close(self) -> None:
         sub, self._subscriber = self._subscriber, None
@@ -249,6 +275,9 @@ class Client:
             connect, listen, mode, str(zenoh_config) if zenoh_config else None, multicast_scouting
         )
         self._publishers: dict[str, Any] = {}
+        # Held around every use of a publisher: undeclaring one in the middle of another
+        # thread's put raises RuntimeError (the binding's object is borrowed).
+        self._publishing = threading.Lock()
         self._subscriptions: set[Subscription] = set()
         self._lock = threading.Lock()
         self._closed = False
@@ -263,15 +292,18 @@ class Client:
                 return
             self._closed = True
         _OPEN.discard(self)
-        for sub in list(self._subscriptions):
-            sub.close()
-        for pub in self._publishers.values():
-            try:
-                pub.undeclare()
-            except zenoh.ZError:
-                pass
-        self._publishers.clear()
-        self.session.close()
+        try:
+            for sub in list(self._subscriptions):
+                sub.close()
+            with self._publishing:
+                for pub in self._publishers.values():
+                    try:
+                        pub.undeclare()
+                    except zenoh.ZError:
+                        pass
+                self._publishers.clear()
+        finally:
+            self.session.close()
 
     @property
     def closed(self) -> bool:
@@ -292,13 +324,20 @@ class Client:
         """Put one TrackFrame on ``{prefix}/{site}/tracks/{source}``. It is validated as the
         daemon will decode it, so a bad value fails here, naming the field."""
         self._check_open()
+        _finite_stamp(frame.stamp_s)
         data, enc = transport.encode(frame, self.msgpack)
         decode(data, enc, TrackFrame)
+        with self._publishing:
+            self._publisher(source).put(data, encoding=enc)
+
+    def _publisher(self, source: str | None) -> Any:
+        """The publisher of ``source``'s track key, declared on first use; with ``_publishing`` held."""
+        self._check_open()  # again: a close may have come since the caller's check
         src = self.source if source is None else source
         pub = self._publishers.get(src)
         if pub is None:
             pub = self._publishers[src] = self.session.declare_publisher(self.keys.tracks(src))
-        pub.put(data, encoding=enc)
+        return pub
 
     def publish_tracks(
         self,
@@ -317,17 +356,18 @@ class Client:
         return frame
 
     def wait_for_subscriber(self, timeout_s: float = 10.0, source: str | None = None) -> None:
-        """Wait until a subscriber (a daemon) matches this client's track key: frames put
-        before that are lost. LacedError after ``timeout_s``."""
-        self._check_open()
-        src = self.source if source is None else source
-        pub = self._publishers.get(src)
-        if pub is None:
-            pub = self._publishers[src] = self.session.declare_publisher(self.keys.tracks(src))
+        """Wait until a subscriber matches this client's track key: frames put before that are
+        lost. Any subscriber counts, a daemon's or another consumer's (`laced watch` subscribes
+        to the tracks too): `wait_for_daemon` first to know a daemon is there. LacedError after
+        ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
-        while not pub.matching_status.matching:
+        while True:
+            with self._publishing:
+                if self._publisher(source).matching_status.matching:
+                    return
             if time.monotonic() >= deadline:
-                raise LacedError(f"nothing subscribes to {self.keys.tracks(src)} within {timeout_s:g} s")
+                key = self.keys.tracks(self.source if source is None else source)
+                raise LacedError(f"nothing subscribes to {key} within {timeout_s:g} s")
             time.sleep(0.05)
 
     # ------------------------------------------------------------------ predictions in
@@ -347,10 +387,7 @@ class Client:
                 sub._invalid(str(sample.key_expr), exc)
                 return
             sub.received += 1
-            try:
-                callback(frame)
-            except Exception:
-                log.exception("prediction callback failed")
+            sub._callback(callback, frame)
 
         return sub._declare(on_sample, indirect=True)
 
@@ -374,10 +411,7 @@ class Client:
                 sub._invalid(key, LacedError(str(exc)))
                 return
             sub.received += 1
-            try:
-                callback(source, frame)
-            except Exception:
-                log.exception("track callback failed")
+            sub._callback(callback, source, frame)
 
         return sub._declare(on_sample, indirect=True)
 
@@ -489,24 +523,52 @@ def track_frame(
 ) -> TrackFrame:
     """A validated TrackFrame from arrays: ``ids`` (n, strings or integers), ``positions``
     (n x 2, metres), ``velocities`` (n x 2, m/s, optional). LacedError names the bad field."""
-    xy = np.asarray(positions, dtype=float).reshape(-1, 2) if len(positions) else np.empty((0, 2))
-    ids = np.asarray(ids).tolist() if isinstance(ids, np.ndarray) else list(ids)
+    ids = np.asarray(ids).tolist() if isinstance(ids, np.ndarray) else [int(i) if isinstance(i, np.integer) else i for i in ids]
+    xy = _per_person(positions, "positions", "x_m, y_m", len(ids))
     if len(ids) != len(xy):
         raise LacedError(f"{len(ids)} ids but {len(xy)} positions")
-    bad = np.flatnonzero(~np.isfinite(xy).all(axis=1))
-    if len(bad):
-        raise LacedError(f"position of person {ids[bad[0]]!r} is not finite: {xy[bad[0]].tolist()}")
+    _check_finite(xy, ids, "position")
+    stamp_s = _finite_stamp(float(stamp_s))
     persons: list[dict[str, Any]] = [{"id": i, "x_m": x, "y_m": y} for i, (x, y) in zip(ids, xy.tolist())]
     if velocities is not None:
-        v = np.asarray(velocities, dtype=float).reshape(-1, 2)
+        v = _per_person(velocities, "velocities", "vx_m_s, vy_m_s", len(ids))
         if len(v) != len(xy):
             raise LacedError(f"{len(xy)} positions but {len(v)} velocities")
         for p, (vx, vy) in zip(persons, v.tolist()):
             p["vx_m_s"], p["vy_m_s"] = vx, vy
+        _check_finite(v, ids, "velocity")
     try:
-        return msgspec.convert({"stamp_s": float(stamp_s), "frame_id": frame_id, "persons": persons}, TrackFrame)
+        return msgspec.convert({"stamp_s": stamp_s, "frame_id": frame_id, "persons": persons}, TrackFrame)
     except msgspec.ValidationError as exc:
         raise LacedError(f"not a valid TrackFrame: {exc}") from None
+
+
+def _per_person(values: Any, what: str, columns: str, n: int) -> np.ndarray:
+    """``values`` as an n x 2 float array. Only that shape: x and y given as two rows (2 x n),
+    or flat, would otherwise be read as pairs of the wrong numbers."""
+    try:
+        a = np.asarray(values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise LacedError(f"{what} are not numbers in n x 2 ({columns} of each id): {exc}") from None
+    if n == 0 and a.size == 0:
+        return np.empty((0, 2))
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise LacedError(f"{what} must be n x 2 ({columns} of each id), got shape {a.shape}")
+    return a
+
+
+def _finite_stamp(stamp_s: float) -> float:
+    # JSON writes inf as null, a decoding error far from the cause; msgpack carries it to the
+    # daemon, which rejects the frame unseen by the sender.
+    if not math.isfinite(stamp_s):
+        raise LacedError(f"stamp_s is not finite: {stamp_s!r}")
+    return stamp_s
+
+
+def _check_finite(a: np.ndarray, ids: list, what: str) -> None:
+    bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
+    if len(bad):
+        raise LacedError(f"{what} of person {ids[bad[0]]!r} is not finite: {a[bad[0]].tolist()}")
 
 
 # ---------------------------------------------------------------------------- command-line tools

@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -58,12 +59,21 @@ def test_track_frames_from_arrays_are_validated_naming_the_field():
     assert frame == TrackFrame(stamp_s=1.4e9, persons=frame.persons)
     assert [p.id for p in frame.persons] == ["7", "8"] and frame.persons[1].vy_m_s == -1.2
     assert track_frame([], [], 1.0).persons == []
+    # numpy integers, as iterating an id array gives them, are integers
+    assert [p.id for p in track_frame(list(np.array([7, 8])), np.zeros((2, 2)), 1.0).persons] == ["7", "8"]
     for args, message in [
         ((["a"], [[np.nan, 0.0]], 1.0), r"position of person 'a' is not finite: \[nan, 0.0\]"),
         ((["a"], [[2e6, 0.0]], 1.0), r"Expected `float` <= 1000000.0 - at `\$.persons\[0\].x_m`"),
         ((["a", "b"], [[0.0, 0.0]], 1.0), "2 ids but 1 positions"),
         ((["a"], [[0.0, 0.0]], -5.0), r"Expected `float` > 0.0 - at `\$.stamp_s`"),
         (([""], [[0.0, 0.0]], 1.0), r"at `\$.persons\[0\].id`"),
+        # x and y as two rows (2 x n): reading it as n pairs scrambled the positions silently
+        (([1, 2, 3], [[0.0, 1.0, 2.0], [5.0, 6.0, 7.0]], 1.0), r"^positions must be n x 2 \(x_m, y_m of each id\), got shape \(2, 3\)$"),
+        ((["a"], [[0.0, 1.0, 2.0]], 1.0), r"^positions must be n x 2 \(x_m, y_m of each id\), got shape \(1, 3\)$"),
+        ((["a", "b"], [0.0, 1.0, 2.0, 3.0], 1.0), r"^positions must be n x 2 .* got shape \(4,\)$"),
+        ((["a"], [[0.0, 1.0]], 1.0, [[0.5, 0.0, 0.0]]), r"^velocities must be n x 2 \(vx_m_s, vy_m_s of each id\), got shape \(1, 3\)$"),
+        ((["a"], [[0.0, 1.0]], 1.0, [[np.nan, 0.0]]), r"^velocity of person 'a' is not finite: \[nan, 0.0\]$"),
+        ((["a"], [[0.0, 1.0]], np.inf), r"^stamp_s is not finite: inf$"),
     ]:
         with pytest.raises(LacedError, match=message):
             track_frame(*args)
@@ -174,6 +184,16 @@ def test_every_wait_times_out_with_a_clear_error(daemon):
         c.publish(_prediction(1.0))
 
 
+@pytest.mark.parametrize("encoding", ["json", "msgpack"])
+def test_publish_refuses_an_infinite_stamp_in_either_encoding(encoding):
+    # JSON turned it into null ('Expected `float`, got `null`'); msgpack sent it, and the
+    # daemon dropped the frame as non_finite without the tracker knowing.
+    frame = TrackFrame(stamp_s=float("inf"), persons=[])
+    with Client(listen=f"tcp/127.0.0.1:{free_port()}", encoding=encoding) as c:
+        with pytest.raises(LacedError, match=r"^stamp_s is not finite: inf$"):
+            c.publish(frame)
+
+
 def test_undecodable_replies_and_samples_are_errors_not_values(daemon):
     with Client(daemon.endpoint, site="fake") as c:
         q = c.session.declare_queryable(c.keys.status, lambda query: query.reply(query.key_expr, b"{not json"))
@@ -185,6 +205,30 @@ def test_undecodable_replies_and_samples_are_errors_not_values(daemon):
             c.session.put(c.keys.predictions("x"), msgspec.json.encode(_prediction(7.0)))
             assert stream.get() == _prediction(7.0)
         assert stream.invalid == 1 and "Expected `float`, got `str` - at `$.stamp_s`" in stream.last_error
+        # a best index past the trajectories was passed on, an IndexError in predicted_path
+        frame = _prediction(8.0)
+        beyond = msgspec.structs.replace(frame, persons=[msgspec.structs.replace(frame.persons[0], best=1)])
+        with c.predictions(timeout_s=2) as stream:
+            c.session.put(c.keys.predictions("x"), msgspec.json.encode(beyond))
+            c.session.put(c.keys.predictions("x"), msgspec.json.encode(frame))
+            assert stream.get() == frame
+        assert stream.invalid == 1 and stream.last_error == (
+            "laced/fake/predictions/x: not a PredictionFrame: best 1 is not the index of one of its 1 trajectories - at `$.persons[0].best`")
+
+
+def test_a_callback_that_raises_is_counted_and_logged_once(daemon, caplog):
+    # It used to be logged with its traceback on every frame and counted nowhere.
+    with Client(daemon.endpoint, site="fake") as c:
+        sub = c.on_predictions(lambda frame: 1 / 0)
+        time.sleep(0.3)
+        for k in range(1, 6):
+            c.session.put(c.keys.predictions("x"), msgspec.json.encode(_prediction(float(k))))
+        deadline = time.monotonic() + 5
+        while sub.failed < 5 and time.monotonic() < deadline:
+            time.sleep(0.02)
+    assert sub.received == sub.failed == 5 and sub.last_error == "laced/fake/predictions/**: the callback raised ZeroDivisionError('division by zero')"
+    logged = [r for r in caplog.records if r.name == "laced.client"]
+    assert len(logged) == 1 and logged[0].exc_info and "the callback raised (1 failed calls so far)" in logged[0].getMessage()
 
 
 def test_a_full_stream_drops_the_oldest_and_ends_when_closed(daemon):
@@ -276,3 +320,27 @@ def test_the_daemon_stays_listed_after_waiting_for_it(daemon):
             missed += c.daemons() != [name]
             calls += 1
         assert missed == 0, f"{missed} of {calls} liveliness queries missed the daemon"
+
+
+def test_closing_while_another_thread_publishes():
+    # A tracker publishing from its own thread, closed from the main one (a signal handler):
+    # close() used to raise RuntimeError 'Already borrowed' from undeclaring the publisher in
+    # the middle of a put, leaving the session open.
+    for _ in range(5):
+        c = Client(listen=f"tcp/127.0.0.1:{free_port()}", source="busy")
+        ended: list[BaseException] = []
+
+        def publish_until_closed() -> None:
+            try:
+                for k in range(10**7):
+                    c.publish_tracks(["a"], [[0.0, 0.0]], stamp_s=1e9 + k)
+            except BaseException as exc:
+                ended.append(exc)
+
+        t = threading.Thread(target=publish_until_closed)
+        t.start()
+        time.sleep(0.05)
+        c.close()
+        t.join(5)
+        assert c.session.is_closed()
+        assert len(ended) == 1 and isinstance(ended[0], LacedError) and str(ended[0]) == "the client is closed", ended

@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from laced.client import Client, predicted_path
 from laced.messages import PredictionFrame
 from laced.watch import WatchState, render
 from tests.daemon_proc import Daemon
-from tests.netutil import laced_command
+from tests.netutil import free_port, laced_command
 from tests.walkers import feed, walker_frames
 
 SCHEMA = json.loads((Path(__file__).resolve().parents[1] / "schemas" / "laced.PredictionFrame.schema.json").read_text())
@@ -56,6 +57,14 @@ def test_json_gives_up_after_the_timeout_with_one_line(daemon):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.strip() == "laced: error: no prediction on laced/nobody/predictions/** within 0.5 s"
+
+
+def test_timeout_without_json_is_refused():
+    # The live view ignored it and ran on, for a user who asked it to give up.
+    r = subprocess.run(laced_command("watch", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.5"),
+                       capture_output=True, text=True, timeout=20)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip() == "laced: error: --timeout: only with --json (the live view runs until Ctrl-C or --count)"
 
 
 def test_the_live_view_shows_persons_positions_speeds_and_ends(daemon):
@@ -104,3 +113,17 @@ def test_render_joins_tracks_and_predictions(daemon):
         line = next(line for line in text.splitlines() if f" {r.id} " in line)
         assert f"{r.position[0]:.1f},{r.position[1]:.1f}" in line and f"{r.speed_m_s:.2f}" in line
         assert all(f"{e[0]:.1f},{e[1]:.1f}" in line for e in r.ends)
+
+
+def test_json_into_a_reader_that_stops_early_ends_quietly(daemon):
+    # `laced watch --json | head -n 1`: the reader goes away; watch used to print
+    # 'laced: error: [Errno 32] Broken pipe' and exit 2.
+    proc = watch(daemon, "--json", "--timeout", "30")
+    with Client(daemon.endpoint, source="head") as c:
+        c.wait_for_subscriber(10)
+        tracker = threading.Thread(target=feed, args=(c, walker_frames(seed=9, duration_s=60), lambda: proc.poll() is not None))
+        tracker.start()
+        first = proc.stdout.readline()
+        proc.stdout.close()
+        tracker.join(30)
+    assert proc.wait(10) == 0 and proc.stderr.read() == "" and json.loads(first)["source"] == "head"
