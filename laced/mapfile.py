@@ -14,6 +14,7 @@ import os
 import tempfile
 import time
 import zipfile
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
@@ -25,6 +26,9 @@ from laced.errors import MapFileError
 FORMAT = "laced-map"
 FORMAT_VERSION = 1
 HEADER = "laced-map.json"
+# What reading a damaged member raises: the zip's CRC check, or zlib for a deflated member
+# whose bytes no longer decompress (a bit flipped on disk).
+_CORRUPT = (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError)
 
 
 class MapKind(Protocol):
@@ -137,7 +141,7 @@ def read_archive(data: bytes, name: str = "map") -> tuple[dict[str, Any], dict[s
             header = json.loads(zf.read(HEADER))
         except KeyError:
             raise MapFileError(f"{name}: a zip file but not a laced map (no {HEADER})") from None
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+        except _CORRUPT as exc:
             raise MapFileError(f"{name}: corrupt map header ({exc})") from None
         if not isinstance(header, dict) or header.get("format") != FORMAT:
             raise MapFileError(f"{name}: not a laced map file (format {header.get('format')!r})")
@@ -153,7 +157,7 @@ def read_archive(data: bytes, name: str = "map") -> tuple[dict[str, Any], dict[s
                 continue
             try:
                 arrays[member[:-4]] = np.load(io.BytesIO(zf.read(member)), allow_pickle=False)
-            except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+            except _CORRUPT as exc:
                 raise MapFileError(f"{name}: corrupt array {member} ({exc})") from None
     return header, arrays
 

@@ -1,4 +1,5 @@
 import copy
+import io
 import json
 import zipfile
 
@@ -104,3 +105,20 @@ def test_missing_array_is_a_clear_error(model, tmp_path):
                 zout.writestr(item, zin.read(item))
     with pytest.raises(MapFileError, match="inconsistent lace map"):
         mapfile.load(broken)
+
+
+@pytest.mark.parametrize("member", ["laced-map.json", "a deflated array"])
+def test_a_corrupt_compressed_member_is_a_clear_error(model, tmp_path, member):
+    # A bit flipped on disk inside a deflated member makes zlib fail, not the zip's CRC check:
+    # the daemon skips a snapshot only on MapFileError, so anything else stopped its start.
+    data = bytearray(mapfile.to_bytes(model))
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        deflated = [i for i in zf.infolist() if i.compress_type == zipfile.ZIP_DEFLATED]
+    info = next(i for i in deflated if (i.filename == "laced-map.json") == (member == "laced-map.json"))
+    at = info.header_offset
+    name_len, extra_len = (int.from_bytes(data[at + k: at + k + 2], "little") for k in (26, 28))
+    data[at + 30 + name_len + extra_len] = 0xFF  # a final block of the reserved type 3: "invalid block type"
+    bad = tmp_path / "bad.lace"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(MapFileError, match="corrupt"):
+        mapfile.load(bad)
