@@ -179,8 +179,9 @@ class Service:
         self.last_snapshot: str | None = None
         self.snapshot_error: str | None = None
         self.snapshots_written = 0
-        # The map version the state dir holds (loaded from it, or written last): unchanged, the
-        # next snapshot would be a copy (a frozen map every interval, megabytes of wear each).
+        # The map version already on disk (the map as loaded, from the state dir or from its own
+        # file, or the snapshot written last): unchanged, the next snapshot would be a copy, and a
+        # copy of the configured map would win over another --map at the next start.
         self._saved_version: int | None = None
         self.snapshot_errors = 0
         self._snapshot_thread: threading.Thread | None = None
@@ -209,8 +210,8 @@ class Service:
         self.maps, self.map_source = load_serving_maps(cfg)
         self.pipeline = Pipeline(self.maps, cfg)
         self.model = self.maps.get("lace") or next(iter(self.maps.values()))
-        if self.map_source.startswith(SNAPSHOT_SOURCE):
-            self._saved_version = int(self.model.version_)
+        if "lace" in self.maps:
+            self._saved_version = int(self.maps["lace"].version_)
         log.info(
             "loaded %s: %s map v%d, %d clusters", self.map_source, self.model.kind,
             int(getattr(self.model, "version_", 0)), int(getattr(self.model, "n_clusters_", 0)),

@@ -91,7 +91,9 @@ def test_status_map_and_liveliness_answer(served):
     assert served["alive"] == [d.keys.alive(s.instance)]
 
 
-def test_sigterm_leaves_a_readable_mcap_and_a_loadable_snapshot(served):
+def test_sigterm_leaves_a_readable_mcap(served):
+    # (and no snapshot: the map learned nothing. A learned one is snapshot at SIGTERM in
+    # test_daemon_faults' backlog test and test_deploy_sandbox.)
     d = served["d"]
     assert served["code"] == 0 and served["took"] < 2.0, d.log_text()
     (rec,) = d.recordings()
@@ -111,34 +113,34 @@ def test_sigterm_leaves_a_readable_mcap_and_a_loadable_snapshot(served):
             if t >= due:
                 expected, due = expected + 1, t + 1.0 / hz
     assert kinds["foxglove.SceneUpdate"] == expected < kinds["laced.TrackFrame"]
-    assert kinds["laced.MapEvent"] == 1  # the snapshot
-    (snap,) = d.state_dir.glob("snapshot-*.lace")
-    assert mapfile.load(snap).n_clusters_ == 500
-    assert "snapshot" in d.log_text() and "stopped" in d.log_text()
+    assert kinds["laced.MapEvent"] == 0
+    assert not list(d.state_dir.glob("snapshot-*.lace"))
+    assert "stopped" in d.log_text()
 
 
-def test_a_frozen_map_is_snapshot_once_not_every_interval(tmp_path):
-    # The state dir then holds it; a copy every interval would only wear the disk.
+def test_a_map_that_learned_nothing_is_never_snapshot(tmp_path):
+    # Its file is on disk already, and a copy in the state dir would win over the map the next
+    # start is given: a frozen daemon restarted with a new --map kept serving the old one.
     fast = ("--no-learn", *SETTINGS, "--set", "snapshot.interval_s=0.2")
     d = Daemon(tmp_path, *fast)
     try:
-        assert wait_until(lambda: d.status().snapshots_written == 1), d.log_text()
-        time.sleep(1.0)  # five more intervals
-        assert d.status().snapshots_written == 1
+        time.sleep(1.0)  # five intervals
+        assert d.status().snapshots_written == 0
         assert d.terminate(signal.SIGTERM)[0] == 0
     finally:
         d.close()
-    (snap,) = d.state_dir.glob("snapshot-*.lace")
-    again = Daemon(tmp_path, *fast)  # the same state dir: its snapshot is what it loads
+    assert not list(d.state_dir.glob("snapshot-*.lace")), d.log_text()
+    newer = tmp_path / "newer.lace"
+    seed_snapshots(tmp_path / "maps", ("newer.lace", 7), {}).rename(newer)
+    again = Daemon(tmp_path, *fast, "--map", str(newer))  # the same state dir
     try:
         status = again.status()
-        assert status.map_source == f"snapshot {snap}" and status.last_snapshot is None
-        time.sleep(1.0)
-        assert again.status().snapshots_written == 0
+        assert status.map_source == str(newer) and status.map_version == 7
         assert again.terminate(signal.SIGTERM)[0] == 0
     finally:
         again.close()
-    assert list(d.state_dir.glob("snapshot-*.lace")) == [snap]
+    assert not list(d.state_dir.glob("snapshot-*.lace"))
+
 
 def test_replay_reproduces_the_published_predictions(served):
     d = served["d"]
