@@ -105,6 +105,10 @@ class RecordSettings(Section):
     dir: Annotated[Union[str, None], _f("write MCAP recordings into this folder; unset: no recording")] = None
     rotate_bytes: Annotated[int, _f("start a new file after this many bytes", ge=65_536)] = 256 * 1024 * 1024
     rotate_s: Annotated[float, _f("start a new file after this many seconds", gt=0)] = 3600.0
+    keep_bytes: Annotated[int, _f(
+        "before each new file, the oldest recordings (laced-*.mcap) in dir, earlier runs' too, are deleted "
+        "until the rest take at most this many bytes; the file being written comes on top; 0: keep all",
+        ge=0)] = 16 * 1024**3
     chunk_bytes: Annotated[int, _f("MCAP chunk size (bytes); a crash loses at most the open chunk", ge=1024)] = 65_536
     flush_interval_s: Annotated[float, _f("close the open chunk and flush at least this often (s)", gt=0)] = 0.5
     queue_messages: Annotated[int, _f("messages waiting for the writer; more are dropped and counted", ge=1)] = 8192

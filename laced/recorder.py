@@ -1,5 +1,5 @@
 """The MCAP recorder of the daemon: its own thread and bounded queue, small chunks flushed often,
-files rotated by size and age.
+files rotated by size and age, the oldest deleted beyond ``keep_bytes``.
 
 The worker hands over messages as Structs (or callables that build one); encoding and writing
 happen on the recorder's thread. A full queue drops the message and counts it. Every
@@ -42,6 +42,7 @@ class _Item:
 
 
 _STOP = object()
+RECORDING_PREFIX = "laced-"  # then the UTC time of the file's start, the instance and its index
 
 
 class Recorder:
@@ -174,9 +175,10 @@ class Recorder:
 
     def _try_open(self) -> bool:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        path = self.dir / f"laced-{stamp}-{self.instance}-{len(self.files):03d}.mcap"
+        path = self.dir / f"{RECORDING_PREFIX}{stamp}-{self.instance}-{len(self.files):03d}.mcap"
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
+            self._prune()
             self._fh = open(path, "xb")
             self._writer = LogWriter(self._fh, self.settings.chunk_bytes)
             self._writer.metadata(METADATA_NAME, {**self.header, "file_index": str(len(self.files))})
@@ -199,6 +201,33 @@ class Recorder:
             log.info("recording to %s", path)
         self._failing = False
         return True
+
+    def _prune(self) -> None:
+        """Delete the oldest recordings in the folder (by name: the UTC time comes first) until
+        the rest fit ``keep_bytes``. Recording for months must not fill the disk, which under
+        the unit is /var/log's. Called before a new file, so also when a full disk is retried."""
+        limit = self.settings.keep_bytes
+        if not limit:
+            return
+        sizes = {}
+        for path in sorted(self.dir.glob(f"{RECORDING_PREFIX}*.mcap")):
+            try:
+                sizes[path] = path.stat().st_size
+            except FileNotFoundError:
+                pass
+        total = sum(sizes.values())
+        for path, size in sizes.items():
+            if total <= limit:
+                break
+            try:
+                path.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError as exc:
+                log.warning("cannot remove old recording %s: %s", path, exc.strerror or exc)
+                continue
+            total -= size
+            log.info("removed old recording %s (%.1f MB; record.keep_bytes %d)", path, size / 1e6, limit)
 
     def _fail(self, exc: BaseException) -> None:
         """Abandon the open file after a write error and retry later with a new one."""

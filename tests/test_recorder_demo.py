@@ -1,3 +1,4 @@
+import logging
 import time
 
 import msgspec
@@ -33,6 +34,32 @@ def test_recorder_rotates_by_size_and_every_file_reads_back(tmp_path):
         assert not contents.truncated and contents.metadata["laced"]["file_index"] == str(i)
         assert ("map.lace" in contents.attachments) == (i == 0)
     assert got == frames
+
+
+def test_old_recordings_are_deleted_beyond_keep_bytes(tmp_path, caplog):
+    # A daemon recording for months must not fill its disk (/var/log under the unit): the
+    # oldest recordings in the folder go, those of earlier runs too; other files stay.
+    caplog.set_level(logging.INFO, "laced.recorder")
+    old = [tmp_path / f"laced-20260101T00000{k}Z-host-1-000.mcap" for k in range(3)]
+    for path in old:
+        path.write_bytes(b"\0" * 100_000)
+    other = tmp_path / "notes.txt"
+    other.write_text("kept")
+    settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.05,
+                              keep_bytes=150_000)
+    rec = Recorder(settings, "test", {"config": "{}"}).start()
+    assert [p.exists() for p in old] == [False, False, True]  # 300 kB: the oldest go first
+    frame = TrackFrame(stamp_s=1e9, persons=[PersonObservation(id=str(j), x_m=j * 1.5, y_m=-j * 0.7) for j in range(120)])
+    for i in range(600):
+        rec.put("laced/default/tracks/cam", "laced.TrackFrame", frame, sequence=i)
+        if i % 50 == 0:
+            time.sleep(0.1)  # let the writer flush and rotate
+    rec.close(5.0)
+    assert len(rec.files) >= 4 and other.read_text() == "kept"
+    left = sorted(tmp_path.glob("laced-*.mcap"))
+    assert not any(p.exists() for p in old) and not rec.files[0].exists() and left[-1] == rec.files[-1]
+    assert sum(p.stat().st_size for p in left[:-1]) <= 150_000  # the finished ones; the last on top
+    assert "removed old recording" in caplog.text
 
 
 def test_demo_runs_the_daemon_on_a_log_and_leaves_a_replayable_recording(tmp_path):
