@@ -354,8 +354,9 @@ def _effective_config(config_file: Optional[Path], assignments: Optional[list[st
     from laced.config import load_config, parse_assignment
     from laced.methods import parse_methods, preset
 
-    overrides = dict(parse_assignment(a) for a in assignments or [])
-    overrides.update({k: v for k, v in named.items() if v is not None})
+    # The file, then the named flags, then --set (README): the most explicit comes last.
+    overrides = {k: v for k, v in named.items() if v is not None}
+    overrides.update(parse_assignment(a) for a in assignments or [])
     cfg = load_config(config_file, overrides)
     # The registry of methods and presets is checked here rather than in Config, which would
     # import every predictor (a second) into every client of laced.config.

@@ -48,6 +48,16 @@ def test_bad_settings_name_the_field(overrides, message):
     assert message in str(info.value)
 
 
+def test_serve_applies_the_file_then_its_named_flags_then_set(tmp_path):
+    # The order the README gives: a --set comes last, so it wins over a named flag too.
+    from laced.cli import _effective_config
+
+    f = tmp_path / "laced.toml"
+    f.write_text('site = "file"\n[predict]\nhorizon_s = 9.0\nsamples = 4\n')
+    cfg = _effective_config(f, ["predict.horizon_s=7"], {"predict.horizon_s": 5.0, "site": "flag"})
+    assert (cfg.site, cfg.predict.horizon_s, cfg.predict.samples) == ("flag", 7.0, 4)
+
+
 def test_set_values_and_config_show(tmp_path):
     assert parse_assignment("learn.enabled=false") == ("learn.enabled", False)
     assert parse_assignment("predict.method=cvm") == ("predict.method", "cvm")
