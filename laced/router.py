@@ -19,7 +19,7 @@ import zenoh
 
 from laced.errors import LacedError
 from laced.notify import Notifier
-from laced.transport import zenoh_message
+from laced.transport import check_config_files, zenoh_message
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,7 @@ def router_config(
             cfg = zenoh.Config.from_file(str(config_file))
         except zenoh.ZError as exc:
             raise LacedError(f"{config_file}: {zenoh_message(exc)}") from None
+        check_config_files(cfg, str(config_file))
     else:
         cfg = zenoh.Config()
     mode = _get(cfg, "mode")

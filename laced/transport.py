@@ -36,6 +36,31 @@ def zenoh_message(exc: BaseException) -> str:
     return " ".join(text.split())
 
 
+# Files a zenoh config may name, read when the session opens.
+_CONFIG_FILES = (
+    "transport/link/tls/root_ca_certificate", "transport/link/tls/listen_certificate",
+    "transport/link/tls/listen_private_key", "transport/link/tls/connect_certificate",
+    "transport/link/tls/connect_private_key", "transport/auth/usrpwd/dictionary_file",
+    "transport/auth/pubkey/public_key_file", "transport/auth/pubkey/private_key_file",
+    "transport/auth/pubkey/known_keys_file",
+)
+
+
+def check_config_files(cfg: zenoh.Config, where: str) -> None:
+    """Fail with one line naming the setting when a file the config names cannot be read. For a
+    client's missing CA zenoh says only "Unable to connect", as for a router that is down, and
+    a client would wait for that router in vain."""
+    for key in _CONFIG_FILES:
+        path = json.loads(cfg.get_json(key))
+        if not path:
+            continue
+        try:
+            with open(path, "rb"):
+                pass
+        except OSError as exc:
+            raise LacedError(f"{where}: {key}: cannot read {path} ({exc.strerror or exc})") from None
+
+
 def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
     """One `zenoh.Config` from the settings. Without a config file: mode peer, listening on
     tcp/127.0.0.1:7447 (when ``default_listen`` and not a client); multicast scouting is off
@@ -45,6 +70,7 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
             cfg = zenoh.Config.from_file(z.config_file)
         except Exception as exc:  # zenoh raises its own error type for any bad file
             raise LacedError(f"{z.config_file}: not a usable zenoh config ({zenoh_message(exc)})") from None
+        check_config_files(cfg, z.config_file)
     else:
         cfg = zenoh.Config()
     mode = z.mode or (None if z.config_file else "peer")

@@ -92,6 +92,24 @@ def test_deploy_example_config_lists_every_setting_at_its_default():
     assert body == to_toml(Config()), "regenerate deploy/laced.toml with laced config show"
 
 
+def test_a_file_the_zenoh_config_names_that_cannot_be_read_is_one_line(tmp_path):
+    # A client whose CA file is missing gets only zenoh's "Unable to connect", as when its
+    # router is down: laced waited a minute for the router, then said so.
+    from laced.demo import free_port
+    from laced.router import router_config
+
+    ca = tmp_path / "tls" / "ca.pem"
+    client = tmp_path / "client.json5"
+    client.write_text(f'{{mode: "client", transport: {{link: {{tls: {{root_ca_certificate: "{ca}"}}}}}}}}')
+    r = runner.invoke(app, ["serve", "--zenoh-config", str(client), "--connect", f"tls/127.0.0.1:{free_port()}"])
+    assert r.exit_code == 2, r.output
+    assert f"transport/link/tls/root_ca_certificate: cannot read {ca} (No such file or directory)" in r.output
+    router = tmp_path / "router.json5"
+    router.write_text(f'{{mode: "router", transport: {{auth: {{usrpwd: {{dictionary_file: "{tmp_path}"}}}}}}}}')
+    with pytest.raises(LacedError, match=r"usrpwd/dictionary_file: cannot read .* \(Is a directory\)"):
+        router_config(config_file=router)
+
+
 def test_zenoh_config_file_with_flags_on_top():
     from pathlib import Path
 

@@ -25,9 +25,10 @@ def test_defaults_are_a_loopback_router_without_multicast():
 
 
 def test_arguments_replace_the_files_endpoints_and_keep_its_other_settings(tmp_path):
-    f = tmp_path / "r.json5"
+    f, users = tmp_path / "r.json5", tmp_path / "users.txt"
+    users.write_text("a:b\n")
     f.write_text('{ // a comment\n listen: {endpoints: ["tcp/127.0.0.1:9"]}, scouting: {multicast: {enabled: true}},'
-                 ' transport: {auth: {usrpwd: {dictionary_file: "/x/users.txt"}}} }')
+                 f' transport: {{auth: {{usrpwd: {{dictionary_file: "{users}"}}}}}} }}')
     cfg = router_config(config_file=f)
     assert get(cfg, "listen/endpoints") == ["tcp/127.0.0.1:9"]
     assert get(cfg, "scouting/multicast/enabled") is True
@@ -35,7 +36,7 @@ def test_arguments_replace_the_files_endpoints_and_keep_its_other_settings(tmp_p
     assert get(cfg, "listen/endpoints") == ["tcp/127.0.0.1:10"]
     assert get(cfg, "connect/endpoints") == ["tcp/127.0.0.1:11"]
     assert get(cfg, "scouting/multicast/enabled") is False
-    assert get(cfg, "transport/auth/usrpwd/dictionary_file") == "/x/users.txt"
+    assert get(cfg, "transport/auth/usrpwd/dictionary_file") == str(users)
 
 
 @pytest.mark.parametrize("text, message", [
