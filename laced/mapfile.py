@@ -11,7 +11,7 @@ import importlib
 import io
 import json
 import os
-import tempfile
+import secrets
 import time
 import zipfile
 import zlib
@@ -111,10 +111,9 @@ def write_atomic(data: bytes, path: str | Path) -> Path:
     path = Path(path)
     directory = path.parent if str(path.parent) else Path(".")
     directory.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    fd, tmp = _create_temporary(directory, f".{path.name}.")
     try:
         with os.fdopen(fd, "wb") as fh:
-            os.fchmod(fh.fileno(), 0o644)  # mkstemp makes 0600; maps are meant to be shared
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
@@ -128,6 +127,17 @@ def write_atomic(data: bytes, path: str | Path) -> Path:
     finally:
         os.close(dir_fd)
     return path
+
+
+def _create_temporary(directory: Path, prefix: str) -> tuple[int, Path]:
+    """A new file of mode 0666 less the umask, as open() makes (maps are meant to be shared;
+    a service's UMask keeps them to its group). mkstemp would make it 0600."""
+    while True:
+        tmp = directory / f"{prefix}{secrets.token_hex(6)}.tmp"
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666), tmp
+        except FileExistsError:
+            continue
 
 
 def read_archive(data: bytes, name: str = "map") -> tuple[dict[str, Any], dict[str, np.ndarray]]:

@@ -1,6 +1,8 @@
 import copy
 import io
 import json
+import os
+import stat
 import zipfile
 
 import numpy as np
@@ -122,3 +124,15 @@ def test_a_corrupt_compressed_member_is_a_clear_error(model, tmp_path, member):
     bad.write_bytes(bytes(data))
     with pytest.raises(MapFileError, match="corrupt"):
         mapfile.load(bad)
+
+
+def test_a_saved_map_gets_the_permissions_the_umask_allows(model, tmp_path):
+    # Under laced.service (UMask=0027) snapshots were world-readable (0644) beside 0640
+    # recordings: the mode was forced, not left to the umask.
+    old = os.umask(0o027)
+    try:
+        path = mapfile.save(model, tmp_path / "m.lace")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o640
+    assert not list(tmp_path.glob(".*.tmp"))
