@@ -475,8 +475,15 @@ def replay(
         if start is not None:
             maps = {start.kind: start}
         else:
+            from laced.mcaplog import METADATA_NAME
             from laced.resources import default_map
 
+            served = log_.contents.metadata.get(METADATA_NAME, {}).get("map_source")
+            if served:  # a daemon's recording: only the first file of its run carries the map
+                err_console.print(
+                    f"laced: warning: {logs[0]}: no map attached (a daemon attaches the map it served, {served}, "
+                    "to the first file of its run only); scoring with the bundled default map: give --map, or "
+                    "that first file too", highlight=False, soft_wrap=True, markup=False)
             maps = load_maps([default_map()])
     with _progress() as progress:
         task = progress.add_task("replaying", total=len(log_.frames))

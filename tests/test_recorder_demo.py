@@ -62,6 +62,29 @@ def test_old_recordings_are_deleted_beyond_keep_bytes(tmp_path, caplog):
     assert "removed old recording" in caplog.text
 
 
+def test_replaying_a_later_file_without_the_map_says_so(tmp_path):
+    # Only the first file of a daemon's run carries the map it served (the older ones may be
+    # gone, record.keep_bytes): a later file alone was scored on the bundled map, silently.
+    from laced.config import Config
+    from laced.resources import default_map
+
+    served = "snapshot /var/lib/laced/snapshot-001797251054697-v000000009.lace"
+    header = {"config": msgspec.json.encode(Config()).decode(), "map_source": served}
+    settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.05)
+    rec = Recorder(settings, "test", header, start_map=default_map().read_bytes()).start()
+    for i, lf in enumerate(list(read_track_frames(sample_log()))[2000:2400]):
+        rec.put(f"laced/default/tracks/{lf.source}", "laced.TrackFrame", lf.frame, sequence=i, metadata={"source": lf.source})
+        if i % 20 == 0:
+            time.sleep(0.06)  # let the writer flush and rotate
+    rec.close(5.0)
+    assert len(rec.files) >= 2  # the first rotates at once: it holds the map
+    r = runner.invoke(app, ["replay", str(rec.files[1])])
+    assert r.exit_code == 0, r.output
+    assert "no map attached" in r.output and served in r.output and "--map" in r.output
+    r = runner.invoke(app, ["replay", *map(str, rec.files[:2])])
+    assert r.exit_code == 0 and "no map attached" not in r.output, r.output
+
+
 def test_demo_runs_the_daemon_on_a_log_and_leaves_a_replayable_recording(tmp_path):
     frames = [lf.frame for lf in read_track_frames(sample_log())][2000:2600]
     small = tmp_path / "small.mcap"
