@@ -35,7 +35,7 @@ class ZenohSettings(Section):
     listen: Annotated[Union[list[str], None], _f(
         f"endpoints to listen on; unset: {DEFAULT_LISTEN} (peer/router without config_file)")] = None
     connect: Annotated[Union[list[str], None], _f("endpoints to connect to, e.g. tcp/127.0.0.1:7447")] = None
-    multicast_scouting: Annotated[bool, _f("multicast scouting (off: explicit endpoints only)")] = False
+    multicast_scouting: Annotated[bool, _f("multicast scouting (off: explicit endpoints only), also over config_file's")] = False
     config_file: Annotated[Union[str, None], _f(
         "a zenoh JSON5 config file; mode/listen/connect above are applied on top when set")] = None
 

@@ -86,8 +86,7 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
             cfg.insert_json5("listen/endpoints", json.dumps(listen))
         if z.connect is not None:
             cfg.insert_json5("connect/endpoints", json.dumps(z.connect))
-        if not z.config_file or not z.multicast_scouting:
-            cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
     except Exception as exc:
         raise LacedError(f"zenoh settings rejected: {zenoh_message(exc)}") from None
     return cfg

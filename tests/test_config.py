@@ -120,6 +120,10 @@ def test_zenoh_config_file_with_flags_on_top():
     assert json.loads(z.get_json("scouting/multicast/enabled")) is False
     with pytest.raises(LacedError, match="not a usable zenoh config"):
         zenoh_config(load_config(None, {"zenoh.config_file": str(peer.parent / "missing.json5")}).zenoh)
+    # zenoh.multicast_scouting is applied on top of the file like the other settings, also when on
+    # (it was ignored then: the file's 'enabled: false' stayed)
+    on = load_config(None, {"zenoh.config_file": str(peer), "zenoh.multicast_scouting": True})
+    assert json.loads(zenoh_config(on.zenoh).get_json("scouting/multicast/enabled")) is True
 
 
 def test_a_zenoh_config_file_without_listen_endpoints_listens_on_loopback_only(tmp_path):
