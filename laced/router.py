@@ -19,7 +19,7 @@ import zenoh
 
 from laced.errors import LacedError
 from laced.notify import Notifier
-from laced.transport import check_config_files, zenoh_message
+from laced.transport import check_config_files, insert, zenoh_message
 
 log = logging.getLogger(__name__)
 
@@ -54,15 +54,12 @@ def router_config(
     if mode not in (None, "router"):
         raise LacedError(f"{config_file}: mode is {mode!r}, but laced router runs mode 'router'")
     cfg.insert_json5("mode", json.dumps("router"))
-    try:
-        if listen:
-            cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        elif _get(cfg, "listen/endpoints") == _get(zenoh.Config(), "listen/endpoints"):
-            cfg.insert_json5("listen/endpoints", json.dumps([DEFAULT_LISTEN]))
-        if connect:
-            cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    except zenoh.ZError as exc:
-        raise LacedError(f"bad endpoint: {zenoh_message(exc)}") from None
+    if listen:
+        insert(cfg, "listen/endpoints", list(listen), "bad endpoint: --listen")
+    elif _get(cfg, "listen/endpoints") == _get(zenoh.Config(), "listen/endpoints"):
+        cfg.insert_json5("listen/endpoints", json.dumps([DEFAULT_LISTEN]))
+    if connect:
+        insert(cfg, "connect/endpoints", list(connect), "bad endpoint: --connect")
     if multicast_scouting is not None:
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
     elif _get(cfg, "scouting/multicast/enabled") is None:

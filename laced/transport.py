@@ -24,6 +24,7 @@ ENCODINGS = {"json": JSON, "msgpack": MSGPACK}
 _RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
 # What its JSON5 parser says about a file, as Rust debug output or as a drawing over several lines.
 _SERDE = re.compile(r'Message \{ msg: "(.*?)", location: Some\(Location \{ line: (\d+), column: (\d+) \}\) \}', re.S)
+_INSERTED = re.compile(r"^Json5Err\((.*?)(?: \(line \d+, column \d+\))?\)$")
 _PEST = re.compile(r"-->\s*(\d+):(\d+).*\n\s*=\s*(.+?)\s*$", re.S)
 
 
@@ -79,17 +80,22 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
         # Zenoh's own default is every interface; laced listens on loopback unless told otherwise.
         effective = mode or json.loads(cfg.get_json("mode")) or "peer"
         listen = [DEFAULT_LISTEN] if default_listen and effective != "client" else []
-    try:
-        if mode is not None:
-            cfg.insert_json5("mode", json.dumps(mode))
-        if listen is not None:
-            cfg.insert_json5("listen/endpoints", json.dumps(listen))
-        if z.connect is not None:
-            cfg.insert_json5("connect/endpoints", json.dumps(z.connect))
-        cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
-    except Exception as exc:
-        raise LacedError(f"zenoh settings rejected: {zenoh_message(exc)}") from None
+    for key, value, setting in (("mode", mode, "mode"), ("listen/endpoints", listen, "listen"),
+                                ("connect/endpoints", z.connect, "connect"),
+                                ("scouting/multicast/enabled", bool(z.multicast_scouting), "multicast_scouting")):
+        if value is not None:
+            insert(cfg, key, value, f"zenoh settings rejected: zenoh.{setting}")
     return cfg
+
+
+def insert(cfg: zenoh.Config, key: str, value: Any, what: str) -> None:
+    """Set one value of a zenoh config, or a LacedError "{what} {value}: zenoh's reason"."""
+    try:
+        cfg.insert_json5(key, json.dumps(value))
+    except Exception as exc:
+        # The JSON text is ours: its Json5Err wrapper and 'line 1, column 1' say nothing.
+        reason = _INSERTED.sub(r"\1", zenoh_message(exc))
+        raise LacedError(f"{what} {value}: {reason}") from None
 
 
 def _listens_by_default(cfg: zenoh.Config) -> bool:

@@ -110,6 +110,13 @@ def test_a_file_the_zenoh_config_names_that_cannot_be_read_is_one_line(tmp_path)
         router_config(config_file=router)
 
 
+def test_a_bad_endpoint_names_the_setting_without_zenohs_wrapping():
+    r = runner.invoke(app, ["serve", "--listen", "bogus"])
+    assert r.exit_code == 2
+    assert "zenoh settings rejected: zenoh.listen ['bogus']: Endpoints must be of the form" in r.output
+    assert "Json5Err" not in r.output and "line 1" not in r.output, r.output
+
+
 def test_zenoh_config_file_with_flags_on_top():
     from pathlib import Path
 
