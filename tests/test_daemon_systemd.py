@@ -69,3 +69,34 @@ def test_ready_status_watchdog_and_stopping_from_the_real_daemon(tmp_path):
         d.close()
         notify.close()
 
+
+
+def test_log_lines_carry_their_priority_for_the_journal(tmp_path):
+    # journald files every line of a service's stderr at priority info unless it begins with
+    # "<N>": 'journalctl -u laced -p warning' (deploy/README) found no warning or error at all.
+    # With stderr a stream of the journal (JOURNAL_STREAM names it) the lines get the prefix and
+    # lose the timestamp the journal adds itself. Here: a corrupt snapshot, then a port in use.
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from laced.demo import free_port
+
+    state = tmp_path / "state"
+    state.mkdir()
+    (state / "snapshot-000000000000001-v000000001.lace").write_bytes(b"cut")
+    err = tmp_path / "stderr"
+    with socket.socket() as busy, err.open("wb") as fh:
+        busy.bind(("127.0.0.1", free_port()))
+        busy.listen()
+        st = os.fstat(fh.fileno())
+        env = {**os.environ, "JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}"}
+        endpoint = f"tcp/127.0.0.1:{busy.getsockname()[1]}"
+        cmd = [sys.executable, "-m", "laced", "serve", "--listen", endpoint, "--state-dir", str(state)]
+        code = subprocess.run(cmd, stderr=fh, env=env, timeout=60).returncode
+    lines = err.read_text().splitlines()
+    assert code == 2, lines
+    assert any(line.startswith("<4>laced.service: skipping snapshot: ") for line in lines), lines
+    assert any(line.startswith("<6>laced.service: loaded bundled default map") for line in lines), lines
+    assert lines[-1].startswith("<3>laced: error: cannot open the zenoh session"), lines
