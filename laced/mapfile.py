@@ -11,9 +11,10 @@ import importlib
 import io
 import json
 import os
-import tempfile
+import secrets
 import time
 import zipfile
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
@@ -25,6 +26,9 @@ from laced.errors import MapFileError
 FORMAT = "laced-map"
 FORMAT_VERSION = 1
 HEADER = "laced-map.json"
+# What reading a damaged member raises: the zip's CRC check, or zlib for a deflated member
+# whose bytes no longer decompress (a bit flipped on disk).
+_CORRUPT = (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError)
 
 
 class MapKind(Protocol):
@@ -107,10 +111,9 @@ def write_atomic(data: bytes, path: str | Path) -> Path:
     path = Path(path)
     directory = path.parent if str(path.parent) else Path(".")
     directory.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    fd, tmp = _create_temporary(directory, f".{path.name}.")
     try:
         with os.fdopen(fd, "wb") as fh:
-            os.fchmod(fh.fileno(), 0o644)  # mkstemp makes 0600; maps are meant to be shared
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
@@ -126,6 +129,17 @@ def write_atomic(data: bytes, path: str | Path) -> Path:
     return path
 
 
+def _create_temporary(directory: Path, prefix: str) -> tuple[int, Path]:
+    """A new file of mode 0666 less the umask, as open() makes (maps are meant to be shared;
+    a service's UMask keeps them to its group). mkstemp would make it 0600."""
+    while True:
+        tmp = directory / f"{prefix}{secrets.token_hex(6)}.tmp"
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666), tmp
+        except FileExistsError:
+            continue
+
+
 def read_archive(data: bytes, name: str = "map") -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Header and arrays of a map archive, or MapFileError saying what is wrong."""
     try:
@@ -137,7 +151,7 @@ def read_archive(data: bytes, name: str = "map") -> tuple[dict[str, Any], dict[s
             header = json.loads(zf.read(HEADER))
         except KeyError:
             raise MapFileError(f"{name}: a zip file but not a laced map (no {HEADER})") from None
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+        except _CORRUPT as exc:
             raise MapFileError(f"{name}: corrupt map header ({exc})") from None
         if not isinstance(header, dict) or header.get("format") != FORMAT:
             raise MapFileError(f"{name}: not a laced map file (format {header.get('format')!r})")
@@ -153,7 +167,7 @@ def read_archive(data: bytes, name: str = "map") -> tuple[dict[str, Any], dict[s
                 continue
             try:
                 arrays[member[:-4]] = np.load(io.BytesIO(zf.read(member)), allow_pickle=False)
-            except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+            except _CORRUPT as exc:
                 raise MapFileError(f"{name}: corrupt array {member} ({exc})") from None
     return header, arrays
 

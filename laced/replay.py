@@ -121,12 +121,14 @@ class ReplayLog:
                 m = mapfile.from_bytes(data, f"{self.paths[0]}:{name}")
                 maps[m.kind] = m
         if not maps:
-            index = int(self.contents.metadata.get(METADATA_NAME, {}).get("file_index", 0))
+            header = self.contents.metadata.get(METADATA_NAME, {})
+            index = int(header.get("file_index", 0))
             if index > 0:
                 # Silently, a later file alone replayed on the bundled map (maybe of another dt).
-                log.warning("%s is file %d of its recording: the maps the daemon served are attached to file 0, "
+                served = f" ({header['map_source']})" if header.get("map_source") else ""
+                log.warning("%s is file %d of its recording: the maps the daemon served%s are attached to file 0, "
                             "so this replay's predictions are not the ones it published (give the files from "
-                            "the first, or the map with --map)", self.paths[0], index)
+                            "the first, or the map with --map)", self.paths[0], index, served)
         return maps
 
 

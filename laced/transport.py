@@ -24,6 +24,7 @@ ENCODINGS = {"json": JSON, "msgpack": MSGPACK}
 _RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
 # What its JSON5 parser says about a file, as Rust debug output or as a drawing over several lines.
 _SERDE = re.compile(r'Message \{ msg: "(.*?)", location: Some\(Location \{ line: (\d+), column: (\d+) \}\) \}', re.S)
+_INSERTED = re.compile(r"^Json5Err\((.*?)(?: \(line \d+, column \d+\))?\)$")
 _PEST = re.compile(r"-->\s*(\d+):(\d+).*\n\s*=\s*(.+?)\s*$", re.S)
 
 
@@ -36,6 +37,31 @@ def zenoh_message(exc: BaseException) -> str:
     return " ".join(text.split())
 
 
+# Files a zenoh config may name, read when the session opens.
+_CONFIG_FILES = (
+    "transport/link/tls/root_ca_certificate", "transport/link/tls/listen_certificate",
+    "transport/link/tls/listen_private_key", "transport/link/tls/connect_certificate",
+    "transport/link/tls/connect_private_key", "transport/auth/usrpwd/dictionary_file",
+    "transport/auth/pubkey/public_key_file", "transport/auth/pubkey/private_key_file",
+    "transport/auth/pubkey/known_keys_file",
+)
+
+
+def check_config_files(cfg: zenoh.Config, where: str) -> None:
+    """Fail with one line naming the setting when a file the config names cannot be read. For a
+    client's missing CA zenoh says only "Unable to connect", as for a router that is down, and
+    a client would wait for that router in vain."""
+    for key in _CONFIG_FILES:
+        path = json.loads(cfg.get_json(key))
+        if not path:
+            continue
+        try:
+            with open(path, "rb"):
+                pass
+        except OSError as exc:
+            raise LacedError(f"{where}: {key}: cannot read {path} ({exc.strerror or exc})") from None
+
+
 def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
     """One `zenoh.Config` from the settings. Without a config file: mode peer, listening on
     tcp/127.0.0.1:7447 (when ``default_listen`` and not a client); multicast scouting is off
@@ -45,6 +71,7 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
             cfg = zenoh.Config.from_file(z.config_file)
         except Exception as exc:  # zenoh raises its own error type for any bad file
             raise LacedError(f"{z.config_file}: not a usable zenoh config ({zenoh_message(exc)})") from None
+        check_config_files(cfg, z.config_file)
     else:
         cfg = zenoh.Config()
     mode = z.mode or (None if z.config_file else "peer")
@@ -53,18 +80,22 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
         # Zenoh's own default is every interface; laced listens on loopback unless told otherwise.
         effective = mode or json.loads(cfg.get_json("mode")) or "peer"
         listen = [DEFAULT_LISTEN] if default_listen and effective != "client" else []
-    try:
-        if mode is not None:
-            cfg.insert_json5("mode", json.dumps(mode))
-        if listen is not None:
-            cfg.insert_json5("listen/endpoints", json.dumps(listen))
-        if z.connect is not None:
-            cfg.insert_json5("connect/endpoints", json.dumps(z.connect))
-        if not z.config_file or not z.multicast_scouting:
-            cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
-    except Exception as exc:
-        raise LacedError(f"zenoh settings rejected: {zenoh_message(exc)}") from None
+    for key, value, setting in (("mode", mode, "mode"), ("listen/endpoints", listen, "listen"),
+                                ("connect/endpoints", z.connect, "connect"),
+                                ("scouting/multicast/enabled", bool(z.multicast_scouting), "multicast_scouting")):
+        if value is not None:
+            insert(cfg, key, value, f"zenoh settings rejected: zenoh.{setting}")
     return cfg
+
+
+def insert(cfg: zenoh.Config, key: str, value: Any, what: str) -> None:
+    """Set one value of a zenoh config, or a LacedError "{what} {value}: zenoh's reason"."""
+    try:
+        cfg.insert_json5(key, json.dumps(value))
+    except Exception as exc:
+        # The JSON text is ours: its Json5Err wrapper and 'line 1, column 1' say nothing.
+        reason = _INSERTED.sub(r"\1", zenoh_message(exc))
+        raise LacedError(f"{what} {value}: {reason}") from None
 
 
 def _listens_by_default(cfg: zenoh.Config) -> bool:

@@ -48,6 +48,16 @@ def test_bad_settings_name_the_field(overrides, message):
     assert message in str(info.value)
 
 
+def test_serve_applies_the_file_then_its_named_flags_then_set(tmp_path):
+    # The order the README gives: a --set comes last, so it wins over a named flag too.
+    from laced.cli import _effective_config
+
+    f = tmp_path / "laced.toml"
+    f.write_text('site = "file"\n[predict]\nhorizon_s = 9.0\nsamples = 4\n')
+    cfg = _effective_config(f, ["predict.horizon_s=7"], {"predict.horizon_s": 5.0, "site": "flag"})
+    assert (cfg.site, cfg.predict.horizon_s, cfg.predict.samples) == ("flag", 7.0, 4)
+
+
 def test_set_values_and_config_show(tmp_path):
     assert parse_assignment("learn.enabled=false") == ("learn.enabled", False)
     assert parse_assignment("predict.method=cvm") == ("predict.method", "cvm")
@@ -82,6 +92,31 @@ def test_deploy_example_config_lists_every_setting_at_its_default():
     assert body == to_toml(Config()), "regenerate deploy/laced.toml with laced config show"
 
 
+def test_a_file_the_zenoh_config_names_that_cannot_be_read_is_one_line(tmp_path):
+    # A client whose CA file is missing gets only zenoh's "Unable to connect", as when its
+    # router is down: laced waited a minute for the router, then said so.
+    from laced.demo import free_port
+    from laced.router import router_config
+
+    ca = tmp_path / "tls" / "ca.pem"
+    client = tmp_path / "client.json5"
+    client.write_text(f'{{mode: "client", transport: {{link: {{tls: {{root_ca_certificate: "{ca}"}}}}}}}}')
+    r = runner.invoke(app, ["serve", "--zenoh-config", str(client), "--connect", f"tls/127.0.0.1:{free_port()}"])
+    assert r.exit_code == 2, r.output
+    assert f"transport/link/tls/root_ca_certificate: cannot read {ca} (No such file or directory)" in r.output
+    router = tmp_path / "router.json5"
+    router.write_text(f'{{mode: "router", transport: {{auth: {{usrpwd: {{dictionary_file: "{tmp_path}"}}}}}}}}')
+    with pytest.raises(LacedError, match=r"usrpwd/dictionary_file: cannot read .* \(Is a directory\)"):
+        router_config(config_file=router)
+
+
+def test_a_bad_endpoint_names_the_setting_without_zenohs_wrapping():
+    r = runner.invoke(app, ["serve", "--listen", "bogus"])
+    assert r.exit_code == 2
+    assert "zenoh settings rejected: zenoh.listen ['bogus']: Endpoints must be of the form" in r.output
+    assert "Json5Err" not in r.output and "line 1" not in r.output, r.output
+
+
 def test_zenoh_config_file_with_flags_on_top():
     from pathlib import Path
 
@@ -92,6 +127,10 @@ def test_zenoh_config_file_with_flags_on_top():
     assert json.loads(z.get_json("scouting/multicast/enabled")) is False
     with pytest.raises(LacedError, match="not a usable zenoh config"):
         zenoh_config(load_config(None, {"zenoh.config_file": str(peer.parent / "missing.json5")}).zenoh)
+    # zenoh.multicast_scouting is applied on top of the file like the other settings, also when on
+    # (it was ignored then: the file's 'enabled: false' stayed)
+    on = load_config(None, {"zenoh.config_file": str(peer), "zenoh.multicast_scouting": True})
+    assert json.loads(zenoh_config(on.zenoh).get_json("scouting/multicast/enabled")) is True
 
 
 def test_a_zenoh_config_file_without_listen_endpoints_listens_on_loopback_only(tmp_path):

@@ -1,5 +1,8 @@
 import copy
+import io
 import json
+import os
+import stat
 import zipfile
 
 import numpy as np
@@ -104,3 +107,32 @@ def test_missing_array_is_a_clear_error(model, tmp_path):
                 zout.writestr(item, zin.read(item))
     with pytest.raises(MapFileError, match="inconsistent lace map"):
         mapfile.load(broken)
+
+
+@pytest.mark.parametrize("member", ["laced-map.json", "a deflated array"])
+def test_a_corrupt_compressed_member_is_a_clear_error(model, tmp_path, member):
+    # A bit flipped on disk inside a deflated member makes zlib fail, not the zip's CRC check:
+    # the daemon skips a snapshot only on MapFileError, so anything else stopped its start.
+    data = bytearray(mapfile.to_bytes(model))
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        deflated = [i for i in zf.infolist() if i.compress_type == zipfile.ZIP_DEFLATED]
+    info = next(i for i in deflated if (i.filename == "laced-map.json") == (member == "laced-map.json"))
+    at = info.header_offset
+    name_len, extra_len = (int.from_bytes(data[at + k: at + k + 2], "little") for k in (26, 28))
+    data[at + 30 + name_len + extra_len] = 0xFF  # a final block of the reserved type 3: "invalid block type"
+    bad = tmp_path / "bad.lace"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(MapFileError, match="corrupt"):
+        mapfile.load(bad)
+
+
+def test_a_saved_map_gets_the_permissions_the_umask_allows(model, tmp_path):
+    # Under laced.service (UMask=0027) snapshots were world-readable (0644) beside 0640
+    # recordings: the mode was forced, not left to the umask.
+    old = os.umask(0o027)
+    try:
+        path = mapfile.save(model, tmp_path / "m.lace")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o640
+    assert not list(tmp_path.glob(".*.tmp"))

@@ -1,3 +1,4 @@
+import logging
 import time
 
 import msgspec
@@ -36,6 +37,32 @@ def test_recorder_rotates_by_size_and_every_file_reads_back(tmp_path):
     assert got == frames
 
 
+def test_old_recordings_are_deleted_beyond_keep_bytes(tmp_path, caplog):
+    # A daemon recording for months must not fill its disk (/var/log under the unit): the
+    # oldest recordings in the folder go, those of earlier runs too; other files stay.
+    caplog.set_level(logging.INFO, "laced.recorder")
+    old = [tmp_path / f"laced-20260101T00000{k}Z-host-1-000.mcap" for k in range(3)]
+    for path in old:
+        path.write_bytes(b"\0" * 100_000)
+    other = tmp_path / "notes.txt"
+    other.write_text("kept")
+    settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.05,
+                              keep_bytes=150_000)
+    rec = Recorder(settings, "test", {"config": "{}"}).start()
+    assert [p.exists() for p in old] == [False, False, True]  # 300 kB: the oldest go first
+    frame = TrackFrame(stamp_s=1e9, persons=[PersonObservation(id=str(j), x_m=j * 1.5, y_m=-j * 0.7) for j in range(120)])
+    for i in range(600):
+        rec.put("laced/default/tracks/cam", "laced.TrackFrame", frame, sequence=i)
+        if i % 50 == 0:
+            time.sleep(0.1)  # let the writer flush and rotate
+    rec.close(5.0)
+    assert len(rec.files) >= 4 and other.read_text() == "kept"
+    left = sorted(tmp_path.glob("laced-*.mcap"))
+    assert not any(p.exists() for p in old) and not rec.files[0].exists() and left[-1] == rec.files[-1]
+    assert sum(p.stat().st_size for p in left[:-1]) <= 150_000  # the finished ones; the last on top
+    assert "removed old recording" in caplog.text
+
+
 def test_demo_runs_the_daemon_on_a_log_and_leaves_a_replayable_recording(tmp_path):
     frames = [lf.frame for lf in read_track_frames(sample_log())][2000:2600]
     small = tmp_path / "small.mcap"
@@ -62,7 +89,8 @@ def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_m
     rng = np.random.default_rng(0)  # positions that do not compress: several files
     runs = []
     for run in ("a", "b"):
-        rec = Recorder(settings, run, {"instance": run, "started_unix_s": "1.5e9"}, start_maps={"lace": b"map"}).start()
+        header = {"instance": run, "started_unix_s": "1.5e9", "map_source": f"snapshot of run {run}"}
+        rec = Recorder(settings, run, header, start_maps={"lace": b"map"}).start()
         for i in range(120):
             frame = TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id=str(j), x_m=x, y_m=y) for j, (x, y) in enumerate(rng.uniform(-50, 50, (60, 2)).tolist())])
             rec.put("laced/default/tracks/cam", "laced.TrackFrame", frame, sequence=i, metadata={"source": "cam"})
@@ -80,7 +108,7 @@ def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_m
     later = ReplayLog.read(a[1:])
     with caplog.at_level("WARNING", logger="laced.replay"):
         assert later.start_maps() == {}  # replayed on the bundled map, silently, before
-    assert "-001.mcap is file 1 of its recording: the maps the daemon served are attached to file 0" in caplog.text
+    assert "-001.mcap is file 1 of its recording: the maps the daemon served (snapshot of run a) are attached to file 0" in caplog.text
 
 
 def test_demo_scores_the_single_output_as_replay_does():
