@@ -53,7 +53,10 @@ def user_errors(fn):
 
 
 def _error_line(message: str):
-    err_console.print(f"[bold red]laced: error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    from laced import journal
+
+    at = f"<{journal.ERROR}>" if journal.is_journal(sys.stderr) else ""  # the journal's priority err
+    err_console.print(f"{at}[bold red]laced: error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(2) from None
 
 
@@ -343,20 +346,21 @@ SetOpt = Annotated[
 ]
 
 
-def _setup_logging(level: str) -> None:
+def _setup_logging(level: str, fmt: str = "%(asctime)s laced %(levelname)s %(name)s: %(message)s") -> None:
     import logging
 
-    logging.basicConfig(
-        level=level.upper(), stream=sys.stderr, format="%(asctime)s laced %(levelname)s %(name)s: %(message)s"
-    )
+    from laced.journal import handler
+
+    logging.basicConfig(level=level.upper(), handlers=[handler(sys.stderr, fmt)])
 
 
 def _effective_config(config_file: Optional[Path], assignments: Optional[list[str]], named: dict):
     from laced.config import load_config, parse_assignment
     from laced.methods import parse_methods, preset
 
-    overrides = dict(parse_assignment(a) for a in assignments or [])
-    overrides.update({k: v for k, v in named.items() if v is not None})
+    # The file, then the named flags, then --set (README): the most explicit comes last.
+    overrides = {k: v for k, v in named.items() if v is not None}
+    overrides.update(parse_assignment(a) for a in assignments or [])
     cfg = load_config(config_file, overrides)
     # The registry of methods and presets is checked here rather than in Config, which would
     # import every predictor (a second) into every client of laced.config.
@@ -545,13 +549,11 @@ def router(
     multicast_scouting: Annotated[Optional[bool], typer.Option("--multicast-scouting/--no-multicast-scouting", help="UDP multicast scouting (default: the config file's setting, else off).")] = None,
 ) -> None:
     """Run a Zenoh router (for hosts without zenohd) until SIGTERM or Ctrl-C."""
-    import logging
-
     from laced.notify import Notifier
     from laced.router import router_config, serve
     from laced.shutdown import stop_on_signals
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    _setup_logging("info", "%(levelname)s %(name)s: %(message)s")
     cfg = router_config(listen or (), connect or (), config, multicast_scouting)
 
     with stop_on_signals() as stop, Notifier.from_env() as notifier:
