@@ -434,7 +434,7 @@ def replay(
     config_file: ConfigOpt = None,
     assignments: SetOpt = None,
     publish: Annotated[bool, typer.Option("--publish", help="Instead of scoring, put the frames onto Zenoh at the recorded pace.")] = False,
-    speed: Annotated[float, typer.Option(help="With --publish: pace factor (2 = twice as fast).")] = 1.0,
+    speed: Annotated[float, typer.Option(help="With --publish: pace factor, > 0 (2 = twice as fast).")] = 1.0,
     connect: Annotated[str, typer.Option(help="With --publish: Zenoh endpoint of the daemon.")] = "tcp/127.0.0.1:7447",
 ) -> None:
     """Score a recorded log through the daemon's pipeline: ADE/FDE in metres, as laced eval.
@@ -450,6 +450,8 @@ def replay(
     _setup_logging("warning")
     if publish:
         _refuse_given(ctx, ("map_files", "learn", "json_out", "seed", "method", "assignments"), "scoring settings; --publish only sends the frames")
+        if not speed > 0:  # before reading the log and opening a session
+            raise LacedError(f"--speed must be a positive pace factor, got {speed:g}")
     else:
         _refuse_given(ctx, ("speed", "connect"), "settings of --publish, which is not given")
     _can_write(json_out)

@@ -331,3 +331,13 @@ def test_bounds_that_miss_every_point_say_where_the_points_are(corridor_csvs, tm
     lo, hi = centers.min(axis=0), centers.max(axis=0)
     inside = f"--bounds={lo[0] - 1},{hi[0] + 1},{lo[1] - 1},{hi[1] + 1}"
     assert runner.invoke(app, ["import-mat", str(mat), str(div), inside, "-o", str(tmp_path / "ok.lace")]).exit_code == 0
+
+
+def test_a_publish_pace_that_is_not_positive_is_named_before_any_work():
+    # It was found only after the log was read and the Zenoh session opened, as 'speed must be
+    # positive' without the option's name. Nothing listens at the endpoint: no session is opened.
+    from laced.resources import sample_log
+
+    for speed in ("0", "-2", "nan"):
+        r = runner.invoke(app, ["replay", str(sample_log()), "--publish", "--speed", speed, "--connect", "tcp/127.0.0.1:9"])
+        one_line_error(r, "--speed must be a positive pace factor")
