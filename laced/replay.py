@@ -265,15 +265,17 @@ def replay(
 
 def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Callable[[], bool] | None = None,
             on_frame: Callable[[LoggedFrame, float], None] | None = None) -> int:
-    """Put the logged frames onto Zenoh at the recorded pace (by frame stamps) times ``speed``;
-    returns the number of frames sent."""
+    """Put the logged frames onto Zenoh at the recorded pace times ``speed``; returns the number
+    of frames sent. The pace is the log times (when the daemon recorded each frame; a converted
+    dataset's are its stamps): frame stamps are each tracker's clock, and a tracker whose clock
+    is off, or that restarted with it behind, would stall the replay or flush the rest at once."""
     from laced.client import paced
 
     enc = msgspec.json.Encoder()
     publishers: dict[str, Any] = {}
     sent = 0
     try:
-        for i in paced([f.frame.stamp_s for f in log_.frames], speed, stop):
+        for i in paced([f.log_time_ns / 1e9 for f in log_.frames], speed, stop):
             f = log_.frames[i]
             pub = publishers.get(f.source)
             if pub is None:

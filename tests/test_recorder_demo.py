@@ -126,3 +126,32 @@ def test_demo_scores_the_single_output_as_replay_does():
     state = DemoState()
     _score(frame, truth, {("cam", "7"): 0}, state)
     assert (list(state.ade), list(state.fde)) == ([1.5], [2.0])  # the output's errors; the sample's are 5
+
+
+def test_publish_paces_by_the_recorded_times_not_each_tracker_s_clock(tmp_path):
+    # Two trackers, one clock 20 s ahead: paced by frame stamps, the replay slept 20 s / speed
+    # after the first frame of the second tracker, then sent everything after it at once.
+    from laced.keys import Keys
+    from laced.mcaplog import TRACK_SCHEMA, LogWriter
+    from laced.replay import ReplayLog, publish
+    from laced.transport import client_settings, open_session
+    from tests.netutil import free_port
+
+    keys, enc, t0 = Keys(), msgspec.json.Encoder(), 1e9
+    path = tmp_path / "two.mcap"
+    with open(path, "wb") as fh:
+        w = LogWriter(fh, 4096)
+        for i in range(40):  # a frame every 50 ms, alternating between the trackers
+            source, ahead = ("a", 0.0) if i % 2 == 0 else ("b", 20.0)
+            frame = TrackFrame(stamp_s=t0 + ahead + 0.05 * i, persons=[PersonObservation(id="p", x_m=0.0, y_m=0.0)])
+            w.write(keys.tracks(source), TRACK_SCHEMA, enc.encode(frame), int((t0 + 0.05 * i) * 1e9), i, metadata={"source": source})
+        w.finish()
+    log_ = ReplayLog.read([path])
+    session = open_session(client_settings(listen=f"tcp/127.0.0.1:{free_port()}"))  # a peer, alone
+    try:
+        start = time.perf_counter()
+        assert publish(log_, session, keys, speed=4.0) == 40
+        elapsed = time.perf_counter() - start
+    finally:
+        session.close()
+    assert 39 * 0.05 / 4.0 <= elapsed < 2.5  # the recorded pace: 0.49 s (by stamps: over 5 s)
