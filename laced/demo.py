@@ -94,7 +94,8 @@ def run_demo(
     endpoint = f"tcp/127.0.0.1:{port}"
     log_ = ReplayLog.read([log_path])
     tracks, keys_of = frames_to_tracks(log_.frames)
-    number = {k: i for i, k in enumerate(keys_of)}
+    # Live predictions name (source, id) only: after a tracker restart in the log its last run wins.
+    number = {(source, pid): i for i, (source, pid, _run) in enumerate(keys_of)}
     state = DemoState(frames_total=len(log_.frames), log_file=str(out_dir / "serve.log"))
     # The sample comes faster than any tracker would send it: lift the per-source frame limit.
     rate = max(50.0, 4.0 * speed * len(log_.frames) / max(1.0, log_.frames[-1].frame.stamp_s - log_.frames[0].frame.stamp_s))

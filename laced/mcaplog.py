@@ -201,14 +201,29 @@ def read_track_frames(path: str | Path, contents: LogContents | None = None) -> 
     return out
 
 
-def frames_to_tracks(frames: list[LoggedFrame], sources: tuple[str, ...] = ()) -> tuple[Tracks, list[tuple[str, str]]]:
-    """Raw samples of all persons: Tracks with integer person numbers, and the (source, id)
-    of each number."""
-    keys: dict[tuple[str, str], int] = {}
-    t, person, xy = [], [], []
+def source_restarts(frames: list[LoggedFrame]) -> list[bool]:
+    """Per frame: stamped at or before its source's previous frame in the log. The daemon admits
+    such a frame only once it takes the source as restarted (``limits.restart_after_s``) and then
+    forgets the source's persons: from this frame on, its ids are new persons."""
+    last: dict[str, float] = {}
+    out = []
     for f in frames:
+        out.append(f.frame.stamp_s <= last.get(f.source, -np.inf))
+        last[f.source] = f.frame.stamp_s
+    return out
+
+
+def frames_to_tracks(frames: list[LoggedFrame], sources: tuple[str, ...] = ()) -> tuple[Tracks, list[tuple[str, str, int]]]:
+    """Raw samples of all persons: Tracks with integer person numbers, and the (source, id, run)
+    of each number; run counts the source's restarts before (`source_restarts`), so an id after
+    a restart is another person, as the daemon takes it, not the old timeline interleaved."""
+    keys: dict[tuple[str, str, int], int] = {}
+    run: dict[str, int] = {}
+    t, person, xy = [], [], []
+    for f, restarted in zip(frames, source_restarts(frames)):
+        r = run[f.source] = run.get(f.source, 0) + restarted
         for p in f.frame.persons:
-            k = (f.source, p.id)
+            k = (f.source, p.id, r)
             n = keys.setdefault(k, len(keys))
             t.append(f.frame.stamp_s)
             person.append(n)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +28,7 @@ from laced.methods import make_predictors
 from laced.keys import Keys
 from laced.mcaplog import (
     METADATA_NAME, LogContents, LoggedFrame, frames_to_tracks, map_attachment, read_track_frames, recorded_settings,
+    source_restarts,
 )
 from laced.messages import MapEvent, PredictionFrame
 from laced.pipeline import FrameOutput, Pipeline
@@ -159,13 +161,9 @@ def config_for(log_: ReplayLog, base: Config | None = None, overrides: dict[str,
 
 def run_pipeline(frames: Sequence[LoggedFrame], pipeline: Pipeline, on_events: Callable[[list[MapEvent]], None] | None = None) -> Iterator[FrameOutput]:
     """Every logged frame through the pipeline, in log order, as the daemon's worker does."""
-    last: dict[str, float] = {}
-    for f in frames:
-        # The daemon admits a frame stamped at or before its source's previous one only once it
-        # takes the source as restarted, and then forgets its persons first.
-        if f.frame.stamp_s <= last.get(f.source, -np.inf):
+    for f, restarted in zip(frames, source_restarts(frames)):
+        if restarted:  # as the daemon does, before the frame
             pipeline.forget_source(f.source)
-        last[f.source] = f.frame.stamp_s
         out = pipeline.process(f.source, f.frame, f.sequence)
         yield out
         events = pipeline.learn(out.observations)
@@ -213,15 +211,17 @@ def replay(
     parts, hist, fut, person, t_now = [], [], [], [], []
     out = ReplayResult(result=None, frames=0, map_version_start=pipeline.map_version)  # type: ignore[arg-type]
     total = len(log_.frames)
+    restarts, run = source_restarts(log_.frames), Counter()
     for n, o in enumerate(run_pipeline(log_.frames, pipeline, out.events.extend)):
         out.frames += 1
+        run[o.source] += restarts[n]
         if progress is not None and n % 200 == 0:
             progress(n, total)
         if o.prediction is None:
             continue
         if keep_predictions:
             out.predictions.append(o.message)
-        who = np.array([number[(o.source, pid)] for pid in o.ids], dtype=np.int64)
+        who = np.array([number[(o.source, pid, run[o.source])] for pid in o.ids], dtype=np.int64)
         now = np.full(len(who), o.stamp_s)
         future, ok = truth.future(who, now, dt, steps)
         if not ok.any():

@@ -170,3 +170,34 @@ def test_the_recorded_scene_channel_opens_in_foxglove_and_its_messages_match_its
             jsonschema.validate(json.loads(message.data), stored)
             n += 1
     assert n == len(frames)
+
+
+def test_a_tracker_restarted_in_the_log_gives_new_persons_to_scoring_and_eval():
+    # A tracker runs 40 s, restarts with its clock 30 s behind and runs 40 s more; person 1
+    # walks straight along x, then (the same id after the restart) along y. The daemon forgets
+    # the source's persons at the restart; the ground truth and `laced eval`'s tracks of the log
+    # must not interleave the two timelines (they did: CVM, exact on straight walks, scored 4.4 m).
+    from laced import mapfile
+    from laced.config import Config
+    from laced.mcaplog import LoggedFrame, frames_to_tracks
+    from laced.messages import PersonObservation, TrackFrame
+    from laced.replay import replay
+    from laced.resources import default_map
+    from laced.tracks import resample
+
+    def walk(t0, origin, v):
+        return [TrackFrame(stamp_s=t0 + k / 5, persons=[PersonObservation(id=1, x_m=origin[0] + v[0] * k / 5,
+                                                                          y_m=origin[1] + v[1] * k / 5)]) for k in range(200)]
+
+    frames = walk(1.351e9, (-25.0, 2.5), (1.0, 0.0)) + walk(1.351e9 + 10, (-12.5, -10.0), (0.0, 1.0))
+    logged = [LoggedFrame("cam", i, int(f.stamp_s * 1e9), f) for i, f in enumerate(frames)]
+    out = replay(ReplayLog([], logged, LogContents({}, {})), {"lace": mapfile.load(default_map())}, Config(), learn=False)
+    cvm = out.to_json()["methods"]["cvm"]
+    assert max(cvm["ade"]) < 1e-6, cvm["ade"][:3]
+    assert len(out.result.windows) == 2 * (200 - 5 - 20 * 5) and out.result.windows.n_persons == 2
+    tracks, keys = frames_to_tracks(logged)
+    assert keys == [("cam", "1", 0), ("cam", "1", 1)]
+    seg = resample(tracks, 1.0, 1.5)
+    assert seg.n_segments == 2
+    for a, b, v in zip(seg.start[:-1], seg.start[1:], ([1.0, 0.0], [0.0, 1.0])):
+        np.testing.assert_allclose(np.diff(seg.xy[a:b], axis=0), np.broadcast_to(v, (b - a - 1, 2)), atol=1e-6)
