@@ -44,6 +44,18 @@ class Ingested:
     rejected: Counter
 
 
+def listed_once(ids: list[str]) -> tuple[dict[str, int], int]:
+    """The persons of a frame to take: index of each id listed once (frame order), and how many
+    entries were dropped. A person listed twice in one frame: which entry is right is unknown,
+    so none is taken (a ghost position would teach the map a jump that never happened)."""
+    once = {pid: i for i, pid in enumerate(ids)}
+    if len(once) == len(ids):
+        return once, 0
+    seen = Counter(ids)
+    twice = {pid for pid, n in seen.items() if n > 1}
+    return {pid: i for pid, i in once.items() if pid not in twice}, sum(seen[pid] for pid in twice)
+
+
 class TrackBuffers:
     """Tracks of up to ``max_persons`` persons over several sources.
 
@@ -93,14 +105,9 @@ class TrackBuffers:
         """Add one frame of ``source`` (an integer id) at ``stamp_s``: ids (N,), xy float64 (N, 2)."""
         rejected: Counter = Counter()
         self._expire(source, stamp_s)
-        # A person listed twice in one frame: which entry is right is unknown, so none is taken
-        # (a ghost position would teach the map a jump that never happened).
-        last_of = {pid: i for i, pid in enumerate(ids)}
-        if len(last_of) != len(ids):
-            seen = Counter(ids)
-            twice = {pid for pid, n in seen.items() if n > 1}
-            rejected["duplicate_person"] += sum(seen[pid] for pid in twice)
-            last_of = {pid: i for pid, i in last_of.items() if pid not in twice}
+        last_of, twice = listed_once(ids)
+        if twice:
+            rejected["duplicate_person"] += twice
         rows, slots, fresh = [], [], []
         for pid, i in last_of.items():
             key = (source, pid)

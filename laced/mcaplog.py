@@ -28,6 +28,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from laced import datasets, schemas
+from laced.buffers import listed_once
 from laced.errors import DataError
 from laced.keys import Keys
 from laced.messages import TrackFrame
@@ -216,13 +217,16 @@ def source_restarts(frames: list[LoggedFrame]) -> list[bool]:
 def frames_to_tracks(frames: list[LoggedFrame], sources: tuple[str, ...] = ()) -> tuple[Tracks, list[tuple[str, str, int]]]:
     """Raw samples of all persons: Tracks with integer person numbers, and the (source, id, run)
     of each number; run counts the source's restarts before (`source_restarts`), so an id after
-    a restart is another person, as the daemon takes it, not the old timeline interleaved."""
+    a restart is another person, as the daemon takes it, not the old timeline interleaved. The
+    entries of an id listed twice in one frame are left out, as the daemon's buffers leave them."""
     keys: dict[tuple[str, str, int], int] = {}
     run: dict[str, int] = {}
     t, person, xy = [], [], []
     for f, restarted in zip(frames, source_restarts(frames)):
         r = run[f.source] = run.get(f.source, 0) + restarted
-        for p in f.frame.persons:
+        persons = f.frame.persons
+        for i in listed_once([p.id for p in persons])[0].values():
+            p = persons[i]
             k = (f.source, p.id, r)
             n = keys.setdefault(k, len(keys))
             t.append(f.frame.stamp_s)

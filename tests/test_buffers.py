@@ -122,3 +122,34 @@ def test_persons_expire_on_the_frame_a_full_scan_would_expire_them():
         buf.update(src, stamp, ids, rng.normal(0, 5, (len(ids), 2)))
         assert set(buf._slot) == set(last)
     assert expired > 100
+
+
+def test_a_recorded_log_with_persons_listed_twice_reads_offline_as_the_buffers_took_it():
+    # A tracker lists some persons twice in a frame (a ghost entry 3 m off). The buffers take
+    # neither entry; `laced build`/`eval` on the recording must see the same track (they took
+    # the first entry, so the offline learning grid had points the daemon never learned).
+    from laced.mcaplog import LoggedFrame, frames_to_tracks
+    from laced.messages import PersonObservation, TrackFrame
+
+    rows = _tracker_rows(seed=3, n_persons=8, n_frames=600)
+    rng = np.random.default_rng(3)
+    logged = []
+    ts, starts = np.unique(rows[:, 0], return_index=True)
+    for n, (t, a, b) in enumerate(zip(ts, starts, np.append(starts[1:], len(rows)))):
+        persons = [PersonObservation(id=int(r[1]), x_m=r[2], y_m=r[3]) for r in rows[a:b]]
+        if rng.random() < 0.2:
+            ghost = persons[int(rng.integers(len(persons)))]
+            persons.insert(0, PersonObservation(id=ghost.id, x_m=ghost.x_m + 3.0, y_m=ghost.y_m))
+        logged.append(LoggedFrame("cam", n, int(t * 1e9), TrackFrame(stamp_s=float(t), persons=persons)))
+    buf = TrackBuffers(1.0, 3, 1.5, 3.0, 100, ring=64)
+    online, dropped = [], 0
+    for f in logged:
+        xy = np.array([(p.x_m, p.y_m) for p in f.frame.persons])
+        ing = buf.update(0, f.frame.stamp_s, [p.id for p in f.frame.persons], xy)
+        online.append(ing.observations)
+        dropped += ing.rejected["duplicate_person"]
+    assert dropped > 50
+    online = _sorted(Observations.concatenate(online))
+    offline = _sorted(Observations.from_segments(resample(frames_to_tracks(logged)[0], 1.0, 1.5)))
+    assert len(online) == len(offline) > 80
+    np.testing.assert_allclose(online.xy, offline.xy, atol=1e-9)
