@@ -139,6 +139,11 @@ class Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=Tr
         validate_chunk(self.site, "site")
         if self.instance is not None:
             validate_chunk(self.instance, "instance")
+        if self.limits.track_timeout_s < self.predict.max_gap_s:
+            # A shorter gap continues a person's track (laced.tracks.resample): forgetting them
+            # sooner would split the online learning grid where `laced build` does not.
+            raise ValueError(f"limits.track_timeout_s {self.limits.track_timeout_s:g} is shorter than "
+                             f"predict.max_gap_s {self.predict.max_gap_s:g}; raise it or lower max_gap_s")
 
     @property
     def instance_name(self) -> str:

@@ -1,6 +1,7 @@
 import json
 import tomllib
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -171,3 +172,17 @@ def test_a_broken_zenoh_config_file_is_named_on_one_line_with_where(tmp_path):
         message = str(info.value)
         assert message.startswith(f"{f}: not a usable zenoh config (") and where in message, message
         assert "\n" not in message and "Message {" not in message, message
+
+
+def test_a_track_timeout_shorter_than_the_track_gap_is_refused_naming_both():
+    # The buffers forget a person after the timeout, so with a shorter timeout than max_gap_s
+    # the online learning grid split tracks that `laced build` (laced.tracks.resample) continues.
+    from laced.buffers import TrackBuffers
+
+    buf = TrackBuffers(1.0, 3, max_gap_s=1.5, timeout_s=1.0, max_persons=4)
+    for t in (100.0, 100.5, 101.7, 102.2):  # a 1.2 s gap: within max_gap_s, past the timeout
+        n = len(buf.update(0, t, ["a"], np.array([[t, 0.0]])).observations)
+    assert n == 0  # the piece restarted at 101.7; offline, 102 is a grid point of one piece
+    with pytest.raises(LacedError, match=r"limits.track_timeout_s 1 is shorter than predict.max_gap_s 1.5"):
+        load_config(None, {"limits.track_timeout_s": 1.0})
+    assert load_config(None, {"limits.track_timeout_s": 1.0, "predict.max_gap_s": 1.0}).limits.track_timeout_s == 1.0
