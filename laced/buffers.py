@@ -22,9 +22,7 @@ import numpy as np
 
 from laced.geometry import TWO_PI
 from laced.observations import Observations
-
-# Same tolerance as laced.tracks.resample: keeps a grid point a rounding error past a sample.
-GRID_TOLERANCE = 1e-9
+from laced.tracks import GRID_TOLERANCE
 
 
 @dataclass(frozen=True)

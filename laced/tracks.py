@@ -13,6 +13,11 @@ import numpy as np
 from laced.errors import DataError
 
 
+# In grid steps: keeps a grid point that falls a rounding error past a sample (the online
+# buffers, laced.buffers, use the same).
+GRID_TOLERANCE = 1e-9
+
+
 @dataclass(frozen=True)
 class Tracks:
     """Raw track samples of many persons, at whatever rate the source recorded them.
@@ -123,8 +128,7 @@ def resample(tracks: Tracks, dt_s: float = 1.0, max_gap_s: float = 1.5, min_poin
     piece_last = np.concatenate([piece_first[1:] - 1, [len(t) - 1]])
     t0 = t[piece_first]
     duration = t[piece_last] - t0
-    # A tiny tolerance keeps a grid point that falls a rounding error past the last sample.
-    n_grid = np.floor(duration / dt_s + 1e-9).astype(np.int64) + 1
+    n_grid = np.floor(duration / dt_s + GRID_TOLERANCE).astype(np.int64) + 1
     keep_piece = n_grid >= min_points
     if not keep_piece.any():
         return _empty_segments(dt_s, tracks.sources)
