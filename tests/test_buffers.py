@@ -153,3 +153,23 @@ def test_a_recorded_log_with_persons_listed_twice_reads_offline_as_the_buffers_t
     offline = _sorted(Observations.from_segments(resample(frames_to_tracks(logged)[0], 1.0, 1.5)))
     assert len(online) == len(offline) > 80
     np.testing.assert_allclose(online.xy, offline.xy, atol=1e-9)
+
+
+@pytest.mark.parametrize("rate_hz", [1.0, 2.5, 10.0, 30.0])
+def test_history_at_a_grid_time_is_laced_eval_s_window(rate_hz):
+    # A map of dt 0.4 s (as THOR-MAGNI's): wherever a frame falls on the track's grid, the
+    # daemon's history is the window `laced eval` cuts there (resample + cut_windows); the
+    # difference is the rounding of unix stamps (about 2e-7 s).
+    from laced.windows import cut_windows
+
+    rng = np.random.default_rng(int(rate_hz * 10))
+    t = 1.7e9 + 0.123 + np.arange(int(60 * rate_hz)) / rate_hz
+    xy = np.cumsum(rng.normal(0, 0.05, (len(t), 2)), axis=0) + np.column_stack([1.2 * (t - t[0]), np.zeros(len(t))])
+    windows = cut_windows(resample(Tracks(t, np.zeros(len(t), np.int64), xy), 0.4, 1.5), 5, 5)
+    buf = TrackBuffers(0.4, 5, 1.5, 3.0, 4, ring=64)
+    history = {k: buf.update(0, float(s), ["7"], xy[k:k + 1]).history[0] for k, s in enumerate(t)}
+    at = np.searchsorted(t, windows.t_now - 1e-6)
+    on_grid = np.abs(t[np.minimum(at, len(t) - 1)] - windows.t_now) < 1e-6
+    assert on_grid.sum() >= 2
+    for i in np.flatnonzero(on_grid):
+        np.testing.assert_allclose(history[at[i]], windows.history[i], atol=1e-5)
