@@ -205,11 +205,13 @@ class CliffMap:
 
     @property
     def n_locations_(self) -> int:
+        self._require_fitted()
         return len(self.locations_)
 
     @property
     def component_ptr_(self) -> np.ndarray:
         """Location l's components are rows component_ptr_[l]:component_ptr_[l + 1]."""
+        self._require_fitted()
         return np.searchsorted(self.component_location_, np.arange(self.n_locations_ + 1))
 
     @property

@@ -13,5 +13,8 @@ class MapFileError(LacedError):
     """A map file that is missing, truncated, foreign or from a newer laced."""
 
 
-class NotFittedError(LacedError):
-    """A model used before it was fitted, or refined without the state that needs."""
+class NotFittedError(LacedError, AttributeError):
+    """A model used before it was fitted, or refined without the state that needs.
+
+    Also an AttributeError (as scikit-learn's): a learned attribute of an unfitted model is
+    missing, so ``hasattr`` and ``getattr(model, name, default)`` keep working on it."""

@@ -266,6 +266,7 @@ class LaceMap:
         return np.flatnonzero(self._row_version > since_version)
 
     def _fresh(self, name: str) -> np.ndarray:
+        self._require_fitted()
         if self._stale is not None and self._stale.any():
             shape = (len(self.cluster_centers_), self.n_speed_bins, self.n_direction_bins)
             if self._derived is None:
@@ -364,6 +365,7 @@ class LaceMap:
 
     @property
     def n_clusters_(self) -> int:
+        self._require_fitted()
         return len(self.cluster_centers_)
 
     def summary(self) -> dict[str, Any]:

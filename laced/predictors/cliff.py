@@ -66,6 +66,7 @@ class CliffPredictor:
         check_request(history, horizon_steps, n_samples)
         if not self.radius_m > 0:
             raise ValueError(f"radius_m must be positive, got {self.radius_m}")
+        self.cliff_map._require_fitted()
         t = self._tables()
 
         def steer(pos, w, lp, on):

@@ -95,6 +95,7 @@ class LacePredictor:
         self._tables_version = None
 
     def _validate(self) -> None:
+        self.lace_map._require_fitted()
         if not self.radius_m > 0:
             raise ValueError(f"radius_m must be positive, got {self.radius_m}")
         if self.speed_estimate not in SPEED_ESTIMATES:
