@@ -104,6 +104,9 @@ class LaceMap:
             raise ValueError(f"dt_s must be positive, got {self.dt_s}")
         if self.half_life_s is not None and not self.half_life_s > 0:
             raise ValueError(f"half_life_s must be positive or None, got {self.half_life_s}")
+        # A chunk size below 1 fed no observation through the filter: a uniform map, silently.
+        if not isinstance(self.chunk_size, (int, np.integer)) or self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be a positive integer, got {self.chunk_size!r}")
         self.grid  # noqa: B018 - validates the grid
 
     # ------------------------------------------------------------------ fitting
@@ -140,6 +143,7 @@ class LaceMap:
                 "laminar histograms), so it cannot be refined; rebuild it from tracks with "
                 "'laced build'"
             )
+        self._validate_params()  # set_params may have changed them since fit
         _check_observations(X)
         X = X[self.bounds_.contains(X.xy)]
         self.sources_ = tuple(dict.fromkeys(self.sources_ + tuple(sources)))
