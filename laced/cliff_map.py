@@ -9,6 +9,7 @@ import time
 from typing import Any
 
 import numpy as np
+from sklearn.base import BaseEstimator
 
 from laced import mapfile, swgmm
 from laced.errors import NotFittedError
@@ -18,8 +19,8 @@ from laced.observations import Observations
 log = logging.getLogger(__name__)
 
 
-class CliffMap:
-    """CLiFF-map estimator.
+class CliffMap(BaseEstimator):
+    """CLiFF-map estimator (get_params, set_params and sklearn.base.clone as scikit-learn's).
 
     Parameters (hyperparameters only; nothing is computed here):
       grid_spacing_m: distance between grid locations; the grid starts at the bounds' lower corner.
@@ -81,7 +82,8 @@ class CliffMap:
         self.reg_direction_deg = reg_direction_deg
         self.reg_speed_m_s = reg_speed_m_s
 
-    def get_params(self) -> dict[str, Any]:
+    def file_params(self) -> dict[str, Any]:
+        """The parameters as JSON values, as a map file keeps them."""
         return {
             "grid_spacing_m": self.grid_spacing_m,
             "radius_m": self.radius_m,
@@ -261,14 +263,14 @@ class CliffMap:
             "has_running_sums": False,
             "version": int(self.version_),
             "sources": list(self.sources_),
-            "params": self.get_params(),
+            "params": self.file_params(),
         }
 
     # ------------------------------------------------------------------ persistence
     def to_archive(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         self._require_fitted()
         meta = {
-            "params": self.get_params(),
+            "params": self.file_params(),
             "bounds_m": list(self.bounds_),
             "provenance": mapfile.provenance(self),
             "map_version": int(self.version_),
@@ -297,7 +299,7 @@ class CliffMap:
 
     @classmethod
     def from_archive(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> "CliffMap":
-        model = cls(**dict(meta["params"]))
+        model = cls(**mapfile.read_params(meta))
         model._set_learned(
             locations=arrays["locations"],
             n_obs=arrays["n_obs"],

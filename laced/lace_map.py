@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
+from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans, kmeans_plusplus
 
 from laced import laminar, mapfile
@@ -21,8 +22,8 @@ from laced.observations import Observations
 KL_EPSILON = 1e-12
 
 
-class LaceMap:
-    """LaCE map estimator.
+class LaceMap(BaseEstimator):
+    """LaCE map estimator (get_params, set_params and sklearn.base.clone as scikit-learn's).
 
     Parameters (hyperparameters only; nothing is computed here):
       n_clusters: K of the spatial K-means.
@@ -74,7 +75,9 @@ class LaceMap:
         self.chunk_size = chunk_size
 
     # ------------------------------------------------------------------ parameters
-    def get_params(self) -> dict[str, Any]:
+    def file_params(self) -> dict[str, Any]:
+        """The parameters a map file keeps, as JSON values: all but ``centers`` (the learned
+        centres are stored) and ``chunk_size`` (memory, not the model)."""
         return {
             "n_clusters": self.n_clusters,
             "dt_s": self.dt_s,
@@ -388,14 +391,14 @@ class LaceMap:
             "has_running_sums": bool(self.has_running_sums_),
             "version": int(self.version_),
             "sources": list(self.sources_),
-            "params": self.get_params(),
+            "params": self.file_params(),
         }
 
     # ------------------------------------------------------------------ persistence
     def to_archive(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         self._require_fitted()
         meta = {
-            "params": self.get_params(),
+            "params": self.file_params(),
             "bounds_m": list(self.bounds_),
             "provenance": mapfile.provenance(self),
             "kl_epsilon": KL_EPSILON,
@@ -429,8 +432,7 @@ class LaceMap:
 
     @classmethod
     def from_archive(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> "LaceMap":
-        params = dict(meta["params"])
-        model = cls(**params)
+        model = cls(**mapfile.read_params(meta))
         model._set_learned(
             centers=arrays["centers"],
             bounds=Bounds.from_values(meta["bounds_m"]),

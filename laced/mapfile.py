@@ -61,6 +61,15 @@ def provenance(model: Any) -> dict[str, Any]:
     }
 
 
+def read_params(meta: dict[str, Any]) -> dict[str, Any]:
+    """The constructor parameters from a header, for a map kind's loader: JSON's lists back into
+    the tuples the constructors take (so get_params of a loaded map equals the saved one's)."""
+    params = dict(meta["params"])
+    if params.get("bounds") is not None:
+        params["bounds"] = tuple(params["bounds"])
+    return params
+
+
 def read_provenance(meta: dict[str, Any]) -> dict[str, Any]:
     """n_seen, time_span and sources from a header, for a map kind's loader."""
     prov = meta.get("provenance", {})

@@ -44,3 +44,41 @@ def test_partial_fit_validates_the_parameters_too():
     m.half_life_s = -5.0  # a negative half-life grew the old sums instead of decaying them
     with pytest.raises(ValueError, match="half_life_s"):
         m.partial_fit(random_observations(n=50, seed=1))
+
+
+@pytest.mark.parametrize(
+    "model",
+    [LaceMap(7, bounds=(0.0, 10.0, 0.0, 10.0), centers=np.ones((2, 2)), chunk_size=64, random_state=3),
+     CliffMap(grid_spacing_m=2.0, bounds=(0.0, 10.0, 0.0, 10.0))],
+    ids=["lace", "cliff"],
+)
+def test_get_params_set_params_and_clone_follow_scikit_learn(model):
+    from sklearn.base import clone
+
+    params = model.get_params(deep=False)
+    assert params["bounds"] is model.bounds  # as given, not converted: clone checks identity
+    copy = clone(model)
+    assert copy is not model and type(copy) is type(model)
+    assert {k: v for k, v in copy.get_params().items() if k != "centers"} == {
+        k: v for k, v in params.items() if k != "centers"}
+    assert copy.set_params(dt_s=0.5) is copy and copy.dt_s == 0.5 and model.dt_s == 1.0
+    with pytest.raises(ValueError, match="Invalid parameter"):
+        copy.set_params(no_such_parameter=1)
+
+
+def test_a_clone_of_a_fitted_map_is_unfitted_and_refits_identically():
+    from sklearn.base import clone
+
+    X = random_observations(n=400)
+    fitted = LaceMap(6, random_state=2).fit(X)
+    fresh = clone(fitted)
+    assert not hasattr(fresh, "cluster_centers_")
+    np.testing.assert_array_equal(fresh.fit(X).laminar_, fitted.laminar_)
+
+
+def test_a_loaded_map_has_the_saved_parameters_as_the_constructor_takes_them(tmp_path):
+    from laced import mapfile
+
+    model = LaceMap(4, bounds=(0.0, 10.0, 0.0, 10.0)).fit(random_observations(n=200))
+    loaded = mapfile.load(mapfile.save(model, tmp_path / "m.lace"))
+    assert loaded.bounds == (0.0, 10.0, 0.0, 10.0) and loaded.get_params() == model.get_params()
