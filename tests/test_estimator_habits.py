@@ -82,3 +82,27 @@ def test_a_loaded_map_has_the_saved_parameters_as_the_constructor_takes_them(tmp
     model = LaceMap(4, bounds=(0.0, 10.0, 0.0, 10.0)).fit(random_observations(n=200))
     loaded = mapfile.load(mapfile.save(model, tmp_path / "m.lace"))
     assert loaded.bounds == (0.0, 10.0, 0.0, 10.0) and loaded.get_params() == model.get_params()
+
+
+@pytest.fixture(scope="module")
+def lace_predictor():
+    return LacePredictor(LaceMap(6, random_state=0).fit(random_observations(n=600)))
+
+
+def test_history_takes_lists_and_ints_as_float64(lace_predictor):
+    xy = [[[1, 1], [2, 1], [3, 2], [4, 2]]]
+    as_list = lace_predictor.predict(History(xy, 1.0), 5, 3, np.random.default_rng(0))
+    as_float = lace_predictor.predict(History(np.array(xy, dtype=float), 1.0), 5, 3, np.random.default_rng(0))
+    assert History(xy, 1.0).xy.dtype == np.float64
+    np.testing.assert_array_equal(as_list.positions, as_float.positions)
+
+
+@pytest.mark.parametrize("kind", ["lace", "cliff"])
+def test_samplers_take_a_seed_as_well_as_a_generator(kind):
+    X = random_observations(n=600)
+    predictor = LacePredictor(LaceMap(6).fit(X)) if kind == "lace" else CliffPredictor(CliffMap().fit(X))
+    h = History(np.array([[[1.0, 1.0], [2.0, 1.2], [3.0, 1.4], [4.0, 1.6]]] * 3) + np.arange(3)[:, None, None], 1.0)
+    by_seed = predictor.predict(h, 6, 4, 11)
+    by_generator = predictor.predict(h, 6, 4, np.random.default_rng(11))
+    np.testing.assert_array_equal(by_seed.positions, by_generator.positions)
+    assert predictor.predict(h, 6, 4, None).positions.shape == (3, 4, 6, 2)

@@ -18,14 +18,17 @@ OFF_MAP_LOG_PROB = float(np.log(1e-5))
 class History:
     """Observed positions of P persons on the predictor's time grid.
 
-    xy: float64 (P, O + 1, 2), oldest first, current position last. Leading rows may be NaN for
-    persons seen for fewer than O steps; at least the last two rows must be finite.
+    xy: float64 (P, O + 1, 2), oldest first, current position last (any array-like of numbers is
+    taken as float64). Leading rows may be NaN for persons seen for fewer than O steps; at least
+    the last two rows must be finite.
     """
 
     xy: np.ndarray
     dt_s: float
 
     def __post_init__(self) -> None:
+        # float64 arrays pass as they are (the daemon's); lists, ints and float32 become float64.
+        object.__setattr__(self, "xy", np.asarray(self.xy, dtype=float))
         if self.xy.ndim != 3 or self.xy.shape[1] < 2 or self.xy.shape[2] != 2:
             raise ValueError(f"history xy must be (P, O + 1 >= 2, 2), got {self.xy.shape}")
         if not self.dt_s > 0:
@@ -73,7 +76,9 @@ class Prediction:
 
 
 class Predictor(Protocol):
-    """predict(history, horizon_steps, n_samples, rng) -> Prediction, vectorised over persons x samples."""
+    """predict(history, horizon_steps, n_samples, rng) -> Prediction, vectorised over persons x samples.
+
+    rng: an np.random.Generator (used as it is), or a seed for np.random.default_rng."""
 
     name: str
     deterministic: bool
@@ -81,7 +86,7 @@ class Predictor(Protocol):
     uses_map: bool
 
     def predict(
-        self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator
+        self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator | int | None
     ) -> Prediction: ...
 
 

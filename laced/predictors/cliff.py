@@ -62,8 +62,9 @@ class CliffPredictor:
             self._tables_key = key
         return self
 
-    def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator) -> Prediction:
+    def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator | int | None) -> Prediction:
         check_request(history, horizon_steps, n_samples)
+        rng = np.random.default_rng(rng)  # a Generator passes unchanged; a seed or None makes one
         if not self.radius_m > 0:
             raise ValueError(f"radius_m must be positive, got {self.radius_m}")
         self.cliff_map._require_fitted()

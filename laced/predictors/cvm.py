@@ -21,7 +21,7 @@ class CvmPredictor:
     def __init__(self, sigma_obs_steps: float = 1.5) -> None:
         self.sigma_obs_steps = sigma_obs_steps
 
-    def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator) -> Prediction:
+    def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator | int | None) -> Prediction:
         check_request(history, horizon_steps, n_samples)
         speed, heading = observed_motion(history.xy, history.dt_s, self.sigma_obs_steps)
         k = np.arange(1, horizon_steps + 1) * history.dt_s

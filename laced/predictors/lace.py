@@ -202,9 +202,10 @@ class LacePredictor:
         guide[:, 0] = -1
         self._guide[rows] = guide
 
-    def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator) -> Prediction:
+    def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator | int | None) -> Prediction:
         check_request(history, horizon_steps, n_samples)
         self._validate()
+        rng = np.random.default_rng(rng)  # a Generator passes unchanged; a seed or None makes one
         t = self._tables()
         p, s, h = history.n_persons, int(n_samples), int(horizon_steps)
         dt = history.dt_s
