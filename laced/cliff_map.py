@@ -14,7 +14,7 @@ from sklearn.base import BaseEstimator
 from laced import mapfile, swgmm
 from laced.errors import NotFittedError
 from laced.geometry import Bounds
-from laced.observations import Observations
+from laced.observations import Observations, check_observations
 
 log = logging.getLogger(__name__)
 
@@ -123,11 +123,7 @@ class CliffMap(BaseEstimator):
     def fit(self, X: Observations, sources: tuple[str, ...] = ()) -> "CliffMap":
         """Build the map: grid, observations per location, mean shift, EM, ratios."""
         self._validate_params()
-        if not isinstance(X, Observations):
-            raise TypeError(f"expected Observations, got {type(X).__name__}")
-        finite = np.isfinite(X.xy).all(axis=1) & np.isfinite(X.speed) & np.isfinite(X.direction) & np.isfinite(X.t)
-        if not finite.all():
-            raise ValueError(f"{int((~finite).sum())} observations have NaN or infinite values")
+        X = check_observations(X)
         if self.bounds is not None:
             self.bounds_ = Bounds.from_values(self.bounds)
         elif len(X):

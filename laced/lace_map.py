@@ -15,7 +15,7 @@ from laced.errors import NotFittedError
 from laced.geometry import Bounds
 from laced.histogram import VelocityGrid
 from laced.nearest import NearestCentre
-from laced.observations import Observations
+from laced.observations import Observations, check_observations
 
 # Added to Gamma_L in KL(Gamma_R || Gamma_L); Gamma_L is positive everywhere in exact arithmetic,
 # this only guards against underflow in imported or heavily forgotten maps.
@@ -116,7 +116,7 @@ class LaceMap(BaseEstimator):
     def fit(self, X: Observations, sources: tuple[str, ...] = ()) -> "LaceMap":
         """Build the map from scratch: clustering, histograms, laminar components, KL."""
         self._validate_params()
-        _check_observations(X)
+        X = check_observations(X)
         self.bounds_ = Bounds.from_values(self.bounds) if self.bounds is not None else _extent(X)
         X = X[self.bounds_.contains(X.xy)]
         if self.centers is not None:
@@ -147,7 +147,7 @@ class LaceMap(BaseEstimator):
                 "'laced build'"
             )
         self._validate_params()  # set_params may have changed them since fit
-        _check_observations(X)
+        X = check_observations(X)
         X = X[self.bounds_.contains(X.xy)]
         self.sources_ = tuple(dict.fromkeys(self.sources_ + tuple(sources)))
         decayed = False
@@ -499,14 +499,6 @@ def _extent(X: Observations) -> Bounds:
     if len(X) == 0:
         raise ValueError("no observations to fit the map on")
     return Bounds.of_points(X.xy)
-
-
-def _check_observations(X: Observations) -> None:
-    if not isinstance(X, Observations):
-        raise TypeError(f"expected Observations, got {type(X).__name__}")
-    finite = np.isfinite(X.xy).all(axis=1) & np.isfinite(X.speed) & np.isfinite(X.direction) & np.isfinite(X.t)
-    if not finite.all():
-        raise ValueError(f"{int((~finite).sum())} observations have NaN or infinite values")
 
 
 # k-means++ seeding costs O(N K log K); on a subsample it is several times faster and the Lloyd

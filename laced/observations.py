@@ -78,6 +78,27 @@ class Observations:
         )
 
 
+def check_observations(X: Observations) -> Observations:
+    """X as a map's fit and partial_fit take it, or an error naming what is wrong: fields of
+    matching lengths (xy (N, 2)), finite numbers. Arrays pass as they are; lists become float64."""
+    if not isinstance(X, Observations):
+        raise TypeError(f"expected Observations, got {type(X).__name__}")
+    fields = {name: np.asarray(getattr(X, name)) for name in ("t", "xy", "speed", "direction")}
+    for name, a in fields.items():
+        if a.dtype.kind not in "iuf":
+            raise TypeError(f"observations' {name} must hold numbers, got dtype {a.dtype}")
+    n = len(fields["t"])
+    if fields["xy"].shape != (n, 2) or any(fields[k].shape != (n,) for k in ("t", "speed", "direction")):
+        shapes = ", ".join(f"{k} {a.shape}" for k, a in fields.items())
+        raise ValueError(f"observations need t, speed, direction (N,) and xy (N, 2); got {shapes}")
+    if any(fields[k] is not getattr(X, k) for k in fields):
+        X = Observations(**fields)
+    finite = np.isfinite(X.xy).all(axis=1) & np.isfinite(X.speed) & np.isfinite(X.direction) & np.isfinite(X.t)
+    if not finite.all():
+        raise ValueError(f"{int((~finite).sum())} observations have NaN or infinite values")
+    return X
+
+
 SPEED_ESTIMATES = ("speeds", "velocity")
 
 

@@ -106,3 +106,16 @@ def test_samplers_take_a_seed_as_well_as_a_generator(kind):
     by_generator = predictor.predict(h, 6, 4, np.random.default_rng(11))
     np.testing.assert_array_equal(by_seed.positions, by_generator.positions)
     assert predictor.predict(h, 6, 4, None).positions.shape == (3, 4, 6, 2)
+
+
+@pytest.mark.parametrize("model", [LaceMap(4), CliffMap()], ids=["lace", "cliff"])
+def test_fit_checks_the_observations_fields_by_name(model):
+    from laced.observations import Observations
+
+    X = random_observations(n=300)
+    with pytest.raises(ValueError, match=r"t \(300,\).*speed \(10,\)"):
+        model.fit(Observations(X.t, X.xy, X.speed[:10], X.direction))
+    with pytest.raises(TypeError, match="direction must hold numbers"):
+        model.fit(Observations(X.t, X.xy, X.speed, X.direction.astype(str)))
+    as_lists = Observations(X.t.tolist(), X.xy.tolist(), X.speed.tolist(), X.direction.tolist())
+    assert model.fit(as_lists).n_seen_ == model.fit(X).n_seen_ > 0
