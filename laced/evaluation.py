@@ -55,7 +55,7 @@ class EvalConfig:
             raise ValueError(f"select_samples must be >= 1 or None, got {self.select_samples}")
         if not self.select_temperature > 0:
             raise ValueError(f"select_temperature must be positive, got {self.select_temperature}")
-        for name in ("obs_steps", "horizon_steps", "n_samples"):
+        for name in ("obs_steps", "horizon_steps", "n_samples", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.seeds:

@@ -27,6 +27,9 @@ class Tracks:
     sources: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        # Arrays pass as they are; lists (a library user's) become arrays.
+        for name in ("t", "person", "xy"):
+            object.__setattr__(self, name, np.asarray(getattr(self, name)))
         n = len(self.t)
         if self.person.shape != (n,) or self.xy.shape != (n, 2):
             raise ValueError(

@@ -119,3 +119,28 @@ def test_fit_checks_the_observations_fields_by_name(model):
         model.fit(Observations(X.t, X.xy, X.speed, X.direction.astype(str)))
     as_lists = Observations(X.t.tolist(), X.xy.tolist(), X.speed.tolist(), X.direction.tolist())
     assert model.fit(as_lists).n_seen_ == model.fit(X).n_seen_ > 0
+
+
+@pytest.mark.parametrize("horizon, samples", [(5.5, 2), (5, 2.0), ("5", 2)])
+@pytest.mark.parametrize("kind", ["lace", "cvm"])
+def test_non_integer_horizon_or_samples_are_refused_by_name(lace_predictor, kind, horizon, samples):
+    # LaCE truncated 5.5 to 5 steps silently; CVM failed inside numpy.
+    from laced.predictors import CvmPredictor
+
+    predictor = lace_predictor if kind == "lace" else CvmPredictor()
+    with pytest.raises(ValueError, match="horizon_steps" if horizon != 5 else "n_samples"):
+        predictor.predict(HISTORY, horizon, samples, np.random.default_rng(0))
+
+
+def test_eval_config_refuses_a_batch_size_below_one():
+    from laced.evaluation import EvalConfig
+
+    with pytest.raises(ValueError, match="batch_size"):
+        EvalConfig(batch_size=0)  # failed in range() at evaluate before
+
+
+def test_tracks_take_lists():
+    from laced.tracks import Tracks, resample
+
+    seg = resample(Tracks([0.0, 1.0, 2.0], [7, 7, 7], [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))
+    np.testing.assert_array_equal(seg.xy, [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])

@@ -93,10 +93,10 @@ class Predictor(Protocol):
 def check_request(history: History, horizon_steps: int, n_samples: int) -> None:
     if not isinstance(history, History):
         raise TypeError(f"expected History, got {type(history).__name__}")
-    if int(horizon_steps) < 1:
-        raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
-    if int(n_samples) < 1:
-        raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+    # int() would truncate 5.5 to 5 steps (LaCE) where CVM failed inside numpy: refuse both.
+    for name, value in (("horizon_steps", horizon_steps), ("n_samples", n_samples)):
+        if not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
 # steer(pos (N, 2), heading (N,), log_prob (N,), on_map (N,)): one step of a map-based method.
