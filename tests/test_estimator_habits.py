@@ -144,3 +144,9 @@ def test_tracks_take_lists():
 
     seg = resample(Tracks([0.0, 1.0, 2.0], [7, 7, 7], [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))
     np.testing.assert_array_equal(seg.xy, [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+
+
+def test_a_history_at_another_time_step_than_the_map_is_refused(lace_predictor):
+    # It was predicted silently, each step pulled by a map learned at 1 s steps.
+    with pytest.raises(ValueError, match=r"history dt_s=0.4 differs from the map's dt_s=1"):
+        lace_predictor.predict(History(HISTORY.xy, 0.4), 5, 2, np.random.default_rng(0))

@@ -99,6 +99,16 @@ def check_request(history: History, horizon_steps: int, n_samples: int) -> None:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
+def check_time_step(history: History, map_dt_s: float) -> None:
+    """A map-based method steps at the map's time step: its pull per step was learned at that
+    step (a history at another one would go through silently, pulled too often or too rarely)."""
+    if abs(history.dt_s - map_dt_s) > 1e-9 * map_dt_s:
+        raise ValueError(
+            f"history dt_s={history.dt_s:g} differs from the map's dt_s={map_dt_s:g}; resample the "
+            "history onto the map's time step"
+        )
+
+
 # steer(pos (N, 2), heading (N,), log_prob (N,), on_map (N,)): one step of a map-based method.
 Steer = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], None]
 

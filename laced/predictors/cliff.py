@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 from laced import swgmm
 from laced.cliff_map import CliffMap
 from laced.geometry import TWO_PI, wrap_angle
-from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request, roll_out
+from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request, check_time_step, roll_out
 
 
 class CliffPredictor:
@@ -68,6 +68,7 @@ class CliffPredictor:
         if not self.radius_m > 0:
             raise ValueError(f"radius_m must be positive, got {self.radius_m}")
         self.cliff_map._require_fitted()
+        check_time_step(history, self.cliff_map.dt_s)
         t = self._tables()
 
         def steer(pos, w, lp, on):

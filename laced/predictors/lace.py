@@ -8,7 +8,7 @@ import numpy as np
 from laced.geometry import wrap_angle
 from laced.lace_map import LaceMap
 from laced.observations import SPEED_ESTIMATES, PastVelocities
-from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request
+from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request, check_time_step
 
 # laced's defaults beyond the paper, chosen on a validation split of the map hours (README,
 # "Beyond the paper"), and the paper's own settings (Section III-D) for the same parameters.
@@ -206,6 +206,7 @@ class LacePredictor:
         check_request(history, horizon_steps, n_samples)
         self._validate()
         rng = np.random.default_rng(rng)  # a Generator passes unchanged; a seed or None makes one
+        check_time_step(history, self.lace_map.dt_s)
         t = self._tables()
         p, s, h = history.n_persons, int(n_samples), int(horizon_steps)
         dt = history.dt_s
