@@ -162,10 +162,14 @@ def read_archive(data: bytes, name: str = "map") -> tuple[dict[str, Any], dict[s
             raise MapFileError(f"{name}: a zip file but not a laced map (no {HEADER})") from None
         except _CORRUPT as exc:
             raise MapFileError(f"{name}: corrupt map header ({exc})") from None
-        if not isinstance(header, dict) or header.get("format") != FORMAT:
+        if not isinstance(header, dict):
+            raise MapFileError(f"{name}: not a laced map file (its header is not a JSON object)")
+        if header.get("format") != FORMAT:
             raise MapFileError(f"{name}: not a laced map file (format {header.get('format')!r})")
         version = header.get("version")
-        if not isinstance(version, int) or version > FORMAT_VERSION:
+        if not isinstance(version, int):
+            raise MapFileError(f"{name}: unreadable map file version {version!r} (expected an integer)")
+        if version > FORMAT_VERSION:
             raise MapFileError(
                 f"{name}: map file version {version} is newer than this laced reads "
                 f"({FORMAT_VERSION}); upgrade laced"
@@ -190,7 +194,8 @@ def from_bytes(data: bytes, name: str = "map") -> Any:
         raise MapFileError(f"{name}: unknown map kind {kind!r} (known: {', '.join(sorted(LOADERS))})")
     try:
         return LOADERS[kind](header, arrays)
-    except (KeyError, ValueError, TypeError) as exc:
+    # A hand-edited header or array of the wrong kind fails in the loader's indexing or lookups.
+    except (KeyError, ValueError, TypeError, AttributeError, IndexError) as exc:
         raise MapFileError(f"{name}: inconsistent {kind} map ({exc})") from None
 
 

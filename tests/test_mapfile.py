@@ -136,3 +136,37 @@ def test_a_saved_map_gets_the_permissions_the_umask_allows(model, tmp_path):
         os.umask(old)
     assert stat.S_IMODE(path.stat().st_mode) == 0o640
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def _rewritten(data: bytes, header=None, arrays=None) -> bytes:
+    """The map bytes with the header replaced by ``header`` (any JSON value) and some arrays
+    replaced."""
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(data)) as zin, zipfile.ZipFile(out, "w") as zout:
+        for item in zin.namelist():
+            content = zin.read(item)
+            if item == mapfile.HEADER and header is not None:
+                content = json.dumps(header(json.loads(content))).encode()
+            elif arrays and item[:-4] in arrays:
+                member = io.BytesIO()
+                np.save(member, arrays[item[:-4]])
+                content = member.getvalue()
+            zout.writestr(item, content)
+    return out.getvalue()
+
+
+@pytest.mark.parametrize(
+    "header, arrays, message",
+    [
+        (lambda h: [1], None, "header is not a JSON object"),
+        (lambda h: 3, None, "header is not a JSON object"),
+        (lambda h: {**h, "version": "1"}, None, "unreadable map file version '1'"),
+        (lambda h: {**h, "provenance": "x"}, None, "inconsistent lace map"),
+        (None, {"posterior_total": np.float64(1.0)}, "inconsistent lace map"),
+    ],
+    ids=["list header", "number header", "version string", "provenance string", "0-d array"],
+)
+def test_a_hand_edited_header_or_array_is_a_clear_error(model, header, arrays, message):
+    # Each raised AttributeError or IndexError (a traceback), or a misleading "newer" message.
+    with pytest.raises(MapFileError, match=message):
+        mapfile.from_bytes(_rewritten(mapfile.to_bytes(model), header, arrays))
