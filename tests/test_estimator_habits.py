@@ -150,3 +150,29 @@ def test_a_history_at_another_time_step_than_the_map_is_refused(lace_predictor):
     # It was predicted silently, each step pulled by a map learned at 1 s steps.
     with pytest.raises(ValueError, match=r"history dt_s=0.4 differs from the map's dt_s=1"):
         lace_predictor.predict(History(HISTORY.xy, 0.4), 5, 2, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize(
+    "kind, params, name",
+    [
+        ("lace", {"sigma_obs_steps": 0.0}, "sigma_obs_steps"),  # everyone predicted standing
+        ("lace", {"sigma_obs_steps": float("nan")}, "sigma_obs_steps"),  # NaN positions
+        ("lace", {"beta_base": -10.0}, "beta_base"),  # NaN positions
+        ("lace", {"off_map_log_prob": -np.inf}, "off_map_log_prob"),  # non-finite scores
+        ("cvm", {"sigma_obs_steps": 0.0}, "sigma_obs_steps"),
+        ("cliff", {"sigma_obs_steps": 0.0}, "sigma_obs_steps"),
+        ("cliff", {"beta": -1.0}, "beta"),
+    ],
+)
+def test_predictor_parameters_that_gave_silent_nonsense_are_refused_by_name(kind, params, name):
+    from laced.predictors import CvmPredictor
+
+    X = random_observations(n=300)
+    if kind == "lace":
+        predictor = LacePredictor(LaceMap(4).fit(X), **params)
+    elif kind == "cliff":
+        predictor = CliffPredictor(CliffMap().fit(X), **params)
+    else:
+        predictor = CvmPredictor(**params)
+    with pytest.raises(ValueError, match=name):
+        predictor.predict(HISTORY, 3, 2, np.random.default_rng(0))

@@ -99,6 +99,16 @@ def check_request(history: History, horizon_steps: int, n_samples: int) -> None:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
+def check_shared_params(sigma_obs_steps: float, off_map_log_prob: float = 0.0) -> None:
+    """The parameters the predictors share, by name: a kernel width of 0 weighted every past
+    velocity 0 (everyone predicted standing), NaN made NaN positions, and a non-finite
+    off-map score makes the scores that rank the samples non-finite."""
+    if not 0 < sigma_obs_steps < float("inf"):
+        raise ValueError(f"sigma_obs_steps must be positive and finite, got {sigma_obs_steps!r}")
+    if not -float("inf") < off_map_log_prob < float("inf"):
+        raise ValueError(f"off_map_log_prob must be finite, got {off_map_log_prob!r}")
+
+
 def check_time_step(history: History, map_dt_s: float) -> None:
     """A map-based method steps at the map's time step: its pull per step was learned at that
     step (a history at another one would go through silently, pulled too often or too rarely)."""

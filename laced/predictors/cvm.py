@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from laced.observations import observed_motion
-from laced.predictors.base import History, Prediction, check_request
+from laced.predictors.base import History, Prediction, check_request, check_shared_params
 
 
 class CvmPredictor:
@@ -23,6 +23,7 @@ class CvmPredictor:
 
     def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator | int | None) -> Prediction:
         check_request(history, horizon_steps, n_samples)
+        check_shared_params(self.sigma_obs_steps)
         speed, heading = observed_motion(history.xy, history.dt_s, self.sigma_obs_steps)
         k = np.arange(1, horizon_steps + 1) * history.dt_s
         step = np.stack([speed * np.cos(heading), speed * np.sin(heading)], axis=1)  # (P, 2) m/s

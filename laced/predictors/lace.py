@@ -8,7 +8,7 @@ import numpy as np
 from laced.geometry import wrap_angle
 from laced.lace_map import LaceMap
 from laced.observations import SPEED_ESTIMATES, PastVelocities
-from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request, check_time_step
+from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request, check_shared_params, check_time_step
 
 # laced's defaults beyond the paper, chosen on a validation split of the map hours (README,
 # "Beyond the paper"), and the paper's own settings (Section III-D) for the same parameters.
@@ -105,6 +105,10 @@ class LacePredictor:
         # beta < 0 turns exp(-beta Delta^2) into a growing factor: headings swing wildly, silently.
         if not 0 <= self.beta_scale < float("inf"):
             raise ValueError(f"beta_scale must be finite and >= 0, got {self.beta_scale}")
+        # beta_base ** KL of a negative base is NaN for fractional KL: NaN positions.
+        if not 0 < self.beta_base < float("inf"):
+            raise ValueError(f"beta_base must be positive and finite, got {self.beta_base!r}")
+        check_shared_params(self.sigma_obs_steps, self.off_map_log_prob)
         for name in ("speed_relax_s", "turn_half_life_s"):
             value = getattr(self, name)
             if value is not None and not value > 0:
