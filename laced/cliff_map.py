@@ -9,17 +9,18 @@ import time
 from typing import Any
 
 import numpy as np
+from sklearn.base import BaseEstimator
 
 from laced import mapfile, swgmm
 from laced.errors import NotFittedError
 from laced.geometry import Bounds
-from laced.observations import Observations
+from laced.observations import Observations, check_observations
 
 log = logging.getLogger(__name__)
 
 
-class CliffMap:
-    """CLiFF-map estimator.
+class CliffMap(BaseEstimator):
+    """CLiFF-map estimator (get_params, set_params and sklearn.base.clone as scikit-learn's).
 
     Parameters (hyperparameters only; nothing is computed here):
       grid_spacing_m: distance between grid locations; the grid starts at the bounds' lower corner.
@@ -81,7 +82,8 @@ class CliffMap:
         self.reg_direction_deg = reg_direction_deg
         self.reg_speed_m_s = reg_speed_m_s
 
-    def get_params(self) -> dict[str, Any]:
+    def file_params(self) -> dict[str, Any]:
+        """The parameters as JSON values, as a map file keeps them."""
         return {
             "grid_spacing_m": self.grid_spacing_m,
             "radius_m": self.radius_m,
@@ -121,11 +123,7 @@ class CliffMap:
     def fit(self, X: Observations, sources: tuple[str, ...] = ()) -> "CliffMap":
         """Build the map: grid, observations per location, mean shift, EM, ratios."""
         self._validate_params()
-        if not isinstance(X, Observations):
-            raise TypeError(f"expected Observations, got {type(X).__name__}")
-        finite = np.isfinite(X.xy).all(axis=1) & np.isfinite(X.speed) & np.isfinite(X.direction) & np.isfinite(X.t)
-        if not finite.all():
-            raise ValueError(f"{int((~finite).sum())} observations have NaN or infinite values")
+        X = check_observations(X)
         if self.bounds is not None:
             self.bounds_ = Bounds.from_values(self.bounds)
         elif len(X):
@@ -205,11 +203,13 @@ class CliffMap:
 
     @property
     def n_locations_(self) -> int:
+        self._require_fitted()
         return len(self.locations_)
 
     @property
     def component_ptr_(self) -> np.ndarray:
         """Location l's components are rows component_ptr_[l]:component_ptr_[l + 1]."""
+        self._require_fitted()
         return np.searchsorted(self.component_location_, np.arange(self.n_locations_ + 1))
 
     @property
@@ -259,14 +259,14 @@ class CliffMap:
             "has_running_sums": False,
             "version": int(self.version_),
             "sources": list(self.sources_),
-            "params": self.get_params(),
+            "params": self.file_params(),
         }
 
     # ------------------------------------------------------------------ persistence
     def to_archive(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         self._require_fitted()
         meta = {
-            "params": self.get_params(),
+            "params": self.file_params(),
             "bounds_m": list(self.bounds_),
             "provenance": mapfile.provenance(self),
             "map_version": int(self.version_),
@@ -295,7 +295,7 @@ class CliffMap:
 
     @classmethod
     def from_archive(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> "CliffMap":
-        model = cls(**dict(meta["params"]))
+        model = cls(**mapfile.read_params(meta))
         model._set_learned(
             locations=arrays["locations"],
             n_obs=arrays["n_obs"],

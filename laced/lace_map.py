@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
+from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans, kmeans_plusplus
 
 from laced import laminar, mapfile
@@ -14,15 +15,15 @@ from laced.errors import NotFittedError
 from laced.geometry import Bounds
 from laced.histogram import VelocityGrid
 from laced.nearest import NearestCentre
-from laced.observations import Observations
+from laced.observations import Observations, check_observations
 
 # Added to Gamma_L in KL(Gamma_R || Gamma_L); Gamma_L is positive everywhere in exact arithmetic,
 # this only guards against underflow in imported or heavily forgotten maps.
 KL_EPSILON = 1e-12
 
 
-class LaceMap:
-    """LaCE map estimator.
+class LaceMap(BaseEstimator):
+    """LaCE map estimator (get_params, set_params and sklearn.base.clone as scikit-learn's).
 
     Parameters (hyperparameters only; nothing is computed here):
       n_clusters: K of the spatial K-means.
@@ -74,7 +75,9 @@ class LaceMap:
         self.chunk_size = chunk_size
 
     # ------------------------------------------------------------------ parameters
-    def get_params(self) -> dict[str, Any]:
+    def file_params(self) -> dict[str, Any]:
+        """The parameters a map file keeps, as JSON values: all but ``centers`` (the learned
+        centres are stored) and ``chunk_size`` (memory, not the model)."""
         return {
             "n_clusters": self.n_clusters,
             "dt_s": self.dt_s,
@@ -104,13 +107,16 @@ class LaceMap:
             raise ValueError(f"dt_s must be positive, got {self.dt_s}")
         if self.half_life_s is not None and not self.half_life_s > 0:
             raise ValueError(f"half_life_s must be positive or None, got {self.half_life_s}")
+        # A chunk size below 1 fed no observation through the filter: a uniform map, silently.
+        if not isinstance(self.chunk_size, (int, np.integer)) or self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be a positive integer, got {self.chunk_size!r}")
         self.grid  # noqa: B018 - validates the grid
 
     # ------------------------------------------------------------------ fitting
     def fit(self, X: Observations, sources: tuple[str, ...] = ()) -> "LaceMap":
         """Build the map from scratch: clustering, histograms, laminar components, KL."""
         self._validate_params()
-        _check_observations(X)
+        X = check_observations(X)
         self.bounds_ = Bounds.from_values(self.bounds) if self.bounds is not None else _extent(X)
         X = X[self.bounds_.contains(X.xy)]
         if self.centers is not None:
@@ -140,7 +146,8 @@ class LaceMap:
                 "laminar histograms), so it cannot be refined; rebuild it from tracks with "
                 "'laced build'"
             )
-        _check_observations(X)
+        self._validate_params()  # set_params may have changed them since fit
+        X = check_observations(X)
         X = X[self.bounds_.contains(X.xy)]
         self.sources_ = tuple(dict.fromkeys(self.sources_ + tuple(sources)))
         decayed = False
@@ -266,6 +273,7 @@ class LaceMap:
         return np.flatnonzero(self._row_version > since_version)
 
     def _fresh(self, name: str) -> np.ndarray:
+        self._require_fitted()
         if self._stale is not None and self._stale.any():
             shape = (len(self.cluster_centers_), self.n_speed_bins, self.n_direction_bins)
             if self._derived is None:
@@ -364,6 +372,7 @@ class LaceMap:
 
     @property
     def n_clusters_(self) -> int:
+        self._require_fitted()
         return len(self.cluster_centers_)
 
     def summary(self) -> dict[str, Any]:
@@ -382,14 +391,14 @@ class LaceMap:
             "has_running_sums": bool(self.has_running_sums_),
             "version": int(self.version_),
             "sources": list(self.sources_),
-            "params": self.get_params(),
+            "params": self.file_params(),
         }
 
     # ------------------------------------------------------------------ persistence
     def to_archive(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         self._require_fitted()
         meta = {
-            "params": self.get_params(),
+            "params": self.file_params(),
             "bounds_m": list(self.bounds_),
             "provenance": mapfile.provenance(self),
             "kl_epsilon": KL_EPSILON,
@@ -423,8 +432,7 @@ class LaceMap:
 
     @classmethod
     def from_archive(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> "LaceMap":
-        params = dict(meta["params"])
-        model = cls(**params)
+        model = cls(**mapfile.read_params(meta))
         model._set_learned(
             centers=arrays["centers"],
             bounds=Bounds.from_values(meta["bounds_m"]),
@@ -491,14 +499,6 @@ def _extent(X: Observations) -> Bounds:
     if len(X) == 0:
         raise ValueError("no observations to fit the map on")
     return Bounds.of_points(X.xy)
-
-
-def _check_observations(X: Observations) -> None:
-    if not isinstance(X, Observations):
-        raise TypeError(f"expected Observations, got {type(X).__name__}")
-    finite = np.isfinite(X.xy).all(axis=1) & np.isfinite(X.speed) & np.isfinite(X.direction) & np.isfinite(X.t)
-    if not finite.all():
-        raise ValueError(f"{int((~finite).sum())} observations have NaN or infinite values")
 
 
 # k-means++ seeding costs O(N K log K); on a subsample it is several times faster and the Lloyd

@@ -18,14 +18,17 @@ OFF_MAP_LOG_PROB = float(np.log(1e-5))
 class History:
     """Observed positions of P persons on the predictor's time grid.
 
-    xy: float64 (P, O + 1, 2), oldest first, current position last. Leading rows may be NaN for
-    persons seen for fewer than O steps; at least the last two rows must be finite.
+    xy: float64 (P, O + 1, 2), oldest first, current position last (any array-like of numbers is
+    taken as float64). Leading rows may be NaN for persons seen for fewer than O steps; at least
+    the last two rows must be finite.
     """
 
     xy: np.ndarray
     dt_s: float
 
     def __post_init__(self) -> None:
+        # float64 arrays pass as they are (the daemon's); lists, ints and float32 become float64.
+        object.__setattr__(self, "xy", np.asarray(self.xy, dtype=float))
         if self.xy.ndim != 3 or self.xy.shape[1] < 2 or self.xy.shape[2] != 2:
             raise ValueError(f"history xy must be (P, O + 1 >= 2, 2), got {self.xy.shape}")
         if not self.dt_s > 0:
@@ -73,7 +76,9 @@ class Prediction:
 
 
 class Predictor(Protocol):
-    """predict(history, horizon_steps, n_samples, rng) -> Prediction, vectorised over persons x samples."""
+    """predict(history, horizon_steps, n_samples, rng) -> Prediction, vectorised over persons x samples.
+
+    rng: an np.random.Generator (used as it is), or a seed for np.random.default_rng."""
 
     name: str
     deterministic: bool
@@ -81,17 +86,37 @@ class Predictor(Protocol):
     uses_map: bool
 
     def predict(
-        self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator
+        self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator | int | None
     ) -> Prediction: ...
 
 
 def check_request(history: History, horizon_steps: int, n_samples: int) -> None:
     if not isinstance(history, History):
         raise TypeError(f"expected History, got {type(history).__name__}")
-    if int(horizon_steps) < 1:
-        raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
-    if int(n_samples) < 1:
-        raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+    # int() would truncate 5.5 to 5 steps (LaCE) where CVM failed inside numpy: refuse both.
+    for name, value in (("horizon_steps", horizon_steps), ("n_samples", n_samples)):
+        if not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+
+
+def check_shared_params(sigma_obs_steps: float, off_map_log_prob: float = 0.0) -> None:
+    """The parameters the predictors share, by name: a kernel width of 0 weighted every past
+    velocity 0 (everyone predicted standing), NaN made NaN positions, and a non-finite
+    off-map score makes the scores that rank the samples non-finite."""
+    if not 0 < sigma_obs_steps < float("inf"):
+        raise ValueError(f"sigma_obs_steps must be positive and finite, got {sigma_obs_steps!r}")
+    if not -float("inf") < off_map_log_prob < float("inf"):
+        raise ValueError(f"off_map_log_prob must be finite, got {off_map_log_prob!r}")
+
+
+def check_time_step(history: History, map_dt_s: float) -> None:
+    """A map-based method steps at the map's time step: its pull per step was learned at that
+    step (a history at another one would go through silently, pulled too often or too rarely)."""
+    if abs(history.dt_s - map_dt_s) > 1e-9 * map_dt_s:
+        raise ValueError(
+            f"history dt_s={history.dt_s:g} differs from the map's dt_s={map_dt_s:g}; resample the "
+            "history onto the map's time step"
+        )
 
 
 # steer(pos (N, 2), heading (N,), log_prob (N,), on_map (N,)): one step of a map-based method.

@@ -8,7 +8,7 @@ import numpy as np
 from laced.geometry import wrap_angle
 from laced.lace_map import LaceMap
 from laced.observations import SPEED_ESTIMATES, PastVelocities
-from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request
+from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request, check_shared_params, check_time_step
 
 # laced's defaults beyond the paper, chosen on a validation split of the map hours (README,
 # "Beyond the paper"), and the paper's own settings (Section III-D) for the same parameters.
@@ -95,6 +95,7 @@ class LacePredictor:
         self._tables_version = None
 
     def _validate(self) -> None:
+        self.lace_map._require_fitted()
         if not self.radius_m > 0:
             raise ValueError(f"radius_m must be positive, got {self.radius_m}")
         if self.speed_estimate not in SPEED_ESTIMATES:
@@ -104,6 +105,10 @@ class LacePredictor:
         # beta < 0 turns exp(-beta Delta^2) into a growing factor: headings swing wildly, silently.
         if not 0 <= self.beta_scale < float("inf"):
             raise ValueError(f"beta_scale must be finite and >= 0, got {self.beta_scale}")
+        # beta_base ** KL of a negative base is NaN for fractional KL: NaN positions.
+        if not 0 < self.beta_base < float("inf"):
+            raise ValueError(f"beta_base must be positive and finite, got {self.beta_base!r}")
+        check_shared_params(self.sigma_obs_steps, self.off_map_log_prob)
         for name in ("speed_relax_s", "turn_half_life_s"):
             value = getattr(self, name)
             if value is not None and not value > 0:
@@ -201,9 +206,11 @@ class LacePredictor:
         guide[:, 0] = -1
         self._guide[rows] = guide
 
-    def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator) -> Prediction:
+    def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator | int | None) -> Prediction:
         check_request(history, horizon_steps, n_samples)
         self._validate()
+        rng = np.random.default_rng(rng)  # a Generator passes unchanged; a seed or None makes one
+        check_time_step(history, self.lace_map.dt_s)
         t = self._tables()
         p, s, h = history.n_persons, int(n_samples), int(horizon_steps)
         dt = history.dt_s

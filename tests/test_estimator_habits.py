@@ -1,0 +1,178 @@
+"""The scikit-learn estimator habits of the maps and predictors, as a library user meets them."""
+
+import numpy as np
+import pytest
+
+from laced.cliff_map import CliffMap
+from laced.errors import NotFittedError
+from laced.lace_map import LaceMap
+from laced.predictors import CliffPredictor, History, LacePredictor
+from tests.synthetic import random_observations
+
+HISTORY = History(np.array([[[1.0, 1.0], [2.0, 1.2], [3.0, 1.4], [4.0, 1.6]]]), 1.0)
+
+
+@pytest.mark.parametrize("name", ["laminar_", "kl_", "raw_", "n_obs_", "usable_", "n_clusters_"])
+def test_learned_attributes_of_an_unfitted_lace_map_raise_not_fitted(name):
+    with pytest.raises(NotFittedError, match="not fitted"):
+        getattr(LaceMap(5), name)
+    assert not hasattr(LaceMap(5), name)  # still an AttributeError, as scikit-learn's
+
+
+@pytest.mark.parametrize("name", ["n_locations_", "component_ptr_", "dominant_component_"])
+def test_learned_attributes_of_an_unfitted_cliff_map_raise_not_fitted(name):
+    with pytest.raises(NotFittedError, match="not fitted"):
+        getattr(CliffMap(), name)
+
+
+@pytest.mark.parametrize("predictor", [LacePredictor(LaceMap(5)), CliffPredictor(CliffMap())], ids=["lace", "cliff"])
+def test_predicting_from_an_unfitted_map_raises_not_fitted(predictor):
+    with pytest.raises(NotFittedError, match="not fitted"):
+        predictor.predict(HISTORY, 5, 2, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("chunk_size", [0, -1, 2.5])
+def test_a_chunk_size_below_one_is_refused_by_name(chunk_size):
+    # -1 used to feed no observation through the filter (a uniform laminar, silently); 0 failed
+    # in range().
+    with pytest.raises(ValueError, match="chunk_size"):
+        LaceMap(4, chunk_size=chunk_size).fit(random_observations(n=200))
+
+
+def test_partial_fit_validates_the_parameters_too():
+    m = LaceMap(4).fit(random_observations(n=200))
+    m.half_life_s = -5.0  # a negative half-life grew the old sums instead of decaying them
+    with pytest.raises(ValueError, match="half_life_s"):
+        m.partial_fit(random_observations(n=50, seed=1))
+
+
+@pytest.mark.parametrize(
+    "model",
+    [LaceMap(7, bounds=(0.0, 10.0, 0.0, 10.0), centers=np.ones((2, 2)), chunk_size=64, random_state=3),
+     CliffMap(grid_spacing_m=2.0, bounds=(0.0, 10.0, 0.0, 10.0))],
+    ids=["lace", "cliff"],
+)
+def test_get_params_set_params_and_clone_follow_scikit_learn(model):
+    from sklearn.base import clone
+
+    params = model.get_params(deep=False)
+    assert params["bounds"] is model.bounds  # as given, not converted: clone checks identity
+    copy = clone(model)
+    assert copy is not model and type(copy) is type(model)
+    assert {k: v for k, v in copy.get_params().items() if k != "centers"} == {
+        k: v for k, v in params.items() if k != "centers"}
+    assert copy.set_params(dt_s=0.5) is copy and copy.dt_s == 0.5 and model.dt_s == 1.0
+    with pytest.raises(ValueError, match="Invalid parameter"):
+        copy.set_params(no_such_parameter=1)
+
+
+def test_a_clone_of_a_fitted_map_is_unfitted_and_refits_identically():
+    from sklearn.base import clone
+
+    X = random_observations(n=400)
+    fitted = LaceMap(6, random_state=2).fit(X)
+    fresh = clone(fitted)
+    assert not hasattr(fresh, "cluster_centers_")
+    np.testing.assert_array_equal(fresh.fit(X).laminar_, fitted.laminar_)
+
+
+def test_a_loaded_map_has_the_saved_parameters_as_the_constructor_takes_them(tmp_path):
+    from laced import mapfile
+
+    model = LaceMap(4, bounds=(0.0, 10.0, 0.0, 10.0)).fit(random_observations(n=200))
+    loaded = mapfile.load(mapfile.save(model, tmp_path / "m.lace"))
+    assert loaded.bounds == (0.0, 10.0, 0.0, 10.0) and loaded.get_params() == model.get_params()
+
+
+@pytest.fixture(scope="module")
+def lace_predictor():
+    return LacePredictor(LaceMap(6, random_state=0).fit(random_observations(n=600)))
+
+
+def test_history_takes_lists_and_ints_as_float64(lace_predictor):
+    xy = [[[1, 1], [2, 1], [3, 2], [4, 2]]]
+    as_list = lace_predictor.predict(History(xy, 1.0), 5, 3, np.random.default_rng(0))
+    as_float = lace_predictor.predict(History(np.array(xy, dtype=float), 1.0), 5, 3, np.random.default_rng(0))
+    assert History(xy, 1.0).xy.dtype == np.float64
+    np.testing.assert_array_equal(as_list.positions, as_float.positions)
+
+
+@pytest.mark.parametrize("kind", ["lace", "cliff"])
+def test_samplers_take_a_seed_as_well_as_a_generator(kind):
+    X = random_observations(n=600)
+    predictor = LacePredictor(LaceMap(6).fit(X)) if kind == "lace" else CliffPredictor(CliffMap().fit(X))
+    h = History(np.array([[[1.0, 1.0], [2.0, 1.2], [3.0, 1.4], [4.0, 1.6]]] * 3) + np.arange(3)[:, None, None], 1.0)
+    by_seed = predictor.predict(h, 6, 4, 11)
+    by_generator = predictor.predict(h, 6, 4, np.random.default_rng(11))
+    np.testing.assert_array_equal(by_seed.positions, by_generator.positions)
+    assert predictor.predict(h, 6, 4, None).positions.shape == (3, 4, 6, 2)
+
+
+@pytest.mark.parametrize("model", [LaceMap(4), CliffMap()], ids=["lace", "cliff"])
+def test_fit_checks_the_observations_fields_by_name(model):
+    from laced.observations import Observations
+
+    X = random_observations(n=300)
+    with pytest.raises(ValueError, match=r"t \(300,\).*speed \(10,\)"):
+        model.fit(Observations(X.t, X.xy, X.speed[:10], X.direction))
+    with pytest.raises(TypeError, match="direction must hold numbers"):
+        model.fit(Observations(X.t, X.xy, X.speed, X.direction.astype(str)))
+    as_lists = Observations(X.t.tolist(), X.xy.tolist(), X.speed.tolist(), X.direction.tolist())
+    assert model.fit(as_lists).n_seen_ == model.fit(X).n_seen_ > 0
+
+
+@pytest.mark.parametrize("horizon, samples", [(5.5, 2), (5, 2.0), ("5", 2)])
+@pytest.mark.parametrize("kind", ["lace", "cvm"])
+def test_non_integer_horizon_or_samples_are_refused_by_name(lace_predictor, kind, horizon, samples):
+    # LaCE truncated 5.5 to 5 steps silently; CVM failed inside numpy.
+    from laced.predictors import CvmPredictor
+
+    predictor = lace_predictor if kind == "lace" else CvmPredictor()
+    with pytest.raises(ValueError, match="horizon_steps" if horizon != 5 else "n_samples"):
+        predictor.predict(HISTORY, horizon, samples, np.random.default_rng(0))
+
+
+def test_eval_config_refuses_a_batch_size_below_one():
+    from laced.evaluation import EvalConfig
+
+    with pytest.raises(ValueError, match="batch_size"):
+        EvalConfig(batch_size=0)  # failed in range() at evaluate before
+
+
+def test_tracks_take_lists():
+    from laced.tracks import Tracks, resample
+
+    seg = resample(Tracks([0.0, 1.0, 2.0], [7, 7, 7], [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))
+    np.testing.assert_array_equal(seg.xy, [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+
+
+def test_a_history_at_another_time_step_than_the_map_is_refused(lace_predictor):
+    # It was predicted silently, each step pulled by a map learned at 1 s steps.
+    with pytest.raises(ValueError, match=r"history dt_s=0.4 differs from the map's dt_s=1"):
+        lace_predictor.predict(History(HISTORY.xy, 0.4), 5, 2, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize(
+    "kind, params, name",
+    [
+        ("lace", {"sigma_obs_steps": 0.0}, "sigma_obs_steps"),  # everyone predicted standing
+        ("lace", {"sigma_obs_steps": float("nan")}, "sigma_obs_steps"),  # NaN positions
+        ("lace", {"beta_base": -10.0}, "beta_base"),  # NaN positions
+        ("lace", {"off_map_log_prob": -np.inf}, "off_map_log_prob"),  # non-finite scores
+        ("cvm", {"sigma_obs_steps": 0.0}, "sigma_obs_steps"),
+        ("cliff", {"sigma_obs_steps": 0.0}, "sigma_obs_steps"),
+        ("cliff", {"beta": -1.0}, "beta"),
+    ],
+)
+def test_predictor_parameters_that_gave_silent_nonsense_are_refused_by_name(kind, params, name):
+    from laced.predictors import CvmPredictor
+
+    X = random_observations(n=300)
+    if kind == "lace":
+        predictor = LacePredictor(LaceMap(4).fit(X), **params)
+    elif kind == "cliff":
+        predictor = CliffPredictor(CliffMap().fit(X), **params)
+    else:
+        predictor = CvmPredictor(**params)
+    with pytest.raises(ValueError, match=name):
+        predictor.predict(HISTORY, 3, 2, np.random.default_rng(0))
