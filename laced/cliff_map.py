@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -120,7 +121,7 @@ class CliffMap(BaseEstimator):
             raise ValueError(f"min_mode_share must be in [0, 1), got {self.min_mode_share}")
 
     # ------------------------------------------------------------------ fitting
-    def fit(self, X: Observations, sources: tuple[str, ...] = ()) -> "CliffMap":
+    def fit(self, X: Observations, sources: str | Sequence[str] = ()) -> "CliffMap":
         """Build the map: grid, observations per location, mean shift, EM, ratios."""
         self._validate_params()
         X = check_observations(X)
@@ -158,7 +159,7 @@ class CliffMap(BaseEstimator):
         self.n_seen_ = int(len(within))
         self.t_min_ = float(X.t[within].min()) if len(within) else float("nan")
         self.t_max_ = float(X.t[within].max()) if len(within) else float("nan")
-        self.sources_ = tuple(sources)
+        self.sources_ = mapfile.as_sources(sources)
         self.version_ = 0
         return self
 

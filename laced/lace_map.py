@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -113,7 +114,7 @@ class LaceMap(BaseEstimator):
         self.grid  # noqa: B018 - validates the grid
 
     # ------------------------------------------------------------------ fitting
-    def fit(self, X: Observations, sources: tuple[str, ...] = ()) -> "LaceMap":
+    def fit(self, X: Observations, sources: str | Sequence[str] = ()) -> "LaceMap":
         """Build the map from scratch: clustering, histograms, laminar components, KL."""
         self._validate_params()
         X = check_observations(X)
@@ -131,12 +132,12 @@ class LaceMap(BaseEstimator):
                 )
             centers = _kmeans(X.xy, self.n_clusters, self.random_state)
         self._init_state(centers)
-        self.sources_ = tuple(sources)
+        self.sources_ = mapfile.as_sources(sources)
         self.version_ = 0
         self._accumulate(X)
         return self
 
-    def partial_fit(self, X: Observations, sources: tuple[str, ...] = ()) -> "LaceMap":
+    def partial_fit(self, X: Observations, sources: str | Sequence[str] = ()) -> "LaceMap":
         """Continue the filter exactly where it stopped, with the same centres."""
         if not hasattr(self, "cluster_centers_"):
             return self.fit(X, sources)
@@ -149,7 +150,7 @@ class LaceMap(BaseEstimator):
         self._validate_params()  # set_params may have changed them since fit
         X = check_observations(X)
         X = X[self.bounds_.contains(X.xy)]
-        self.sources_ = tuple(dict.fromkeys(self.sources_ + tuple(sources)))
+        self.sources_ = tuple(dict.fromkeys(self.sources_ + mapfile.as_sources(sources)))
         decayed = False
         if len(X) and self.half_life_s is not None and self.n_seen_ > 0:
             elapsed = float(X.t.max()) - self.t_max_

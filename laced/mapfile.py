@@ -15,7 +15,7 @@ import secrets
 import time
 import zipfile
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -45,6 +45,14 @@ KIND_MODULES = {"lace": "laced.lace_map", "cliff": "laced.cliff_map"}
 
 def register_kind(kind: str, loader: Loader) -> None:
     LOADERS[kind] = loader
+
+
+def as_sources(sources: str | Path | Iterable[str | Path]) -> tuple[str, ...]:
+    """The ``sources`` a fit records, as a tuple of names: one path or name given alone is one
+    source (a string is iterable: tuple("a.csv") would record five one-letter sources)."""
+    if isinstance(sources, (str, Path)):
+        return (str(sources),)
+    return tuple(str(s) for s in sources)
 
 
 def provenance(model: Any) -> dict[str, Any]:

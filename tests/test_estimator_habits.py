@@ -176,3 +176,16 @@ def test_predictor_parameters_that_gave_silent_nonsense_are_refused_by_name(kind
         predictor = CvmPredictor(**params)
     with pytest.raises(ValueError, match=name):
         predictor.predict(HISTORY, 3, 2, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("make", [lambda: LaceMap(4), lambda: CliffMap(grid_spacing_m=2.0)], ids=["lace", "cliff"])
+def test_one_source_given_as_a_string_is_one_source(make, tmp_path):
+    # tuple("a.csv") recorded five one-letter sources, shown so by laced info.
+    obs = random_observations(n=400)
+    assert make().fit(obs, sources="a.csv").sources_ == ("a.csv",)
+    assert make().fit(obs, sources=tmp_path / "b.csv").sources_ == (str(tmp_path / "b.csv"),)
+    assert make().fit(obs, sources=["a.csv", "b.csv"]).sources_ == ("a.csv", "b.csv")
+
+def test_partial_fit_adds_one_source_given_as_a_string():
+    m = LaceMap(4).fit(random_observations(n=400), sources="a.csv")
+    assert m.partial_fit(random_observations(n=50, seed=1), sources="b.csv").sources_ == ("a.csv", "b.csv")
