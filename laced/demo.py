@@ -4,7 +4,8 @@ Starts `laced serve` as a subprocess on a free loopback port (default map, recor
 replays the bundled sample log into it over Zenoh at a high pace, and follows the predictions
 coming back: frames, persons, end-to-end latency (track put -> prediction received) and the
 rolling ADE/FDE of the live predictions (their single output, as `laced replay` scores
-them) against where each person really went (from the log). At the end the daemon is stopped with SIGTERM, leaving the MCAP recording it wrote.
+them) against where each person really went (from the log). At the end the daemon is stopped
+with SIGTERM, leaving the MCAP recording it wrote.
 """
 
 from __future__ import annotations

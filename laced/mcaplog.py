@@ -214,16 +214,25 @@ def source_restarts(frames: list[LoggedFrame]) -> list[bool]:
     return out
 
 
+def source_runs(frames: list[LoggedFrame]) -> list[int]:
+    """Per frame: how many times its source had restarted (`source_restarts`) up to it; an id
+    is one person within one run of its source."""
+    count: dict[str, int] = {}
+    out = []
+    for f, restarted in zip(frames, source_restarts(frames)):
+        out.append(count.get(f.source, 0) + restarted)
+        count[f.source] = out[-1]
+    return out
+
+
 def frames_to_tracks(frames: list[LoggedFrame], sources: tuple[str, ...] = ()) -> tuple[Tracks, list[tuple[str, str, int]]]:
     """Raw samples of all persons: Tracks with integer person numbers, and the (source, id, run)
-    of each number; run counts the source's restarts before (`source_restarts`), so an id after
-    a restart is another person, as the daemon takes it, not the old timeline interleaved. The
+    of each number; run is the frame's `source_runs`, so an id after a restart is another
+    person, as the daemon takes it, not the old timeline interleaved. The
     entries of an id listed twice in one frame are left out, as the daemon's buffers leave them."""
     keys: dict[tuple[str, str, int], int] = {}
-    run: dict[str, int] = {}
     t, person, xy = [], [], []
-    for f, restarted in zip(frames, source_restarts(frames)):
-        r = run[f.source] = run.get(f.source, 0) + restarted
+    for f, r in zip(frames, source_runs(frames)):
         persons = f.frame.persons
         for i in listed_once([p.id for p in persons])[0].values():
             p = persons[i]

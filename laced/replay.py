@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +27,7 @@ from laced.methods import make_predictors
 from laced.keys import Keys
 from laced.mcaplog import (
     METADATA_NAME, LogContents, LoggedFrame, frames_to_tracks, map_attachment, read_track_frames, recorded_settings,
-    source_restarts,
+    source_restarts, source_runs,
 )
 from laced.messages import MapEvent, PredictionFrame
 from laced.pipeline import FrameOutput, Pipeline
@@ -211,17 +210,16 @@ def replay(
     parts, hist, fut, person, t_now = [], [], [], [], []
     out = ReplayResult(result=None, frames=0, map_version_start=pipeline.map_version)  # type: ignore[arg-type]
     total = len(log_.frames)
-    restarts, run = source_restarts(log_.frames), Counter()
+    runs = source_runs(log_.frames)  # the numbering of frames_to_tracks
     for n, o in enumerate(run_pipeline(log_.frames, pipeline, out.events.extend)):
         out.frames += 1
-        run[o.source] += restarts[n]
         if progress is not None and n % 200 == 0:
             progress(n, total)
         if o.prediction is None:
             continue
         if keep_predictions:
             out.predictions.append(o.message)
-        who = np.array([number[(o.source, pid, run[o.source])] for pid in o.ids], dtype=np.int64)
+        who = np.array([number[(o.source, pid, runs[n])] for pid in o.ids], dtype=np.int64)
         now = np.full(len(who), o.stamp_s)
         future, ok = truth.future(who, now, dt, steps)
         if not ok.any():

@@ -19,7 +19,7 @@ import zenoh
 
 from laced.errors import LacedError
 from laced.notify import Notifier
-from laced.transport import check_config_files, insert, zenoh_message
+from laced.transport import check_config_files, insert, listens_by_default, zenoh_message
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +56,7 @@ def router_config(
     cfg.insert_json5("mode", json.dumps("router"))
     if listen:
         insert(cfg, "listen/endpoints", list(listen), "bad endpoint: --listen")
-    elif _get(cfg, "listen/endpoints") == _get(zenoh.Config(), "listen/endpoints"):
+    elif listens_by_default(cfg):
         cfg.insert_json5("listen/endpoints", json.dumps([DEFAULT_LISTEN]))
     if connect:
         insert(cfg, "connect/endpoints", list(connect), "bad endpoint: --connect")

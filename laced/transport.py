@@ -76,7 +76,7 @@ def zenoh_config(z: ZenohSettings, default_listen: bool = True) -> zenoh.Config:
         cfg = zenoh.Config()
     mode = z.mode or (None if z.config_file else "peer")
     listen = z.listen
-    if listen is None and (not z.config_file or _listens_by_default(cfg)):
+    if listen is None and (not z.config_file or listens_by_default(cfg)):
         # Zenoh's own default is every interface; laced listens on loopback unless told otherwise.
         effective = mode or json.loads(cfg.get_json("mode")) or "peer"
         listen = [DEFAULT_LISTEN] if default_listen and effective != "client" else []
@@ -98,7 +98,7 @@ def insert(cfg: zenoh.Config, key: str, value: Any, what: str) -> None:
         raise LacedError(f"{what} {value}: {reason}") from None
 
 
-def _listens_by_default(cfg: zenoh.Config) -> bool:
+def listens_by_default(cfg: zenoh.Config) -> bool:
     """True when a config file leaves the listen endpoints at Zenoh's defaults."""
     return cfg.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints")
 
