@@ -36,6 +36,8 @@ from laced.messages import TrackFrame
 log = logging.getLogger(__name__)
 
 # What each reason means (frame-level; the buffers' person-level reasons are prefixed person_).
+IDLE_CHECK_S = 1.0  # how often the daemon (and replay, by log time) looks for silent sources
+
 REASONS = {
     "bad_key": "the key under tracks/ is not one plain key chunk (no '/', spaces, non-ASCII, 1-64 characters)",
     "payload_too_large": "payload larger than limits.max_payload_bytes",

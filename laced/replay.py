@@ -10,6 +10,7 @@ interpolated at t + k dt within the same continuous track), with the metrics of 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ from laced import mapfile
 from laced.config import Config, with_overrides
 from laced.errors import DataError
 from laced.evaluation import EvalConfig, EvalResult, evaluate, method_result, score_prediction
+from laced.intake import IDLE_CHECK_S
 from laced.methods import make_predictors
 from laced.keys import Keys
 from laced.mcaplog import (
@@ -159,8 +161,20 @@ def config_for(log_: ReplayLog, base: Config | None = None, overrides: dict[str,
 
 
 def run_pipeline(frames: Sequence[LoggedFrame], pipeline: Pipeline, on_events: Callable[[list[MapEvent]], None] | None = None) -> Iterator[FrameOutput]:
-    """Every logged frame through the pipeline, in log order, as the daemon's worker does."""
+    """Every logged frame through the pipeline, in log order, as the daemon's worker does. Like
+    the daemon, it forgets the sources silent for ``limits.source_idle_s``, by the times the
+    frames were logged: a long log holds more sources over time than ``limits.max_sources``."""
+    idle_ns, check_ns = int(pipeline.config.limits.source_idle_s * 1e9), int(IDLE_CHECK_S * 1e9)
+    last_seen: dict[str, int] = {}
+    next_check = -math.inf
     for f, restarted in zip(frames, source_restarts(frames)):
+        now = f.log_time_ns
+        if now >= next_check:
+            for source in [s for s, seen in last_seen.items() if now - seen > idle_ns]:
+                del last_seen[source]
+                pipeline.forget_source(source)
+            next_check = now + check_ns
+        last_seen[f.source] = now
         if restarted:  # as the daemon does, before the frame
             pipeline.forget_source(f.source)
         out = pipeline.process(f.source, f.frame, f.sequence)

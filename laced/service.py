@@ -38,7 +38,7 @@ import numpy as np
 from laced import foxglove, mapfile, transport
 from laced.config import Config
 from laced.errors import LacedError, MapFileError
-from laced.intake import Intake, Rejection, RejectionLog
+from laced.intake import IDLE_CHECK_S, Intake, Rejection, RejectionLog
 from laced.keys import Keys
 from laced.mcaplog import (
     MAP_EVENT_SCHEMA, PREDICTION_SCHEMA, SCENE_SCHEMA, TRACK_SCHEMA, map_events_topic, scene_topic,
@@ -62,7 +62,6 @@ STOP_TIMEOUT_S = 1.5  # of the 2 s a service manager waits after SIGTERM
 _QUERY_SLOTS = 64  # inbox room kept for queries beyond limits.queue_frames
 WAKE_S = 0.2  # the worker's longest sleep on an empty inbox (shorter under a short watchdog)
 STATUS_INTERVAL_S = 2.0  # STATUS= to systemd
-IDLE_CHECK_S = 1.0  # how often silent sources are looked for
 CLIENT_CONNECT_S = 60.0  # a client waits this long at start for its router to come up
 STARTUP_EXTEND_S = 60.0  # asked of systemd before each slow start step (map load, connect)
 

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import jsonschema
+import msgspec
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -201,3 +202,33 @@ def test_a_tracker_restarted_in_the_log_gives_new_persons_to_scoring_and_eval():
     assert seg.n_segments == 2
     for a, b, v in zip(seg.start[:-1], seg.start[1:], ([1.0, 0.0], [0.0, 1.0])):
         np.testing.assert_allclose(np.diff(seg.xy[a:b], axis=0), np.broadcast_to(v, (b - a - 1, 2)), atol=1e-6)
+
+
+def test_replay_forgets_silent_sources_as_the_daemon_does():
+    # 70 trackers over a 6-minute log, each on for 30 s and then gone for good: the daemon never
+    # holds more than 18 (it forgets a source silent for limits.source_idle_s), so its log
+    # holds more than limits.max_sources (64) over time. Replay stopped at the 65th. Forgetting
+    # changes no prediction: the persons of a silent source had timed out anyway.
+    from laced import mapfile
+    from laced.config import Config, with_overrides
+    from laced.mcaplog import LoggedFrame
+    from laced.messages import PersonObservation, TrackFrame
+    from laced.replay import replay
+    from laced.resources import default_map
+
+    t0, logged = 1.351e9, []
+    for src in range(70):
+        for k in range(30):
+            t = t0 + 5.0 * src + k
+            frame = TrackFrame(stamp_s=t, persons=[PersonObservation(id=1, x_m=-25.0 + 0.8 * k, y_m=2.5)])
+            logged.append(LoggedFrame(f"cam{src}", len(logged), int(t * 1e9), frame))
+    logged.sort(key=lambda f: f.log_time_ns)
+    maps = {"lace": mapfile.load(default_map())}
+
+    def published(config):
+        out = replay(ReplayLog([], logged, LogContents({}, {})), maps, config, learn=False, keep_predictions=True)
+        return [msgspec.json.encode(p) for p in out.predictions]
+
+    forgetting = published(Config())
+    assert len(forgetting) == 70 * (30 - 1)  # every frame from each source's second on  # every frame from the third of each source on
+    assert forgetting == published(with_overrides(Config(), {"limits.max_sources": 100}))
