@@ -103,7 +103,9 @@ class SnapshotSettings(Section):
 
 class RecordSettings(Section):
     dir: Annotated[Union[str, None], _f("write MCAP recordings into this folder; unset: no recording")] = None
-    rotate_bytes: Annotated[int, _f("start a new file after this many bytes", ge=65_536)] = 256 * 1024 * 1024
+    rotate_bytes: Annotated[int, _f(
+        "start a new file after this many bytes of messages (the maps each file begins with come on top)",
+        ge=65_536)] = 256 * 1024 * 1024
     rotate_s: Annotated[float, _f("start a new file after this many seconds", gt=0)] = 3600.0
     keep_bytes: Annotated[int, _f(
         "before each new file, the oldest recordings (laced-*.mcap) in dir, earlier runs' too, are deleted "

@@ -5,8 +5,8 @@ A log holds JSON messages (message encoding ``json``) whose schemas are the JSON
 ``{prefix}/{site}/tracks/{source}``, the Zenoh key they came in on), predictions likewise,
 map events on ``{prefix}/{site}/map/events`` and optionally a ``foxglove.SceneUpdate`` channel.
 Track messages carry the daemon's frame number in ``sequence`` (it seeds that frame's sampler).
-A file may carry the settings it was recorded with (metadata ``laced``) and the maps served at
-its start (attachments ``map.<kind>``: ``map.lace``, ``map.cliff``).
+A file may carry the settings it was recorded with (metadata ``laced``) and the maps served when
+it began (attachments ``map.<kind>``: ``map.lace``, ``map.cliff``).
 """
 
 from __future__ import annotations

@@ -6,6 +6,13 @@ happen on the recorder's thread. A full queue drops the message and counts it. E
 ``flush_interval_s`` the open chunk is closed and written, so a killed daemon loses at most
 that much; a file cut short that way is still read up to its last complete chunk.
 
+Every file carries the maps served when it starts (attachments ``map.<kind>``), so that each
+one replays on its own once ``keep_bytes`` has deleted the older ones. The maps change as the
+worker refines them and only the worker may read them, so a new file is the owner's move: the
+recorder raises ``file_wanted`` (the file is full or old, or a failed one may be retried) and
+keeps writing until the owner calls ``new_file`` with the maps as they are at that point of
+the message stream.
+
 Recording must never stop serving: a write error (disk full, folder read-only or gone) ends
 the file where it is (readable up to its last complete chunk), is counted in ``errors`` and
 logged, and messages are dropped (counted) until a new file can be opened, tried every
@@ -41,6 +48,11 @@ class _Item:
     metadata: dict[str, str] | None
 
 
+@dataclass(frozen=True)
+class _NewFile:
+    maps: dict[str, bytes]
+
+
 _STOP = object()
 RECORDING_PREFIX = "laced-"  # then the UTC time of the file's start, the instance and its index
 
@@ -49,8 +61,8 @@ class Recorder:
     """Writes MCAP files ``laced-<UTC time>-<instance>-<n>.mcap`` into ``settings.dir``.
 
     header: metadata written into every file (``laced`` record: config, instance, ...);
-    start_maps: map file bytes by kind, attached to the first file (``map.<kind>``), so the log
-    replays on its own.
+    start_maps: map file bytes by kind, attached to the first file (``map.<kind>``); later files
+    get the maps given to `new_file`.
     """
 
     def __init__(self, settings: RecordSettings, instance: str, header: dict[str, str],
@@ -73,8 +85,14 @@ class Recorder:
         self._fh: BinaryIO | None = None
         self._writer: LogWriter | None = None
         self._opened_at = 0.0
+        self._maps_bytes = 0
         self._retry_at = 0.0
         self._failing = False
+        # Set by this thread, cleared by new_file; under the lock, so that one request gets
+        # one new file.
+        self.file_wanted = False
+        self._new_file_pending = False
+        self._want_lock = threading.Lock()
 
     @property
     def current_file(self) -> str | None:
@@ -88,9 +106,27 @@ class Recorder:
     def start(self) -> "Recorder":
         # The first file is opened here, so it exists once start returns; a folder that cannot
         # be written is counted and retried like any later failure, and serving goes on.
-        self._try_open()
+        self._try_open(self._start_maps)
+        self._start_maps = {}
         self._thread.start()
         return self
+
+    def new_file(self, maps: dict[str, bytes]) -> None:
+        """Answer ``file_wanted``: the messages put from now on go into a new file, which
+        carries ``maps`` (file bytes by kind). Never blocks; with the queue full the request
+        stands and is answered at a later call."""
+        with self._want_lock:
+            try:
+                self._queue.put_nowait(_NewFile(maps))
+            except queue.Full:
+                return
+            self.file_wanted = False
+            self._new_file_pending = True
+
+    def _want_file(self) -> None:
+        with self._want_lock:
+            if not self._new_file_pending:
+                self.file_wanted = True
 
     def put(self, topic: str, schema: str, payload: Any, log_time_ns: int | None = None, sequence: int = 0,
             metadata: dict[str, str] | None = None) -> None:
@@ -136,19 +172,33 @@ class Recorder:
         next_flush = time.monotonic() + s.flush_interval_s
         try:
             while True:
-                wake = next_flush if self._writer is not None else self._retry_at
+                if self._writer is not None:
+                    timeout = max(0.0, next_flush - time.monotonic())
+                elif self.file_wanted or self._new_file_pending:
+                    timeout = None  # nothing to do until the owner answers
+                else:
+                    timeout = max(0.0, self._retry_at - time.monotonic())
                 try:
-                    item = self._queue.get(timeout=max(0.0, wake - time.monotonic()))
+                    item = self._queue.get(timeout=timeout)
                 except queue.Empty:
                     item = None
                 if item is _STOP:
                     break
                 now = time.monotonic()
+                if isinstance(item, _NewFile):
+                    self._new_file_pending = False
+                    try:
+                        self._finish_file()
+                    except Exception as exc:
+                        self._fail(exc)
+                    if now >= self._retry_at and self._try_open(item.maps):
+                        next_flush = now + s.flush_interval_s
+                    continue
                 if self._writer is None:
                     if item is not None:
                         self.dropped += 1
-                    if now >= self._retry_at and self._try_open():
-                        next_flush = now + s.flush_interval_s
+                    if now >= self._retry_at:
+                        self._want_file()
                     continue
                 try:
                     if item is not None:
@@ -156,9 +206,9 @@ class Recorder:
                     if now >= next_flush:
                         self._writer.flush()
                         next_flush = now + s.flush_interval_s
-                        if self._fh.tell() >= s.rotate_bytes or time.time() - self._opened_at >= s.rotate_s:
-                            self._finish_file()
-                            self._try_open()
+                        full = self._fh.tell() - self._maps_bytes >= s.rotate_bytes
+                        if full or time.time() - self._opened_at >= s.rotate_s:
+                            self._want_file()
                 except Exception as exc:  # the recorder must never take the daemon down
                     self._fail(exc)
         finally:
@@ -175,7 +225,7 @@ class Recorder:
         self._writer.write(item.topic, item.schema, bytes(data), item.log_time_ns, item.sequence, metadata=item.metadata)
         self.written += 1
 
-    def _try_open(self) -> bool:
+    def _try_open(self, maps: dict[str, bytes]) -> bool:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         path = self.dir / f"{RECORDING_PREFIX}{stamp}-{self.instance}-{len(self.files):03d}.mcap"
         try:
@@ -184,18 +234,17 @@ class Recorder:
             self._fh = open(path, "xb")
             self._writer = LogWriter(self._fh, self.settings.chunk_bytes)
             self._writer.metadata(METADATA_NAME, {**self.header, "file_index": str(len(self.files))})
-            for kind, data in self._start_maps.items():
+            for kind, data in maps.items():
                 self._writer.attach(map_attachment(kind), data, time.time_ns())
             self._writer.flush()
         except Exception as exc:
             opened = self._fh is not None
             self._fail(exc)
             if opened:
-                path.unlink(missing_ok=True)  # not even a header: nothing to keep
+                path.unlink(missing_ok=True)  # not even its header and maps: nothing to keep
             return False
-        # The start maps go into the first file that gets written, so the log replays on its own.
-        self._start_maps = {}
         self._opened_at = time.time()
+        self._maps_bytes = self._fh.tell()  # the header and maps: not counted for rotate_bytes
         self.files.append(path)
         if self._failing:
             log.warning("recording resumed: %s (after %d write errors)", path, self.errors)

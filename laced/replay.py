@@ -116,7 +116,7 @@ class ReplayLog:
         return recorded_settings(self.contents)
 
     def start_maps(self) -> dict[str, Any]:
-        """The maps the daemon served at its start, by kind (empty if the log has none)."""
+        """The maps served when the first file began, by kind (empty if it carries none)."""
         maps = {}
         for name, data in self.contents.attachments.items():
             if name.startswith(MAP_PREFIX):
@@ -129,9 +129,10 @@ class ReplayLog:
             if index > 0:
                 # Silently, a later file alone replayed on the bundled map (maybe of another dt).
                 served = f" ({header['map_source']})" if header.get("map_source") else ""
-                log.warning("%s is file %d of its recording: the maps the daemon served%s are attached to file 0, "
-                            "so this replay's predictions are not the ones it published (give the files from "
-                            "the first, or the map with --map)", self.paths[0], index, served)
+                log.warning("%s is file %d of its recording and carries no map (older laced versions attached "
+                            "the maps served%s to file 0 only), so this replay's predictions are not the ones it "
+                            "published (give the files from the first, or the map with --map)",
+                            self.paths[0], index, served)
         return maps
 
 

@@ -192,6 +192,7 @@ class Service:
         self._entities: list[Any] = []
         self._token = None
         self._publishers: dict[str, Any] = {}
+        self._map_bytes: dict[str, tuple[int, bytes]] = {}  # kind -> (version, file bytes)
         self._next_scene: dict[str, float] = {}  # data time of the next scene per source
         self._started = time.monotonic()
         self._stopped = False
@@ -222,9 +223,7 @@ class Service:
                 "map_source": self.map_source,
                 "started_unix_s": repr(time.time()),
             }
-            # Every map served, not only the LaCE one: the method may use another (cliff).
-            start_maps = {kind: mapfile.to_bytes(m) for kind, m in self.maps.items()}
-            self.recorder = Recorder(cfg.record, self.instance, header, start_maps).start()
+            self.recorder = Recorder(cfg.record, self.instance, header, self._map_files()).start()
         try:
             client = transport.zenoh_mode(cfg.zenoh) == "client"
             if client:
@@ -381,6 +380,8 @@ class Service:
                 if now >= self._next_snapshot:
                     self._snapshot()
                     self._next_snapshot = time.monotonic() + self.config.snapshot.interval_s
+                if self.recorder is not None and self.recorder.file_wanted:
+                    self.recorder.new_file(self._map_files())
                 if now >= next_idle:
                     self._forget_idle_sources()
                     next_idle = now + IDLE_CHECK_S
@@ -490,12 +491,27 @@ class Service:
             return
         if busy:
             self._snapshot_thread.join()
-        data, version = mapfile.to_bytes(model), int(model.version_)
+        data, version = self._map_file("lace"), int(model.version_)
         self._snapshot_thread = threading.Thread(target=self._write_snapshot, args=(data, Path(state), version),
                                                  name="laced-snapshot", daemon=True)
         self._snapshot_thread.start()
         if final:
             self._snapshot_thread.join()
+
+    def _map_file(self, kind: str) -> bytes:
+        """The file bytes of the served map ``kind`` as it is now (worker only, or before it
+        starts). Kept until the map's version moves on: a map that does not learn is written
+        once, and a snapshot, a new recording file and a map query in between share the bytes."""
+        model = self.maps[kind]
+        version = int(getattr(model, "version_", 0))
+        cached = self._map_bytes.get(kind)
+        if cached is None or cached[0] != version:
+            cached = self._map_bytes[kind] = (version, mapfile.to_bytes(model))
+        return cached[1]
+
+    def _map_files(self) -> dict[str, bytes]:
+        """Every served map, not only the LaCE one: the method may use another (cliff)."""
+        return {kind: self._map_file(kind) for kind in self.maps}
 
     def _write_snapshot(self, data: bytes, state: Path, version: int) -> None:
         _name_native_thread("laced-snapshot")
@@ -593,7 +609,7 @@ class Service:
         key = self.keys.status if item.kind == "status" else self.keys.map
         try:
             if item.kind == "map" and params.get("format") == "lace":
-                q.reply(key, mapfile.to_bytes(self.model), encoding=transport.OCTET)
+                q.reply(key, self._map_file(self.model.kind), encoding=transport.OCTET)
             else:
                 obj = self.status() if item.kind == "status" else self.map_summary()
                 data, enc = transport.encode(obj, params.get("encoding") == "msgpack" or transport.is_msgpack(q.encoding))

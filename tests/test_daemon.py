@@ -244,3 +244,49 @@ def test_a_recording_replays_on_its_own_whatever_maps_the_daemon_served(tmp_path
         assert {e["lifetime"]["sec"] for s in scenes for e in s["entities"]} == {8}
     finally:
         d.close()
+
+
+def _later_files_fed(tmp_path, *args):
+    """A daemon recording into files of 2 s, fed 30 s of walkers over 6 s; the files and what
+    each one published (its prediction messages as recorded)."""
+    d = Daemon(tmp_path, *args, *SETTINGS, "--set", "record.rotate_s=2")
+    try:
+        got, sub, _ = drive(d, {"cam": (walker_frames(seed=5, n_persons=8, duration_s=30), "application/json")}, pause_s=0.02)
+        assert wait_until(lambda: d.status().predictions_out == len(got["cam"]) > 100)
+        sub.undeclare()
+        assert d.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        d.close()
+    files = d.recordings()
+    assert len(files) >= 3, files
+    published = [[m.data for m in read_log(f) if m.schema == "laced.PredictionFrame"] for f in files]
+    return files, published
+
+
+def test_every_recorded_file_replays_on_its_own_with_the_maps_it_began_with(tmp_path):
+    # record.keep_bytes deletes a long run's oldest files, the first one with them, and only that
+    # one carried the map: every later file was replayed on the bundled map (with a warning).
+    files, published = _later_files_fed(tmp_path, "--no-learn")
+    for f, sent in zip(files[1:], published[1:]):
+        log_ = ReplayLog.read([f])
+        maps = log_.start_maps()
+        assert sorted(maps) == ["lace"]
+        out = replay(log_, maps, config_for(log_), learn=False, keep_predictions=True)
+        mine = {p.stamp_s: msgspec.json.encode(p) for p in out.predictions}
+        # Once the persons' observed window (obs_steps dt = 3 s) lies inside the file, its
+        # predictions are the published ones, byte for byte.
+        start = min(lf.frame.stamp_s for lf in log_.frames)
+        late = [data for data in sent if msgspec.json.decode(data)["stamp_s"] >= start + 4.0]
+        assert late and [mine[msgspec.json.decode(data)["stamp_s"]] for data in late] == late
+
+
+def test_a_learning_daemon_s_files_carry_the_map_as_it_was_when_each_began(tmp_path):
+    files, published = _later_files_fed(tmp_path, "--learn", "--set", "learn.batch_observations=20")
+    versions = []
+    for f, sent in zip(files, published):
+        log_ = ReplayLog.read([f])
+        (m,) = log_.start_maps().values()
+        if sent:  # the map the first prediction of the file came from is the attached one
+            assert msgspec.json.decode(sent[0])["map_version"] == m.version_, f
+        versions.append(m.version_)
+    assert versions[-1] > versions[0] and versions == sorted(versions)

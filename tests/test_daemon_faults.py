@@ -281,8 +281,14 @@ def test_recording_folder_full_stops_recording_with_a_counted_error_and_serving_
         serving_on(d, later(frames[200:300], frames[199].stamp_s))
         assert d.status().recorder_errors > status.recorder_errors  # it keeps trying, and counting
         # what was recorded before the disk filled is readable (seen inside the daemon's namespace)
-        files = sorted(seen_by(d.proc.pid, rec).glob("*.mcap"))
-        assert len(files) == 1 and ReplayLog.read(files).frames
+        # (a retry's file is there while it is tried, and removed when even its map did not fit)
+        files = []
+
+        def one_file() -> bool:
+            files[:] = sorted(seen_by(d.proc.pid, rec).glob("*.mcap"))
+            return len(files) == 1
+
+        assert wait_until(one_file, 5) and ReplayLog.read(files).frames
         assert "recording stopped: OSError: [Errno 28] No space left on device" in d.log_text()
         assert d.terminate(signal.SIGTERM)[0] == 0
         assert "Traceback" not in d.log_text()

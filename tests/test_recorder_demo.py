@@ -16,25 +16,56 @@ from laced.resources import sample_log
 runner = CliRunner()
 
 
-def test_recorder_rotates_by_size_and_every_file_reads_back(tmp_path):
+def record_frames(rec: Recorder, frames, maps=lambda n: {}, every: int = 50) -> list[int]:
+    """Put the frames as the daemon's worker does, answering the recorder's file_wanted with
+    maps(n) for its n-th new file; every ``every`` frames, a pause lets it flush. Returns the
+    frame number each new file was asked at."""
+    asked = []
+    for i, f in enumerate(frames):
+        if rec.file_wanted:
+            asked.append(i)
+            rec.new_file(maps(len(asked)))
+        rec.put("laced/default/tracks/cam", "laced.TrackFrame", f, sequence=i, metadata={"source": "cam"})
+        if i % every == 0:
+            time.sleep(0.1)
+    return asked
+
+
+def test_recorder_rotates_by_size_and_every_file_reads_back_with_the_maps_given_for_it(tmp_path):
     settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.05)
     rec = Recorder(settings, "test", {"config": "{}"}, start_maps={"lace": b"map bytes"}).start()
     frames = [TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id=str(j), x_m=j * 1.5 + i, y_m=-j * 0.7) for j in range(40)])
               for i in range(400)]
-    for i, f in enumerate(frames):
-        rec.put("laced/default/tracks/cam", "laced.TrackFrame", f, sequence=i, metadata={"source": "cam"})
-        if i % 50 == 0:
-            time.sleep(0.1)  # let the writer flush and rotate
+    asked = record_frames(rec, frames, maps=lambda n: {"lace": f"map {n}".encode()})
     rec.close(5.0)
     assert rec.dropped == 0 and rec.written == len(frames)
-    assert len(rec.files) >= 2
+    assert len(rec.files) == len(asked) + 1 >= 2
     got = []
     for i, path in enumerate(rec.files):
         contents = LogContents({}, {})
-        got += [lf.frame for lf in read_track_frames(path, contents)]
+        frames_here = [lf.frame for lf in read_track_frames(path, contents)]
         assert not contents.truncated and contents.metadata["laced"]["file_index"] == str(i)
-        assert ("map.lace" in contents.attachments) == (i == 0)
+        assert contents.attachments == {"map.lace": b"map bytes" if i == 0 else f"map {i}".encode()}
+        # a new file begins exactly where the owner handed over its maps
+        assert frames_here[0] == frames[0 if i == 0 else asked[i - 1]]
+        got += frames_here
     assert got == frames
+
+
+def test_the_maps_a_file_begins_with_do_not_count_for_rotate_bytes(tmp_path):
+    # A map larger than rotate_bytes (7 MB for the bundled one) made every file ask for the
+    # next one at its first flush, each carrying the map again.
+    settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.02)
+    big = np.random.default_rng(0).bytes(300_000)
+    rec = Recorder(settings, "test", {"config": "{}"}, start_maps={"lace": big}).start()
+    frame = TrackFrame(stamp_s=1e9, persons=[PersonObservation(id="1", x_m=1.0, y_m=2.0)])
+    for i in range(20):  # about 2 kB of messages
+        rec.put("laced/default/tracks/cam", "laced.TrackFrame", frame, sequence=i)
+        time.sleep(0.01)
+    time.sleep(0.1)
+    assert not rec.file_wanted
+    rec.close(5.0)
+    assert len(rec.files) == 1 and rec.written == 20
 
 
 def test_old_recordings_are_deleted_beyond_keep_bytes(tmp_path, caplog):
@@ -51,10 +82,7 @@ def test_old_recordings_are_deleted_beyond_keep_bytes(tmp_path, caplog):
     rec = Recorder(settings, "test", {"config": "{}"}).start()
     assert [p.exists() for p in old] == [False, False, True]  # 300 kB: the oldest go first
     frame = TrackFrame(stamp_s=1e9, persons=[PersonObservation(id=str(j), x_m=j * 1.5, y_m=-j * 0.7) for j in range(120)])
-    for i in range(600):
-        rec.put("laced/default/tracks/cam", "laced.TrackFrame", frame, sequence=i)
-        if i % 50 == 0:
-            time.sleep(0.1)  # let the writer flush and rotate
+    record_frames(rec, [frame] * 600)
     rec.close(5.0)
     assert len(rec.files) >= 4 and other.read_text() == "kept"
     left = sorted(tmp_path.glob("laced-*.mcap"))
@@ -91,11 +119,9 @@ def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_m
     for run in ("a", "b"):
         header = {"instance": run, "started_unix_s": "1.5e9", "map_source": f"snapshot of run {run}"}
         rec = Recorder(settings, run, header, start_maps={"lace": b"map"}).start()
-        for i in range(120):
-            frame = TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id=str(j), x_m=x, y_m=y) for j, (x, y) in enumerate(rng.uniform(-50, 50, (60, 2)).tolist())])
-            rec.put("laced/default/tracks/cam", "laced.TrackFrame", frame, sequence=i, metadata={"source": "cam"})
-            if i % 20 == 0:
-                time.sleep(0.05)  # let the writer rotate
+        frames = [TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id=str(j), x_m=x, y_m=y) for j, (x, y) in enumerate(rng.uniform(-50, 50, (60, 2)).tolist())])
+                  for i in range(120)]
+        record_frames(rec, frames, every=20)  # later files get no maps, as older laced versions wrote them
         rec.close(5.0)
         assert len(rec.files) >= 3
         runs.append(rec.files)
@@ -108,7 +134,7 @@ def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_m
     later = ReplayLog.read(a[1:])
     with caplog.at_level("WARNING", logger="laced.replay"):
         assert later.start_maps() == {}  # replayed on the bundled map, silently, before
-    assert "-001.mcap is file 1 of its recording: the maps the daemon served (snapshot of run a) are attached to file 0" in caplog.text
+    assert "-001.mcap is file 1 of its recording and carries no map (older laced versions attached the maps served (snapshot of run a) to file 0 only)" in caplog.text
 
 
 def test_demo_scores_the_single_output_as_replay_does():
