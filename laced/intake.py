@@ -35,9 +35,9 @@ from laced.messages import TrackFrame
 
 log = logging.getLogger(__name__)
 
-# What each reason means (frame-level; the buffers' person-level reasons are prefixed person_).
 IDLE_CHECK_S = 1.0  # how often the daemon (and replay, by log time) looks for silent sources
 
+# What each reason means (frame-level; the buffers' person-level reasons are prefixed person_).
 REASONS = {
     "bad_key": "the key under tracks/ is not one plain key chunk (no '/', spaces, non-ASCII, 1-64 characters)",
     "payload_too_large": "payload larger than limits.max_payload_bytes",
@@ -52,6 +52,7 @@ REASONS = {
     "non_finite": "NaN or an infinite number",
     "out_of_range": "a number or string outside its range (coordinates beyond 1e6 m, stamp <= 0, ...)",
     "too_many_persons": "more persons in one frame than limits.max_persons_per_frame",
+    "wrong_frame": "a frame_id other than the maps' frame (setting frame_id)",
     "stamp_too_old": "stamped before limits.min_stamp_s, or more than limits.max_stamp_age_s behind this host's clock",
     "stamp_in_future": "stamped more than limits.max_stamp_ahead_s ahead of this host's clock",
     "out_of_order": "stamped at or before the previous accepted frame of its source (for limits.restart_after_s at most: then it starts over)",
@@ -110,9 +111,10 @@ class Intake:
     (rates, idleness). Not thread-safe: the worker owns it.
     """
 
-    def __init__(self, keys: Keys, limits: Limits) -> None:
+    def __init__(self, keys: Keys, limits: Limits, frame_id: str = "map") -> None:
         self.keys = keys
         self.limits = limits
+        self.frame_id = frame_id
         self._sources: dict[str, _Source] = {}
         self._decoders = {
             transport.JSON: msgspec.json.Decoder(TrackFrame),
@@ -154,6 +156,8 @@ class Intake:
             return _classify_invalid(str(exc), payload, kind)
         except msgspec.DecodeError as exc:
             return _classify_malformed(str(exc), payload, kind)
+        if frame.frame_id != self.frame_id:
+            return Rejection("wrong_frame", "$.frame_id", f"{frame.frame_id!r}, not the maps' frame {self.frame_id!r} (setting frame_id)")
         if len(frame.persons) > lim.max_persons_per_frame:
             return Rejection("too_many_persons", "$.persons",
                              f"{len(frame.persons)} persons > limits.max_persons_per_frame {lim.max_persons_per_frame}")

@@ -170,7 +170,7 @@ class Service:
         self._stop = threading.Event()
         self._lock = threading.Lock()  # guards the counters the Zenoh threads touch
         self._in = Counter()  # frames_in, frames_dropped, queries_dropped
-        self.intake = Intake(self.keys, config.limits)
+        self.intake = Intake(self.keys, config.limits, config.frame_id)
         self.rejections = RejectionLog(config.limits.log_interval_s)
         self.counts: Counter = Counter()
         self.latency_ms: deque = deque(maxlen=2048)

@@ -63,6 +63,8 @@ def hostile(stamp: float, base: str):
          "payload_too_large", "payload"),
         (f"{base}/cam", j({"stamp_s": stamp, "persons": [person(pid=i) for i in range(60)]}), JSON,
          "too_many_persons", "$.persons"),
+        # positions in a tracker's odom frame, taken as map positions, would be learned from
+        (f"{base}/cam", j({"stamp_s": stamp, "frame_id": "odom", "persons": [person()]}), JSON, "wrong_frame", "$.frame_id"),
         (f"{base}/cam", j({"stamp_s": stamp - 5.0, "persons": [person()]}), JSON, "out_of_order", "$.stamp_s"),
         (f"{base}/cam", j({"stamp_s": time.time() + 1e6, "persons": [person()]}), JSON, "stamp_in_future", "$.stamp_s"),
         (f"{base}/cam", j({"stamp_s": 1000.0, "persons": [person()]}), JSON, "stamp_too_old", "$.stamp_s"),
