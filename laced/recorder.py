@@ -88,8 +88,8 @@ class Recorder:
         self._maps_bytes = 0
         self._retry_at = 0.0
         self._failing = False
-        # Set by this thread, cleared by new_file; under the lock, so that one request gets
-        # one new file.
+        # Set by this thread, cleared by new_file; both marks change under the lock, so that
+        # one request gets one new file and a file is asked for again once it is open.
         self.file_wanted = False
         self._new_file_pending = False
         self._want_lock = threading.Lock()
@@ -116,12 +116,13 @@ class Recorder:
         carries ``maps`` (file bytes by kind). Never blocks; with the queue full the request
         stands and is answered at a later call."""
         with self._want_lock:
+            # Pending before the request is in the queue: the thread may take it (and clear
+            # the mark) before put_nowait returns here.
+            self.file_wanted, self._new_file_pending = False, True
             try:
                 self._queue.put_nowait(_NewFile(maps))
             except queue.Full:
-                return
-            self.file_wanted = False
-            self._new_file_pending = True
+                self.file_wanted, self._new_file_pending = True, False
 
     def _want_file(self) -> None:
         with self._want_lock:
@@ -186,7 +187,8 @@ class Recorder:
                     break
                 now = time.monotonic()
                 if isinstance(item, _NewFile):
-                    self._new_file_pending = False
+                    with self._want_lock:
+                        self._new_file_pending = False
                     try:
                         self._finish_file()
                     except Exception as exc:

@@ -1,4 +1,5 @@
 import logging
+import queue
 import time
 
 import msgspec
@@ -66,6 +67,32 @@ def test_the_maps_a_file_begins_with_do_not_count_for_rotate_bytes(tmp_path):
     assert not rec.file_wanted
     rec.close(5.0)
     assert len(rec.files) == 1 and rec.written == 20
+
+
+class _HandOverFirst(queue.Queue):
+    """A real queue whose put_nowait gives the consumer its turn right after the item is in:
+    the thread switch that can come at that moment, every time instead of rarely."""
+
+    def put_nowait(self, item):
+        super().put_nowait(item)
+        time.sleep(0.05)
+
+
+def test_the_recorder_keeps_asking_for_files_when_it_takes_one_before_new_file_returns(tmp_path):
+    # new_file queued the request and then marked it pending: a recorder thread that took the
+    # request in between cleared the mark first, and the mark set afterwards stood for good, so
+    # no file was ever asked for again (one file growing past rotate_bytes, never pruned; or,
+    # after a write error, recording stopped for good).
+    settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.02)
+    rec = Recorder(settings, "test", {"config": "{}"})
+    rec._queue = _HandOverFirst(maxsize=settings.queue_messages)
+    rec.start()
+    rng = np.random.default_rng(0)  # positions that do not compress
+    frames = [TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id=str(j), x_m=x, y_m=y) for j, (x, y) in enumerate(rng.uniform(-50, 50, (60, 2)).tolist())])
+              for i in range(120)]
+    asked = record_frames(rec, frames, every=20)
+    rec.close(5.0)
+    assert rec.written == len(frames) and len(asked) >= 2 and len(rec.files) == len(asked) + 1
 
 
 def test_old_recordings_are_deleted_beyond_keep_bytes(tmp_path, caplog):
