@@ -168,8 +168,11 @@ def run_pipeline(frames: Sequence[LoggedFrame], pipeline: Pipeline, on_events: C
     idle_ns, check_ns = int(pipeline.config.limits.source_idle_s * 1e9), int(IDLE_CHECK_S * 1e9)
     last_seen: dict[str, int] = {}
     next_check = -math.inf
+    # Log times are the recording host's wall clock, which can be stepped back; the daemon's
+    # idleness runs on a monotonic clock, so a step back counts as no time passing.
+    now, logged = 0, frames[0].log_time_ns if len(frames) else 0
     for f, restarted in zip(frames, source_restarts(frames)):
-        now = f.log_time_ns
+        now, logged = now + max(0, f.log_time_ns - logged), f.log_time_ns
         if now >= next_check:
             for source in [s for s, seen in last_seen.items() if now - seen > idle_ns]:
                 del last_seen[source]

@@ -232,3 +232,32 @@ def test_replay_forgets_silent_sources_as_the_daemon_does():
     forgetting = published(Config())
     assert len(forgetting) == 70 * (30 - 1)  # every frame from each source's second on  # every frame from the third of each source on
     assert forgetting == published(with_overrides(Config(), {"limits.max_sources": 100}))
+
+
+def test_replay_forgets_silent_sources_after_the_recording_host_s_clock_stepped_back():
+    # The log times are the recording host's wall clock: stepped back 10 minutes (NTP), the next
+    # idle check came 10 minutes of log time later, and the sources gone since piled up past
+    # limits.max_sources ('more than 64 sources'); the daemon's monotonic clock never went back.
+    from laced import mapfile
+    from laced.config import Config, with_overrides
+    from laced.mcaplog import LoggedFrame
+    from laced.messages import PersonObservation, TrackFrame
+    from laced.replay import replay
+    from laced.resources import default_map
+
+    t0, logged = 1.351e9, []
+    for src in range(80):
+        for k in range(30):
+            t = t0 + 5.0 * src + k
+            frame = TrackFrame(stamp_s=t, persons=[PersonObservation(id=1, x_m=-25.0 + 0.8 * k, y_m=2.5)])
+            logged.append(LoggedFrame(f"cam{src}", 0, int(t * 1e9), frame))
+    logged = [LoggedFrame(f.source, i, f.log_time_ns, f.frame) for i, f in enumerate(sorted(logged, key=lambda f: f.log_time_ns))]
+    stepped = [LoggedFrame(f.source, f.sequence, f.log_time_ns - (600_000_000_000 if f.frame.stamp_s >= t0 + 50 else 0), f.frame)
+               for f in logged]
+    maps = {"lace": mapfile.load(default_map())}
+
+    def published(frames, config):
+        out = replay(ReplayLog([], frames, LogContents({}, {})), maps, config, learn=False, keep_predictions=True)
+        return [msgspec.json.encode(p) for p in out.predictions]
+
+    assert published(stepped, Config()) == published(logged, with_overrides(Config(), {"limits.max_sources": 100}))
