@@ -209,7 +209,11 @@ class Recorder:
                         self._writer.flush()
                         next_flush = now + s.flush_interval_s
                         full = self._fh.tell() - self._maps_bytes >= s.rotate_bytes
-                        if full or time.time() - self._opened_at >= s.rotate_s:
+                        # A file with no message yet is not renewed by age: an idle daemon
+                        # would write a copy of the maps every rotate_s, and keep_bytes would
+                        # delete real recordings for them.
+                        old = self._writer.messages and time.time() - self._opened_at >= s.rotate_s
+                        if full or old:
                             self._want_file()
                 except Exception as exc:  # the recorder must never take the daemon down
                     self._fail(exc)

@@ -95,6 +95,28 @@ def test_the_recorder_keeps_asking_for_files_when_it_takes_one_before_new_file_r
     assert rec.written == len(frames) and len(asked) >= 2 and len(rec.files) == len(asked) + 1
 
 
+def test_a_file_that_holds_no_message_is_not_renewed_by_age(tmp_path):
+    # An idle daemon (trackers off over a weekend) began a new file every rotate_s, each one
+    # holding nothing but the maps (7 MB for the bundled one): 1 GB a week, and keep_bytes then
+    # deleted the real recordings to make room for copies of the map.
+    settings = RecordSettings(dir=str(tmp_path), rotate_s=0.1, chunk_bytes=4096, flush_interval_s=0.02)
+    rec = Recorder(settings, "test", {"config": "{}"}, start_maps={"lace": b"map"}).start()
+
+    def idle(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if rec.file_wanted:
+                rec.new_file({"lace": b"map"})
+            time.sleep(0.01)
+
+    idle(0.6)
+    assert len(rec.files) == 1
+    rec.put("laced/default/tracks/cam", "laced.TrackFrame", TrackFrame(stamp_s=1e9, persons=[]))
+    idle(0.3)  # a file old enough and not empty: the next one begins, and stays while idle
+    rec.close(5.0)
+    assert len(rec.files) == 2 and rec.written == 1
+
+
 def test_old_recordings_are_deleted_beyond_keep_bytes(tmp_path, caplog):
     # A daemon recording for months must not fill its disk (/var/log under the unit): the
     # oldest recordings in the folder go, those of earlier runs too; other files stay.
