@@ -204,60 +204,55 @@ def test_a_tracker_restarted_in_the_log_gives_new_persons_to_scoring_and_eval():
         np.testing.assert_allclose(np.diff(seg.xy[a:b], axis=0), np.broadcast_to(v, (b - a - 1, 2)), atol=1e-6)
 
 
+def _churning_sources(n: int) -> list:
+    """The frames of ``n`` trackers in log order (log times = stamps), one starting every 5 s,
+    each on for 30 s with one walker and then gone for good."""
+    from laced.mcaplog import LoggedFrame
+    from laced.messages import PersonObservation, TrackFrame
+
+    t0, logged = 1.351e9, []
+    for src in range(n):
+        for k in range(30):
+            t = t0 + 5.0 * src + k
+            frame = TrackFrame(stamp_s=t, persons=[PersonObservation(id=1, x_m=-25.0 + 0.8 * k, y_m=2.5)])
+            logged.append((int(t * 1e9), f"cam{src}", frame))
+    logged.sort(key=lambda x: x[0])
+    return [LoggedFrame(source, i, log_ns, frame) for i, (log_ns, source, frame) in enumerate(logged)]
+
+
+def _published(frames, config) -> list[bytes]:
+    """The prediction messages a replay of ``frames`` on the bundled map makes, learning off."""
+    from laced import mapfile
+    from laced.replay import replay
+    from laced.resources import default_map
+
+    maps = {"lace": mapfile.load(default_map())}
+    out = replay(ReplayLog([], frames, LogContents({}, {})), maps, config, learn=False, keep_predictions=True)
+    return [msgspec.json.encode(p) for p in out.predictions]
+
+
 def test_replay_forgets_silent_sources_as_the_daemon_does():
     # 70 trackers over a 6-minute log, each on for 30 s and then gone for good: the daemon never
     # holds more than 18 (it forgets a source silent for limits.source_idle_s), so its log
     # holds more than limits.max_sources (64) over time. Replay stopped at the 65th. Forgetting
     # changes no prediction: the persons of a silent source had timed out anyway.
-    from laced import mapfile
     from laced.config import Config, with_overrides
-    from laced.mcaplog import LoggedFrame
-    from laced.messages import PersonObservation, TrackFrame
-    from laced.replay import replay
-    from laced.resources import default_map
 
-    t0, logged = 1.351e9, []
-    for src in range(70):
-        for k in range(30):
-            t = t0 + 5.0 * src + k
-            frame = TrackFrame(stamp_s=t, persons=[PersonObservation(id=1, x_m=-25.0 + 0.8 * k, y_m=2.5)])
-            logged.append(LoggedFrame(f"cam{src}", len(logged), int(t * 1e9), frame))
-    logged.sort(key=lambda f: f.log_time_ns)
-    maps = {"lace": mapfile.load(default_map())}
-
-    def published(config):
-        out = replay(ReplayLog([], logged, LogContents({}, {})), maps, config, learn=False, keep_predictions=True)
-        return [msgspec.json.encode(p) for p in out.predictions]
-
-    forgetting = published(Config())
-    assert len(forgetting) == 70 * (30 - 1)  # every frame from each source's second on  # every frame from the third of each source on
-    assert forgetting == published(with_overrides(Config(), {"limits.max_sources": 100}))
+    logged = _churning_sources(70)
+    forgetting = _published(logged, Config())
+    assert len(forgetting) == 70 * (30 - 1)  # every frame from each source's second on
+    assert forgetting == _published(logged, with_overrides(Config(), {"limits.max_sources": 100}))
 
 
 def test_replay_forgets_silent_sources_after_the_recording_host_s_clock_stepped_back():
     # The log times are the recording host's wall clock: stepped back 10 minutes (NTP), the next
     # idle check came 10 minutes of log time later, and the sources gone since piled up past
     # limits.max_sources ('more than 64 sources'); the daemon's monotonic clock never went back.
-    from laced import mapfile
     from laced.config import Config, with_overrides
     from laced.mcaplog import LoggedFrame
-    from laced.messages import PersonObservation, TrackFrame
-    from laced.replay import replay
-    from laced.resources import default_map
 
-    t0, logged = 1.351e9, []
-    for src in range(80):
-        for k in range(30):
-            t = t0 + 5.0 * src + k
-            frame = TrackFrame(stamp_s=t, persons=[PersonObservation(id=1, x_m=-25.0 + 0.8 * k, y_m=2.5)])
-            logged.append(LoggedFrame(f"cam{src}", 0, int(t * 1e9), frame))
-    logged = [LoggedFrame(f.source, i, f.log_time_ns, f.frame) for i, f in enumerate(sorted(logged, key=lambda f: f.log_time_ns))]
-    stepped = [LoggedFrame(f.source, f.sequence, f.log_time_ns - (600_000_000_000 if f.frame.stamp_s >= t0 + 50 else 0), f.frame)
+    logged = _churning_sources(80)
+    step_at = logged[0].log_time_ns + 50_000_000_000
+    stepped = [LoggedFrame(f.source, f.sequence, f.log_time_ns - 600_000_000_000 * (f.log_time_ns >= step_at), f.frame)
                for f in logged]
-    maps = {"lace": mapfile.load(default_map())}
-
-    def published(frames, config):
-        out = replay(ReplayLog([], frames, LogContents({}, {})), maps, config, learn=False, keep_predictions=True)
-        return [msgspec.json.encode(p) for p in out.predictions]
-
-    assert published(stepped, Config()) == published(logged, with_overrides(Config(), {"limits.max_sources": 100}))
+    assert _published(stepped, Config()) == _published(logged, with_overrides(Config(), {"limits.max_sources": 100}))
