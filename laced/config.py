@@ -130,7 +130,7 @@ class Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=Tr
     instance: Annotated[Union[str, None], _f("name of this daemon in its liveliness key; unset: host-pid")] = None
     maps: Annotated[list[str], _f("map files to serve, one per kind; empty: the bundled default map")] = []
     frame_id: Annotated[str, _f(
-        "the coordinate frame of the maps: track frames in another frame_id are rejected (wrong_frame), "
+        "the coordinate frame of the maps: track frames in another frame_id (a leading / aside) are rejected (wrong_frame), "
         "since positions in odom or a robot's own frame would be predicted and learned from as map "
         "positions", min_length=1, max_length=128)] = "map"
     log_level: Annotated[Literal["debug", "info", "warning", "error"], _f("logging level")] = "info"

@@ -115,6 +115,8 @@ class Intake:
         self.keys = keys
         self.limits = limits
         self.frame_id = frame_id
+        # tf2 names frames without a leading slash; ROS 1 trackers still send "/map".
+        self._frame = frame_id.lstrip("/")
         self._sources: dict[str, _Source] = {}
         self._decoders = {
             transport.JSON: msgspec.json.Decoder(TrackFrame),
@@ -156,7 +158,7 @@ class Intake:
             return _classify_invalid(str(exc), payload, kind)
         except msgspec.DecodeError as exc:
             return _classify_malformed(str(exc), payload, kind)
-        if frame.frame_id != self.frame_id:
+        if frame.frame_id.lstrip("/") != self._frame:
             return Rejection("wrong_frame", "$.frame_id", f"{frame.frame_id!r}, not the maps' frame {self.frame_id!r} (setting frame_id)")
         if len(frame.persons) > lim.max_persons_per_frame:
             return Rejection("too_many_persons", "$.persons",

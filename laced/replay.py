@@ -139,7 +139,8 @@ class ReplayLog:
 def _check_follows(before: tuple[str | Path, dict[str, str]], after: tuple[str | Path, dict[str, str]]) -> None:
     """Refuse a recorded file that does not continue the one before: of another daemon run
     (replayed with the first run's settings and map, not its own) or of the same run but not
-    later (its frames would go back in time)."""
+    later (its frames would go back in time). Files missing between them are only warned about:
+    a deleted or damaged file leaves the rest worth scoring, but not as the daemon ran."""
     (p0, h0), (p1, h1) = before, after
     run0, run1 = (h0.get("instance"), h0.get("started_unix_s")), (h1.get("instance"), h1.get("started_unix_s"))
     if run0 != run1:
@@ -150,6 +151,10 @@ def _check_follows(before: tuple[str | Path, dict[str, str]], after: tuple[str |
     i0, i1 = int(h0.get("file_index", 0)), int(h1.get("file_index", 0))
     if i1 <= i0:
         raise DataError(f"{p1}: file {i1} of its recording, given after file {i0} ({p0}); give rotated files in order")
+    if i1 > i0 + 1:
+        missing = f"file {i0 + 1}" if i1 == i0 + 2 else f"files {i0 + 1}-{i1 - 1}"
+        log.warning("%s: file %d of its recording follows file %d (%s): %s of the run not given, so the persons "
+                    "walking across the gap and the map's learning there differ from the daemon's", p1, i1, i0, p0, missing)
 
 
 def config_for(log_: ReplayLog, base: Config | None = None, overrides: dict[str, Any] | None = None) -> Config:

@@ -150,3 +150,18 @@ def test_every_reason_is_in_the_deploy_readme():
     text = (Path(__file__).resolve().parents[1] / "deploy" / "README.md").read_text()
     missing = [r for r in [*REASONS, *PERSON_REASONS] if f"| `{r}` |" not in text]
     assert not missing, f"deploy/README.md lacks rows for {missing}"
+
+
+def test_frames_in_another_coordinate_frame_than_the_maps_are_rejected():
+    # Positions in a tracker's odom frame would be predicted, and learned from, as map positions.
+    def in_frame(frame_id: str, stamp: float) -> bytes:
+        return msgspec.json.encode({"stamp_s": stamp, "frame_id": frame_id, "persons": [{"id": 1, "x_m": 1.0, "y_m": 2.0}]})
+
+    intake = Intake(Keys(), Limits())
+    r = admit(intake, in_frame("odom", NOW))
+    assert (r.reason, r.field) == ("wrong_frame", "$.frame_id") and "'odom', not the maps' frame 'map'" in r.message
+    assert admit(intake, in_frame("map", NOW + 1)).frame.frame_id == "map"
+    assert admit(intake, in_frame("/map", NOW + 2)).frame.frame_id == "/map"  # ROS 1 style, as tf2 reads it
+    world = Intake(Keys(), Limits(), frame_id="world")
+    assert admit(world, frame(NOW)).reason == "wrong_frame"  # a frame without frame_id is in "map"
+    assert not isinstance(admit(world, in_frame("world", NOW + 1)), Rejection)

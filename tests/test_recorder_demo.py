@@ -180,6 +180,10 @@ def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_m
         ReplayLog.read([a[0], a[2], a[1]])  # a reversed pair replayed as a restart of every source
     with pytest.raises(DataError, match=r"recorded by another daemon run \(b\) than .* \(a\); replay each run's files on their own"):
         ReplayLog.read([*a, *b])  # b would have been replayed with a's settings and map
+    with caplog.at_level("WARNING", logger="laced.replay"):
+        ReplayLog.read([a[0], a[2]])
+    assert "-002.mcap: file 2 of its recording follows file 0 " in caplog.text and "file 1 of the run not given" in caplog.text
+    caplog.clear()
     later = ReplayLog.read(a[1:])
     with caplog.at_level("WARNING", logger="laced.replay"):
         assert later.start_maps() == {}  # replayed on the bundled map, silently, before
