@@ -21,9 +21,11 @@ logged, and messages are dropped (counted) until a new file can be opened, tried
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import queue
+import shutil
 import threading
 import time
 from dataclasses import dataclass
@@ -88,6 +90,7 @@ class Recorder:
         self._maps_bytes = 0
         self._retry_at = 0.0
         self._failing = False
+        self._closing = False
         # Set by this thread, cleared by new_file; both marks change under the lock, so that
         # one request gets one new file and a file is asked for again once it is open.
         self.file_wanted = False
@@ -147,6 +150,7 @@ class Recorder:
                 self._fail(exc)
             return
         deadline = time.monotonic() + timeout_s
+        self._closing = True  # a new file asked for just before is not begun: the rest ends this one
         while True:
             try:
                 self._queue.put(_STOP, timeout=max(0.0, deadline - time.monotonic()))
@@ -189,6 +193,8 @@ class Recorder:
                 if isinstance(item, _NewFile):
                     with self._want_lock:
                         self._new_file_pending = False
+                    if self._closing:
+                        continue
                     try:
                         self._finish_file()
                     except Exception as exc:
@@ -237,6 +243,7 @@ class Recorder:
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
             self._prune()
+            self._check_room(maps)
             self._fh = open(path, "xb")
             self._writer = LogWriter(self._fh, self.settings.chunk_bytes)
             self._writer.metadata(METADATA_NAME, {**self.header, "file_index": str(len(self.files))})
@@ -258,6 +265,16 @@ class Recorder:
             log.info("recording to %s", path)
         self._failing = False
         return True
+
+    def _check_room(self, maps: dict[str, bytes]) -> None:
+        """Refuse to begin a file on a disk without room for its maps and a chunk: each retry
+        would fill the disk (where the snapshots may live too) with megabytes of maps, then
+        remove them again."""
+        need = sum(len(data) for data in maps.values()) + 2 * self.settings.chunk_bytes
+        free = shutil.disk_usage(self.dir).free
+        if free < need:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC),
+                          f"{self.dir}: {free / 2**20:.1f} MiB free, a new file needs {need / 2**20:.1f} MiB for its maps")
 
     def _prune(self) -> None:
         """Delete the oldest recordings in the folder (by name: the UTC time comes first) until

@@ -279,7 +279,10 @@ def test_recording_folder_full_stops_recording_with_a_counted_error_and_serving_
         status = d.status()
         assert "No space left on device" in status.recorder_error and status.recorder_file is None
         serving_on(d, later(frames[200:300], frames[199].stamp_s))
-        assert d.status().recorder_errors > status.recorder_errors  # it keeps trying, and counting
+        retried = d.status()
+        assert retried.recorder_errors > status.recorder_errors  # it keeps trying, and counting
+        # without writing the maps first (megabytes, on a disk the snapshots may share)
+        assert "MiB free, a new file needs" in retried.recorder_error, retried.recorder_error
         # what was recorded before the disk filled is readable (seen inside the daemon's namespace)
         # (a retry's file is there while it is tried, and removed when even its map did not fit)
         files = []

@@ -117,6 +117,28 @@ def test_a_file_that_holds_no_message_is_not_renewed_by_age(tmp_path):
     assert len(rec.files) == 2 and rec.written == 1
 
 
+def test_a_new_file_asked_for_as_the_recorder_closes_is_not_begun(tmp_path):
+    # It would hold only the maps (7 MB for the bundled one), and keep_bytes would delete an
+    # older recording for it.
+    import threading
+
+    settings = RecordSettings(dir=str(tmp_path), chunk_bytes=4096, flush_interval_s=0.05)
+    rec = Recorder(settings, "test", {"config": "{}"}, start_maps={"lace": b"map 0"}).start()
+    gate = threading.Event()
+    frame = TrackFrame(stamp_s=1e9, persons=[PersonObservation(id="1", x_m=1.0, y_m=2.0)])
+    # holds the recorder's thread in this message until the stop is on its way
+    rec.put("laced/default/tracks/cam", "laced.TrackFrame", lambda: gate.wait() and frame)
+    rec.new_file({"lace": b"map 1"})
+    closing = threading.Thread(target=rec.close, args=(5.0,))
+    closing.start()
+    while not rec._closing:
+        time.sleep(0.01)
+    gate.set()
+    closing.join()
+    assert len(rec.files) == 1 and rec.written == 1
+    assert len(read_track_frames(rec.files[0])) == 1
+
+
 def test_old_recordings_are_deleted_beyond_keep_bytes(tmp_path, caplog):
     # A daemon recording for months must not fill its disk (/var/log under the unit): the
     # oldest recordings in the folder go, those of earlier runs too; other files stay.
