@@ -267,7 +267,7 @@ class Recorder:
         return True
 
     def _check_room(self, maps: dict[str, bytes]) -> None:
-        """Refuse to begin a file on a disk without room for its maps and a chunk: each retry
+        """Refuse to begin a file on a disk without room for its maps and two chunks: each retry
         would fill the disk (where the snapshots may live too) with megabytes of maps, then
         remove them again."""
         need = sum(len(data) for data in maps.values()) + 2 * self.settings.chunk_bytes
