@@ -415,6 +415,7 @@ class Service:
             return self._reject(item.key, admitted)
         source, frame, restarted = admitted
         if restarted:
+            self._next_scene.pop(source, None)  # a data time of the old timeline
             log.warning("source %s went back in time (frames stamped before its previous one for %g s): taken as "
                         "restarted, its %d persons forgotten", source, self.config.limits.restart_after_s,
                         self.pipeline.forget_source(source))
@@ -433,6 +434,7 @@ class Service:
     def _forget_idle_sources(self) -> None:
         for source in self.intake.forget_idle(time.perf_counter()):
             persons = self.pipeline.forget_source(source)
+            self._next_scene.pop(source, None)
             pub = self._publishers.pop(source, None)
             if pub is not None:
                 pub.undeclare()

@@ -244,6 +244,14 @@ def test_a_tracker_that_goes_back_in_time_is_taken_as_restarted_after_restart_af
         log_ = ReplayLog.read(d.recordings())
         out = replay(log_, log_.start_maps(), config_for(log_), learn=False, keep_predictions=True)
         assert [msgspec.json.encode(p) for p in out.predictions] == preds.raw
+        # The scene channel draws the second pass too: it waited for the data time of the first
+        # pass's next scene, which the second pass's stamps never reached.
+        from laced.mcaplog import read_log, source_restarts
+
+        (restart,) = [f.log_time_ns for f, r in zip(log_.frames, source_restarts(log_.frames)) if r]
+        scenes = [m.log_time_ns for f in d.recordings() for m in read_log(f) if m.schema == "foxglove.SceneUpdate"]
+        before = sum(t < restart for t in scenes)
+        assert before >= 10 and len(scenes) - before >= before // 2, (before, len(scenes))
     finally:
         d.close()
 
