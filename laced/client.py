@@ -496,19 +496,21 @@ def predicted_path(person: PersonPrediction) -> list[tuple[float, float]]:
 
 
 def paced(stamps_s: Sequence[float], speed: float = 1.0, stop: Callable[[], bool] | None = None) -> Iterator[int]:
-    """Indices into ``stamps_s`` (ascending unix seconds) as each falls due: the first at once,
-    each later one (stamp - first stamp) / ``speed`` seconds of wall time after it. Ends early
-    when ``stop()`` holds. The pace of a recorded feed replayed as a live tracker would send it."""
+    """Indices into ``stamps_s`` (unix seconds) as each falls due: the first at once, each later
+    one (stamp - previous stamp) / ``speed`` seconds of wall time after the previous one. Ends
+    early when ``stop()`` holds. The pace of a recorded feed replayed as a live tracker would
+    send it. A stamp before the previous one counts as no time: log times are a wall clock,
+    which can be stepped back, and every frame after the step would be due at once."""
     if not speed > 0:
         raise ValueError(f"speed must be positive, got {speed}")
     if len(stamps_s) == 0:
         return
-    t_first = stamps_s[0]
-    wall0 = time.perf_counter()
+    wall0, since, previous = time.perf_counter(), 0.0, stamps_s[0]
     for i, t in enumerate(stamps_s):
         if stop is not None and stop():
             return
-        delay = wall0 + (t - t_first) / speed - time.perf_counter()
+        since, previous = since + max(0.0, t - previous), t
+        delay = wall0 + since / speed - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
         yield i

@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import errno
 import logging
+import calendar
 import os
 import queue
+import re
 import shutil
 import threading
 import time
@@ -57,10 +59,30 @@ class _NewFile:
 
 _STOP = object()
 RECORDING_PREFIX = "laced-"  # then the UTC time of the file's start, the instance and its index
+_STAMP_FORMAT = "%Y%m%dT%H%M%SZ"
+_RECORDING_STAMP = re.compile(rf"^{RECORDING_PREFIX}(\d{{8}}T\d{{6}}Z)-")
+
+
+def recording_stamp(folder: Path, now_s: float | None = None) -> str:
+    """The UTC time a new recording in ``folder`` is named by: this host's clock, or one second
+    after the newest name already there when that is not earlier (the clock was stepped back,
+    or the same second). The file begun last so sorts last by name, which is what keep_bytes
+    deletes by (the oldest first), and what a reader takes for the newest."""
+    now = int(time.time() if now_s is None else now_s)
+    for path in folder.glob(f"{RECORDING_PREFIX}*.mcap"):
+        m = _RECORDING_STAMP.match(path.name)
+        try:
+            named = calendar.timegm(time.strptime(m.group(1), _STAMP_FORMAT)) if m else None
+        except ValueError:  # digits that are no date: not a name of ours
+            named = None
+        if named is not None and named >= now:
+            now = named + 1
+    return time.strftime(_STAMP_FORMAT, time.gmtime(now))
 
 
 class Recorder:
-    """Writes MCAP files ``laced-<UTC time>-<instance>-<n>.mcap`` into ``settings.dir``.
+    """Writes MCAP files ``laced-<UTC time>-<instance>-<n>.mcap`` into ``settings.dir`` (named
+    after every recording already there, whatever the clock says: `recording_stamp`).
 
     header: metadata written into every file (``laced`` record: config, instance, ...);
     start_maps: map file bytes by kind, attached to the first file (``map.<kind>``); later files
@@ -218,7 +240,7 @@ class Recorder:
                         # A file with no message yet is not renewed by age: an idle daemon
                         # would write a copy of the maps every rotate_s, and keep_bytes would
                         # delete real recordings for them.
-                        old = self._writer.messages and time.time() - self._opened_at >= s.rotate_s
+                        old = self._writer.messages and now - self._opened_at >= s.rotate_s
                         if full or old:
                             self._want_file()
                 except Exception as exc:  # the recorder must never take the daemon down
@@ -238,10 +260,9 @@ class Recorder:
         self.written += 1
 
     def _try_open(self, maps: dict[str, bytes]) -> bool:
-        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        path = self.dir / f"{RECORDING_PREFIX}{stamp}-{self.instance}-{len(self.files):03d}.mcap"
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
+            path = self.dir / f"{RECORDING_PREFIX}{recording_stamp(self.dir)}-{self.instance}-{len(self.files):03d}.mcap"
             self._prune()
             self._check_room(maps)
             self._fh = open(path, "xb")
@@ -256,7 +277,9 @@ class Recorder:
             if opened:
                 path.unlink(missing_ok=True)  # not even its header and maps: nothing to keep
             return False
-        self._opened_at = time.time()
+        # Age on the monotonic clock: a wall clock stepped (NTP, by hand) would renew the file
+        # at once or keep it for as long as the step.
+        self._opened_at = time.monotonic()
         self._maps_bytes = self._fh.tell()  # the header and maps: not counted for rotate_bytes
         self.files.append(path)
         if self._failing:

@@ -89,6 +89,15 @@ def test_paced_keeps_the_recorded_spacing_divided_by_the_speed():
         list(paced(stamps, 0))
 
 
+def test_paced_counts_a_recorded_clock_step_back_as_no_time():
+    # Log times are the recording host's wall clock: after it was stepped back 20 s, every later
+    # frame was 20 s overdue, and the rest of the log (up to 20 s of it) went out at once.
+    stamps = [100.0, 100.1, 80.0, 80.1, 80.3]
+    t0 = time.perf_counter()
+    due = [time.perf_counter() - t0 for _ in paced(stamps, speed=2.0)]
+    assert np.allclose(due, [0.0, 0.05, 0.05, 0.1, 0.2], atol=0.03)
+
+
 def test_tracks_from_arrays_in_predictions_out_as_an_iterator(daemon):
     frames = walker_frames(seed=4, n_persons=5, duration_s=10)
     with Client(daemon.endpoint, source="arrays") as c:

@@ -162,6 +162,42 @@ def test_old_recordings_are_deleted_beyond_keep_bytes(tmp_path, caplog):
     assert "removed old recording" in caplog.text
 
 
+def test_recordings_begun_after_the_clock_went_back_sort_after_the_older_ones(tmp_path):
+    # Files are named by this host's UTC time; one begun after the clock was stepped back was
+    # named before the files already there, so keep_bytes (oldest name first) deleted the new
+    # recordings and kept the old one, and the newest file by name was not the one written last.
+    ahead = tmp_path / "laced-20991231T235959Z-host-1-000.mcap"  # while the clock was far ahead
+    ahead.write_bytes(b"\0" * 100_000)
+    settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.05,
+                              keep_bytes=150_000)
+    rec = Recorder(settings, "test", {"config": "{}"}).start()
+    frame = TrackFrame(stamp_s=1e9, persons=[PersonObservation(id=str(j), x_m=j * 1.5, y_m=-j * 0.7) for j in range(120)])
+    record_frames(rec, [frame] * 600)
+    rec.close(5.0)
+    assert len(rec.files) >= 4 and sorted(rec.files) == rec.files
+    left = sorted(tmp_path.glob("laced-*.mcap"))
+    assert not ahead.exists() and left[-1] == rec.files[-1] and rec.files[0].name > ahead.name
+
+
+def test_a_file_s_age_is_not_read_off_the_wall_clock(tmp_path, monkeypatch):
+    # rotate_s was measured on time.time(): a clock stepped a day forward (NTP after a bad RTC)
+    # renewed the file at once, one stepped back kept it for a day more than rotate_s.
+    frame = TrackFrame(stamp_s=1e9, persons=[PersonObservation(id="1", x_m=1.0, y_m=2.0)])
+    real = time.time
+    for rotate_s, step_s, renewed in [(3600.0, 86_400.0, False), (0.2, -86_400.0, True)]:
+        folder = tmp_path / f"rotate-{rotate_s:g}"
+        rec = Recorder(RecordSettings(dir=str(folder), rotate_s=rotate_s, chunk_bytes=4096, flush_interval_s=0.02),
+                       "test", {"config": "{}"}).start()
+        monkeypatch.setattr(time, "time", lambda: real() + step_s)
+        rec.put("laced/default/tracks/cam", "laced.TrackFrame", frame, time.time_ns())
+        end = time.monotonic() + 0.6
+        while time.monotonic() < end and not rec.file_wanted:
+            time.sleep(0.01)
+        monkeypatch.setattr(time, "time", real)
+        rec.close(5.0)
+        assert rec.file_wanted is renewed, (rotate_s, step_s)
+
+
 def test_demo_runs_the_daemon_on_a_log_and_leaves_a_replayable_recording(tmp_path):
     frames = [lf.frame for lf in read_track_frames(sample_log())][2000:2600]
     small = tmp_path / "small.mcap"
