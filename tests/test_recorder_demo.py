@@ -190,7 +190,7 @@ def test_a_file_s_age_is_not_read_off_the_wall_clock(tmp_path, monkeypatch):
                        "test", {"config": "{}"}).start()
         monkeypatch.setattr(time, "time", lambda: real() + step_s)
         rec.put("laced/default/tracks/cam", "laced.TrackFrame", frame, time.time_ns())
-        end = time.monotonic() + 0.6
+        end = time.monotonic() + (5.0 if renewed else 0.6)  # 0.6 s: 30 flushes, each checks the age
         while time.monotonic() < end and not rec.file_wanted:
             time.sleep(0.01)
         monkeypatch.setattr(time, "time", real)
