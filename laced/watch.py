@@ -65,7 +65,11 @@ class Row:
 
 
 class WatchState:
-    """What `laced watch` has seen; fed from Zenoh threads, read by the view (thread-safe)."""
+    """What `laced watch` has seen; fed from Zenoh threads, read by the view (thread-safe).
+
+    ``received_s`` and ``now`` are seconds of time.monotonic(): on this host's wall clock, a
+    step back (NTP) kept a tracker that stopped on view, and its frame rate and latency in the
+    headline, for as long as the step. Latency is the wall time at receipt minus the stamp."""
 
     def __init__(self, horizons_s: tuple[float, ...] = HORIZONS_S) -> None:
         self.horizons_s = horizons_s
@@ -81,7 +85,7 @@ class WatchState:
         with self._lock:
             self.frames += 1
             self._latest[frame.source] = (received_s, frame)
-            self._received.append((received_s, received_s - frame.stamp_s))
+            self._received.append((received_s, time.time() - frame.stamp_s))
             while self._received and self._received[0][0] < received_s - WINDOW_S:
                 self._received.popleft()
 
@@ -199,8 +203,8 @@ def follow(client: Client, state: WatchState, stop: threading.Event, on_tick: Ca
            count: int | None = None, tick_s: float = 0.25) -> None:
     """Feed ``state`` from the client's tracks and predictions and its daemon's status, calling
     ``on_tick`` every ``tick_s`` until ``stop`` is set or ``count`` prediction frames arrived."""
-    tracks = client.on_tracks(lambda source, frame: state.add_tracks(source, frame, time.time()))
-    predictions = client.on_predictions(lambda frame: state.add_prediction(frame, time.time()))
+    tracks = client.on_tracks(lambda source, frame: state.add_tracks(source, frame, time.monotonic()))
+    predictions = client.on_predictions(lambda frame: state.add_prediction(frame, time.monotonic()))
 
     def poll_status() -> None:
         while not stop.is_set():

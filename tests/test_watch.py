@@ -16,6 +16,7 @@ from rich.console import Console
 
 from laced.client import Client, predicted_path
 from laced.messages import PredictionFrame
+from laced import watch as watch_module
 from laced.watch import WatchState, render
 from tests.daemon_proc import Daemon
 from tests.netutil import free_port, laced_command
@@ -83,8 +84,8 @@ def test_render_joins_tracks_and_predictions(daemon):
     state = WatchState()
     frames = walker_frames(seed=8, n_persons=5, duration_s=12)
     with Client(daemon.endpoint, source="render") as c:
-        c.on_tracks(lambda source, frame: state.add_tracks(source, frame, time.time()))
-        c.on_predictions(lambda frame: state.add_prediction(frame, time.time()), source="render")
+        c.on_tracks(lambda source, frame: state.add_tracks(source, frame, time.monotonic()))
+        c.on_predictions(lambda frame: state.add_prediction(frame, time.monotonic()), source="render")
         state.status = c.status()
         c.wait_for_subscriber(10)
         time.sleep(0.3)
@@ -94,7 +95,7 @@ def test_render_joins_tracks_and_predictions(daemon):
             assert time.monotonic() < deadline
             time.sleep(0.05)
         latest = state._latest["render"][1]
-    now = time.time()
+    now = time.monotonic()
     rows = state.rows(now)
     assert [r.id for r in rows] == sorted((p.id for p in latest.persons), key=lambda i: (len(i), i))
     last = {p.id: p for p in frames[-1].persons}
@@ -127,3 +128,24 @@ def test_json_into_a_reader_that_stops_early_ends_quietly(daemon):
         proc.stdout.close()
         tracker.join(30)
     assert proc.wait(10) == 0 and proc.stderr.read() == "" and json.loads(first)["source"] == "head"
+
+
+def test_a_tracker_that_stopped_leaves_the_view_whatever_the_wall_clock_does(daemon, monkeypatch):
+    # The view timed what it received by time.time(): after this host's clock was stepped back
+    # an hour (NTP), a tracker that had stopped stayed on view, rate and all, for that hour.
+    monkeypatch.setattr(watch_module, "STALE_S", 0.5)
+    monkeypatch.setattr(watch_module, "WINDOW_S", 0.5)
+    state, stop = WatchState(), threading.Event()
+    with Client(daemon.endpoint, source="stepped") as c:
+        viewer = threading.Thread(target=watch_module.follow, args=(c, state, stop, lambda: None), daemon=True)
+        viewer.start()
+        c.wait_for_subscriber(10)
+        feed(c, walker_frames(seed=9, n_persons=3, duration_s=30), until=lambda: state.frames >= 3, pause_s=0.02)
+        real = time.time
+        monkeypatch.setattr(time, "time", lambda: real() - 3600.0)
+        time.sleep(1.5)
+        now = time.monotonic()
+        rows, rate = state.rows(now), state.rate_hz(now)
+        stop.set()
+        viewer.join(10)
+    assert state.frames >= 3 and rows == [] and rate == 0.0
