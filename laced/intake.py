@@ -55,7 +55,7 @@ REASONS = {
     "wrong_frame": "a frame_id other than the maps' frame (setting frame_id)",
     "stamp_too_old": "stamped before limits.min_stamp_s, or more than limits.max_stamp_age_s behind this host's clock",
     "stamp_in_future": "stamped more than limits.max_stamp_ahead_s ahead of this host's clock",
-    "out_of_order": "stamped at or before the previous accepted frame of its source (for limits.restart_after_s at most: then it starts over)",
+    "out_of_order": "stamped at or before the previous accepted frame of its source (before it for limits.restart_after_s: then it starts over; a repeated stamp never does)",
     "internal_error": "the frame made the worker fail (a bug: the log has the traceback)",
 }
 PERSON_REASONS = {
@@ -175,7 +175,11 @@ class Intake:
         if stamp > now_s + lim.max_stamp_ahead_s:
             return Rejection("stamp_in_future", "$.stamp_s",
                              f"{stamp!r} is {stamp - now_s:.0f} s ahead of this host's clock (limits.max_stamp_ahead_s {lim.max_stamp_ahead_s:g})")
-        behind = stamp <= state.last_stamp_s
+        if stamp == state.last_stamp_s:
+            # A repeat (a stalled tracker republishing its last frame) is no step back: counted
+            # toward a restart, it made the source forget its persons every restart_after_s.
+            return Rejection("out_of_order", "$.stamp_s", f"{stamp!r} repeats the stamp of the source's previous frame")
+        behind = stamp < state.last_stamp_s
         if behind:
             # One frame out of order is dropped; a source that stays behind its own past has
             # restarted (or its clock stepped back), and would otherwise be refused until its new

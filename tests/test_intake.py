@@ -68,6 +68,16 @@ def test_a_source_that_stays_behind_its_past_starts_over():
     assert [r.restarted for r in late[15:]] == [True] + [False] * 4
     assert late[-1].frame.stamp_s == NOW - 100 + 2.5
 
+def test_a_source_repeating_its_last_stamp_is_not_taken_as_restarted():
+    # A stalled tracker republishing its last frame (the same stamp) for restart_after_s was
+    # taken as gone back in time: every 2 s its persons were forgotten and the repeat admitted.
+    intake = Intake(Keys(), Limits(restart_after_s=2.0))
+    assert admit(intake, frame(NOW), t=0.0).restarted is False
+    repeats = [admit(intake, frame(NOW), t=0.1 * k) for k in range(1, 60)]
+    assert {r.reason for r in repeats} == {"out_of_order"}
+    assert admit(intake, frame(NOW + 6.0), t=6.0).restarted is False
+
+
 def test_oversized_payloads_are_rejected_without_being_read():
     intake = Intake(Keys(), Limits(max_payload_bytes=1000))
     r = intake.admit(KEY, None, 5000, "application/json", NOW, 0.0)
