@@ -136,3 +136,32 @@ def test_the_bridge_waits_for_a_daemon_not_for_any_subscriber(tmp_path):
                             "--duration", "1", "--wait", "1"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr == "tracker_bridge: error: no laced daemon appeared on laced/default/alive/* within 1 s\n"
+
+
+def test_the_bridge_paces_an_mcap_log_by_its_log_times_across_a_tracker_restart(daemon, tmp_path):
+    # The tracker restarted with its clock 100 s behind: by stamps, the bridge dropped every frame
+    # after the restart (stamped before the log's first frame) and would have sent any others at once.
+    import msgspec
+
+    from laced.keys import Keys
+    from laced.mcaplog import TRACK_SCHEMA, LogWriter
+    from laced.messages import PersonObservation, TrackFrame
+
+    keys, enc, t0, path = Keys(), msgspec.json.Encoder(), 1.36e9, tmp_path / "restart.mcap"
+    with open(path, "wb") as fh:
+        w = LogWriter(fh, 4096)
+        for i in range(40):
+            frame = TrackFrame(stamp_s=t0 + 0.1 * i - 100.0 * (i >= 20), persons=[PersonObservation(id="p", x_m=0.1 * i, y_m=0.0)])
+            w.write(keys.tracks("cam"), TRACK_SCHEMA, enc.encode(frame), int((t0 + 0.1 * i) * 1e9), i, metadata={"source": "cam"})
+        w.finish()
+    before = daemon.status().frames_in
+    bridge = subprocess.run([sys.executable, str(EXAMPLES / "tracker_bridge.py"), str(path), "--connect", daemon.endpoint,
+                             "--speed", "4"], capture_output=True, text=True, timeout=60)
+    assert bridge.returncode == 0, bridge.stderr
+    head, took = bridge.stdout.rsplit(" in ", 1)
+    assert head == f"published 40 frames (40 person observations) from {path} to laced/default/tracks/cam"
+    assert float(took.split()[0]) == pytest.approx(3.9 / 4, abs=0.3)
+    deadline = time.monotonic() + 10
+    while daemon.status().frames_in - before < 40 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert daemon.status().frames_in - before == 40

@@ -6,7 +6,9 @@
 LOG is a dataset CSV (ATC-style ``unix_time_s, person_id, x_m, y_m``, also .csv.gz: every
 person's position is interpolated at --rate frames per second) or a TrackFrame MCAP log (as
 `laced serve --record` writes: its frames and sources as recorded). Frames go out at the log's
-own pace times --speed (2 = twice as fast). Their stamps are shifted so the first frame is
+own pace times --speed (2 = twice as fast): an MCAP log's pace is its log times (when the daemon
+received each frame), not the stamps, which are each tracker's clock and go back where a tracker
+restarted; --start and --duration count in the same time. Their stamps are shifted so the first frame is
 stamped with the time it is sent, as a live tracker stamps its frames; --keep-stamps sends the
 log's stamps unchanged. With --speed other than 1 the stamps keep the log's spacing (data
 time), so the daemon sees the persons move at their real speed.
@@ -30,21 +32,23 @@ from laced.framing import frames_from_tracks
 from laced.mcaplog import read_track_frames
 
 
-def read_frames(path: Path, rate_hz: float, max_gap_s: float, source: str | None) -> list[tuple[str, object]]:
-    """(source, TrackFrame) pairs of the log, oldest first."""
+def read_frames(path: Path, rate_hz: float, max_gap_s: float, source: str | None) -> list[tuple[str, object, float]]:
+    """(source, TrackFrame, pace time in unix s) of the log, oldest first. The pace time of a
+    recorded frame is its log time: paced by stamps, the frames of a tracker restarted with its
+    clock behind were all sent at once (or, stamped before the log's first frame, never)."""
     if path.suffix == ".mcap":
-        return [(source or f.source, f.frame) for f in read_track_frames(path)]
+        return [(source or f.source, f.frame, f.log_time_ns / 1e9) for f in read_track_frames(path)]
     tracks = load_tracks([path])
-    return [(source or "tracker", f) for f in frames_from_tracks(tracks, rate_hz, max_gap_s)]
+    return [(source or "tracker", f, f.stamp_s) for f in frames_from_tracks(tracks, rate_hz, max_gap_s)]
 
 
 def window(frames: list, start_s: float, duration_s: float | None) -> list:
-    """The frames from ``start_s`` after the first, for ``duration_s`` seconds (data time)."""
+    """The frames from ``start_s`` after the first, for ``duration_s`` seconds (pace time)."""
     if not frames:
         return frames
-    t0 = frames[0][1].stamp_s + start_s
+    t0 = frames[0][2] + start_s
     t1 = float("inf") if duration_s is None else t0 + duration_s
-    return [(s, f) for s, f in frames if t0 <= f.stamp_s <= t1]
+    return [f for f in frames if t0 <= f[2] <= t1]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,13 +74,13 @@ def main(argv: list[str] | None = None) -> int:
             # The daemon first: any consumer of the tracks (laced watch) matches the publisher too.
             deadline = time.monotonic() + args.wait
             client.wait_for_daemon(args.wait)
-            for source in sorted({s for s, _ in frames}):
+            for source in sorted({f[0] for f in frames}):
                 client.wait_for_subscriber(max(deadline - time.monotonic(), 0.0), source)
             offset = 0.0 if args.keep_stamps else time.time() - frames[0][1].stamp_s
             persons = 0
             t_start = time.perf_counter()
-            for i in paced([f.stamp_s for _, f in frames], args.speed):
-                source, frame = frames[i]
+            for i in paced([f[2] for f in frames], args.speed):
+                source, frame, _ = frames[i]
                 if offset:
                     frame = msgspec.structs.replace(frame, stamp_s=frame.stamp_s + offset)
                 client.publish(frame, source)
@@ -85,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     except LacedError as exc:
         print(f"tracker_bridge: error: {exc}", file=sys.stderr)
         return 2
-    keys = ", ".join(client.keys.tracks(s) for s in sorted({s for s, _ in frames}))
+    keys = ", ".join(client.keys.tracks(s) for s in sorted({f[0] for f in frames}))
     print(f"published {len(frames)} frames ({persons} person observations) from {args.log} to {keys} in {took:.1f} s")
     return 0
 
