@@ -183,6 +183,12 @@ def run_pipeline(frames: Sequence[LoggedFrame], pipeline: Pipeline, on_events: C
                 del last_seen[source]
                 pipeline.forget_source(source)
             next_check = now + check_ns
+        if f.source not in last_seen and len(last_seen) >= pipeline.config.limits.max_sources:
+            # The daemon took this new source, so its idle check (at moments of its own, not
+            # these) had forgotten one: the one silent longest.
+            oldest = min(last_seen, key=last_seen.__getitem__)
+            del last_seen[oldest]
+            pipeline.forget_source(oldest)
         last_seen[f.source] = now
         if restarted:  # as the daemon does, before the frame
             pipeline.forget_source(f.source)

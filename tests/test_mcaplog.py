@@ -256,3 +256,23 @@ def test_replay_forgets_silent_sources_after_the_recording_host_s_clock_stepped_
     stepped = [LoggedFrame(f.source, f.sequence, f.log_time_ns - 600_000_000_000 * (f.log_time_ns >= step_at), f.frame)
                for f in logged]
     assert _published(stepped, Config()) == _published(logged, with_overrides(Config(), {"limits.max_sources": 100}))
+
+
+def test_replay_takes_a_new_source_the_daemon_took_at_max_sources_between_two_idle_checks():
+    # 63 trackers on all along, one ("old") heard once at the start, a new one 60.5 s later: the
+    # daemon's idle check (every second, at moments of its own: say 60.2 s) forgot "old" and
+    # took "new" as the 64th source. Replay checked at 60.0 s (not yet idle) and next at 61 s,
+    # so "new" came as a 65th: 'more than 64 sources', and the log could not be replayed.
+    from laced.config import Config, with_overrides
+    from laced.mcaplog import LoggedFrame
+    from laced.messages import PersonObservation, TrackFrame
+
+    t0, timed = 1.351e9, []
+    for t, src, k in [(0.0, "old", 0), *((float(k), f"cam{s}", k) for k in range(63) for s in range(63)),
+                      *((60.5 + k, "new", k) for k in range(3))]:
+        timed.append((t, src, TrackFrame(stamp_s=t0 + t, persons=[PersonObservation(id=1, x_m=-25.0 + 0.8 * k, y_m=2.5)])))
+    timed.sort(key=lambda x: x[0])
+    logged = [LoggedFrame(src, i, int((t0 + t) * 1e9), f) for i, (t, src, f) in enumerate(timed)]
+    published = _published(logged, Config())
+    assert len(published) == 63 * 62 + 2  # every frame from its source's second on
+    assert published == _published(logged, with_overrides(Config(), {"limits.max_sources": 100}))
