@@ -119,7 +119,11 @@ class WatchState:
         with self._lock:
             for key in [k for k, s in self._tracks.items() if s.received_s < now - STALE_S]:
                 del self._tracks[key]
-            latest = [(s, f) for s, (t, f) in sorted(self._latest.items()) if t >= now - STALE_S]
+            # A source gone leaves the view and its frame goes too (a watch left running through
+            # months of trackers that come and go kept every one's last frame).
+            for source in [s for s, (t, _) in self._latest.items() if t < now - STALE_S]:
+                del self._latest[source]
+            latest = sorted((s, f) for s, (_, f) in self._latest.items())
             rows = []
             for source, frame in latest:
                 for p in sorted(frame.persons, key=lambda p: (len(p.id), p.id)):

@@ -127,3 +127,22 @@ def test_json_into_a_reader_that_stops_early_ends_quietly(daemon):
         proc.stdout.close()
         tracker.join(30)
     assert proc.wait(10) == 0 and proc.stderr.read() == "" and json.loads(first)["source"] == "head"
+
+
+def test_the_view_lets_go_of_sources_gone_for_good():
+    # A watch left running while trackers come and go: each source's last prediction frame was
+    # kept for ever (hidden from the view once stale, but never freed).
+    from laced.messages import PersonObservation, PersonPrediction, TrackFrame, Trajectory
+
+    state = WatchState()
+    person = PersonPrediction(id="1", on_map=False, laminar_dominance=None, best=0,
+                              trajectories=[Trajectory(points=[(0.0, 0.0)] * 20, log_prob=0.0, probability=1.0)])
+    t0 = 1.7e9
+    for k in range(1000):
+        t = t0 + k
+        source = f"cam{k:04d}"
+        state.add_tracks(source, TrackFrame(stamp_s=t, persons=[PersonObservation(id="1", x_m=0.0, y_m=0.0)]), t)
+        state.add_prediction(PredictionFrame(stamp_s=t, frame_id="map", map_version=1, dt_s=1.0, horizon_s=20.0,
+                                             persons=[person], source=source), t)
+        assert [(r.source, r.id) for r in state.rows(t)][-1] == (source, "1")
+    assert len(state._latest) <= 6 and len(state._tracks) <= 6
