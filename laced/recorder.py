@@ -15,8 +15,8 @@ the message stream.
 
 Recording must never stop serving: a write error (disk full, folder read-only or gone) ends
 the file where it is (readable up to its last complete chunk), is counted in ``errors`` and
-logged, and messages are dropped (counted) until a new file can be opened, tried every
-``retry_s``. A file that could not even get its header is removed.
+logged (``error`` says it until a new file is open), and messages are dropped (counted) until
+a new file can be opened, tried every ``retry_s``. A file that could not even get its header is removed.
 """
 
 from __future__ import annotations
@@ -259,6 +259,7 @@ class Recorder:
         self._opened_at = time.time()
         self._maps_bytes = self._fh.tell()  # the header and maps: not counted for rotate_bytes
         self.files.append(path)
+        self.error = None  # the status says what stops recording now, not what stopped it once
         if self._failing:
             log.warning("recording resumed: %s (after %d write errors)", path, self.errors)
         else:

@@ -338,7 +338,8 @@ def test_recording_and_state_folders_made_unwritable_mid_run_then_writable_again
             assert "Operation not permitted" in status.snapshot_error
         # writable again: within record.retry_s a new file is opened and recording goes on,
         # and the next snapshot is written
-        assert wait_until(lambda: d.status().recorder_file is not None and d.status().snapshot_error is None, 5)
+        resumed = lambda: (st := d.status()).recorder_file is not None and st.recorder_error is None and st.snapshot_error is None
+        assert wait_until(resumed, 5)
         serving_on(d, later(frames[200:260], frames[199].stamp_s + 100))
         assert "recording resumed" in d.log_text() and "snapshot failed" in d.log_text()
         assert d.terminate(signal.SIGTERM)[0] == 0

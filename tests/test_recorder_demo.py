@@ -256,3 +256,25 @@ def test_publish_paces_by_the_recorded_times_not_each_tracker_s_clock(tmp_path):
     finally:
         session.close()
     assert 39 * 0.05 / 4.0 <= elapsed < 2.5  # the recorded pace: 0.49 s (by stamps: over 5 s)
+
+
+def test_the_recorder_error_is_cleared_once_recording_resumes(tmp_path):
+    # The status kept saying what stopped recording long after a new file was recording (a
+    # snapshot's error is cleared by the next snapshot written).
+    blocked = tmp_path / "rec"
+    blocked.write_text("a file where the folder should be")
+    settings = RecordSettings(dir=str(blocked), chunk_bytes=4096, flush_interval_s=0.02, retry_s=0.1)
+    rec = Recorder(settings, "test", {"config": "{}"}, start_maps={"lace": b"map"}).start()
+    try:
+        assert rec.errors == 1 and "rec" in rec.error and not rec.recording
+        blocked.unlink()
+        deadline = time.monotonic() + 5
+        while not rec.recording and time.monotonic() < deadline:
+            if rec.file_wanted:
+                rec.new_file({"lace": b"map"})
+            rec.put("laced/default/tracks/cam", "laced.TrackFrame", TrackFrame(stamp_s=1e9, persons=[]))
+            time.sleep(0.02)
+        assert rec.recording and rec.current_file is not None
+        assert rec.errors == 1 and rec.error is None
+    finally:
+        rec.close(5.0)
