@@ -12,7 +12,8 @@ frame are counted there too, under ``person_<reason>``.
 
 Per-source state (rate tokens, last stamp) is bounded by ``limits.max_sources``; a source silent
 for ``limits.source_idle_s`` is forgotten (`Intake.forget_idle`), so a tracker that went away
-does not hold a place forever.
+does not hold a place forever; one still sending but with every frame rejected that long keeps
+its place, and what was tracked of it is forgotten (`Intake.unserved`).
 """
 
 from __future__ import annotations
@@ -92,6 +93,7 @@ class _Source:
     last_stamp_s: float = -math.inf
     last_seen_s: float = 0.0
     behind_since_s: float | None = None  # since when its frames have all been behind last_stamp_s
+    admitted_s: float | None = None  # its last accepted frame, until `Intake.unserved` reports it
 
 
 class Admitted(NamedTuple):
@@ -186,6 +188,7 @@ class Intake:
                 return Rejection("out_of_order", "$.stamp_s", f"{stamp!r} is not after the source's previous frame {state.last_stamp_s!r}")
         state.behind_since_s = None
         state.last_stamp_s = stamp
+        state.admitted_s = mono_s
         return Admitted(source, frame, restarted=behind)
 
     def forget_idle(self, mono_s: float) -> list[str]:
@@ -194,6 +197,17 @@ class Intake:
         for s in idle:
             del self._sources[s]
         return idle
+
+    def unserved(self, mono_s: float) -> list[str]:
+        """The sources still sending whose frames have all been rejected for
+        ``limits.source_idle_s`` (each reported once, until a frame of it is accepted again): what
+        was tracked of them is as stale as a silent source's, and replay, which sees only the
+        accepted frames, takes them as silent."""
+        gone = [s for s, st in self._sources.items()
+                if st.admitted_s is not None and mono_s - st.admitted_s > self.limits.source_idle_s]
+        for s in gone:
+            self._sources[s].admitted_s = None
+        return gone
 
 
 def _split(text: str) -> tuple[str, str]:

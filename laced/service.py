@@ -432,7 +432,8 @@ class Service:
         self._record_events(events)
 
     def _forget_idle_sources(self) -> None:
-        for source in self.intake.forget_idle(time.perf_counter()):
+        now = time.perf_counter()
+        for source in self.intake.forget_idle(now):
             persons = self.pipeline.forget_source(source)
             self._next_scene.pop(source, None)
             pub = self._publishers.pop(source, None)
@@ -440,6 +441,10 @@ class Service:
                 pub.undeclare()
             log.info("source %s silent for %g s: forgotten with its %d persons", source,
                      self.config.limits.source_idle_s, persons)
+        for source in self.intake.unserved(now):
+            self._next_scene.pop(source, None)
+            log.info("source %s: no frame accepted for %g s: its %d persons forgotten", source,
+                     self.config.limits.source_idle_s, self.pipeline.forget_source(source))
 
     def _publish(self, source: str, out: FrameOutput, in_encoding: str) -> None:
         want = self.config.predict.encoding

@@ -486,3 +486,26 @@ def test_replay_publish_drives_a_live_daemon_and_says_when_nothing_listens(tmp_p
         assert d.status().frames_in == len(frames)
     finally:
         d.close()
+
+
+def test_a_source_whose_frames_are_all_rejected_lets_go_of_its_persons_after_source_idle_s(tmp_path):
+    # A tracker reconfigured to another frame_id keeps sending, every frame rejected: its persons
+    # stayed tracked for ever (persons_tracked, and their places among limits.max_persons), while
+    # replay, which sees only accepted frames, forgot the source after limits.source_idle_s.
+    d = Daemon(tmp_path, "--no-learn", *SETTINGS, "--set", "limits.source_idle_s=1.0")
+    try:
+        frames = walker_frames(seed=3, n_persons=6, duration_s=12)
+        feed = Feeder(d, frames[:40])
+        assert wait_until(lambda: d.status().frames_accepted == 40)
+        feed.stop()
+        assert d.status().persons_tracked > 0
+        odom = [TrackFrame(f.stamp_s, f.persons, frame_id="odom") for f in frames[40:]]
+        feed = Feeder(d, odom, pause_s=0.05)
+        assert wait_until(lambda: d.status().rejected.get("wrong_frame", 0) >= 50, 15)
+        status = d.status()
+        feed.stop()
+        assert status.persons_tracked == 0 and status.sources == 1, status
+        assert "source cam: no frame accepted for 1 s: its " in d.log_text()
+        assert d.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        d.close()
