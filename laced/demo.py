@@ -28,7 +28,7 @@ import numpy as np
 
 from laced.errors import LacedError
 from laced.keys import Keys
-from laced.mcaplog import frames_to_tracks
+from laced.mcaplog import frames_to_tracks, source_runs
 from laced.messages import PredictionFrame, Status
 from laced.replay import ReplayLog, TrackTruth, publish
 from laced.transport import client_settings, open_session
@@ -95,8 +95,9 @@ def run_demo(
     endpoint = f"tcp/127.0.0.1:{port}"
     log_ = ReplayLog.read([log_path])
     tracks, keys_of = frames_to_tracks(log_.frames)
-    # Live predictions name (source, id) only: after a tracker restart in the log its last run wins.
-    number = {(source, pid): i for i, (source, pid, _run) in enumerate(keys_of)}
+    # A person is an id within one run of its source (the log's tracker restarts, as the daemon
+    # takes them); each prediction's run is that of the frame it answers.
+    number = {key: i for i, key in enumerate(keys_of)}
     state = DemoState(frames_total=len(log_.frames), log_file=str(out_dir / "serve.log"))
     # The sample comes faster than any tracker would send it: lift the per-source frame limit.
     rate = max(50.0, 4.0 * speed * len(log_.frames) / max(1.0, log_.frames[-1].frame.stamp_s - log_.frames[0].frame.stamp_s))
@@ -132,7 +133,8 @@ def run_demo(
 def _follow(session, keys: Keys, log_: ReplayLog, speed: float, truth: TrackTruth, number: dict, state: DemoState,
             on_update: Callable[[DemoState], None] | None) -> DemoState:
     inbox: queue.Queue = queue.Queue(maxsize=10_000)
-    put_times: dict[tuple[str, float], float] = {}
+    put_times: dict[tuple[str, float], tuple[float, int]] = {}  # (source, stamp) -> (put time, run)
+    runs = source_runs(log_.frames)
     lock = threading.Lock()
 
     def on_prediction(sample) -> None:
@@ -143,7 +145,8 @@ def _follow(session, keys: Keys, log_: ReplayLog, speed: float, truth: TrackTrut
 
     def on_frame(frame, t_put: float) -> None:
         with lock:
-            put_times[(frame.source, frame.frame.stamp_s)] = t_put
+            # publish hands over every frame, in log order
+            put_times[(frame.source, frame.frame.stamp_s)] = (t_put, runs[state.frames_sent])
             state.frames_sent += 1
 
     sub = session.declare_subscriber(keys.predictions_all, on_prediction)
@@ -162,12 +165,13 @@ def _follow(session, keys: Keys, log_: ReplayLog, speed: float, truth: TrackTrut
                 idle_since = None
                 msg = decoder.decode(data)
                 with lock:
-                    t_put = put_times.pop((msg.source, msg.stamp_s), None)
+                    t_put, run = put_times.pop((msg.source, msg.stamp_s), (None, None))
                 if t_put is not None:
                     state.latency_ms.append((t_recv - t_put) * 1e3)
                 state.predictions += 1
                 state.persons += len(msg.persons)
-                _score(msg, truth, number, state)
+                if run is not None:
+                    _score(msg, truth, number, state, run)
             elif not sender.is_alive():
                 idle_since = idle_since or time.monotonic()
                 if time.monotonic() - idle_since > 1.0:
@@ -181,13 +185,13 @@ def _follow(session, keys: Keys, log_: ReplayLog, speed: float, truth: TrackTrut
     return state
 
 
-def _score(msg: PredictionFrame, truth: TrackTruth, number: dict, state: DemoState) -> None:
+def _score(msg: PredictionFrame, truth: TrackTruth, number: dict, state: DemoState, run: int) -> None:
     """ADE/FDE at the full horizon of each person's single ``output`` (as `laced replay` scores
     the recording; the best sample where a frame has none), where the log shows the person long
-    enough."""
+    enough. ``run``: the run of its source (`laced.mcaplog.source_runs`) of the frame it answers."""
     if not msg.persons:
         return
-    who = np.array([number.get((msg.source, p.id), -1) for p in msg.persons])
+    who = np.array([number.get((msg.source, p.id, run), -1) for p in msg.persons])
     steps = len(msg.persons[0].trajectories[0].points)
     future, ok = truth.future(np.maximum(who, 0), np.full(len(who), msg.stamp_s), msg.dt_s, steps)
     ok &= who >= 0

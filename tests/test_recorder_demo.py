@@ -225,8 +225,28 @@ def test_demo_scores_the_single_output_as_replay_does():
                               output=[(1.0, 1.0), (2.0, 2.0)])
     frame = PredictionFrame(stamp_s=1e9, frame_id="map", map_version=1, dt_s=1.0, horizon_s=2.0, persons=[person], source="cam")
     state = DemoState()
-    _score(frame, truth, {("cam", "7"): 0}, state)
+    _score(frame, truth, {("cam", "7", 0): 0}, state, run=0)
     assert (list(state.ade), list(state.fde)) == ([1.5], [2.0])  # the output's errors; the sample's are 5
+
+
+def test_demo_scores_a_prediction_against_the_run_of_its_source_it_came_from():
+    # The tracker restarted with its clock behind: the same id, the same stamps, another walk.
+    # Scored by (source, id), every prediction of the first run was held against the last run's walk.
+    from laced.demo import DemoState, _score
+    from laced.messages import PersonPrediction, PredictionFrame, Trajectory
+    from laced.replay import TrackTruth
+    from laced.tracks import Tracks
+
+    t = np.arange(0.0, 4.0)
+    walks = np.concatenate([np.column_stack([t, 0 * t]), np.column_stack([0 * t, 10 + t])])
+    truth = TrackTruth(Tracks(1e9 + np.concatenate([t, t]), np.repeat([0, 1], 4), walks), 1.5)
+    path = [(1.0, 0.0), (2.0, 0.0)]
+    person = PersonPrediction(id="7", on_map=True, laminar_dominance=None, best=0,
+                              trajectories=[Trajectory(points=path, log_prob=-1.0, probability=1.0)], output=path)
+    frame = PredictionFrame(stamp_s=1e9, frame_id="map", map_version=1, dt_s=1.0, horizon_s=2.0, persons=[person], source="cam")
+    state = DemoState()
+    _score(frame, truth, {("cam", "7", 0): 0, ("cam", "7", 1): 1}, state, run=0)
+    assert (list(state.ade), list(state.fde)) == ([0.0], [0.0])
 
 
 def test_publish_paces_by_the_recorded_times_not_each_tracker_s_clock(tmp_path):
@@ -278,3 +298,18 @@ def test_the_recorder_error_is_cleared_once_recording_resumes(tmp_path):
         assert rec.errors == 1 and rec.error is None
     finally:
         rec.close(5.0)
+
+
+def test_the_demo_scores_a_log_whose_tracker_restarted_against_the_right_walks(tmp_path):
+    # The log's tracker restarted with its clock back at the start, its persons 30 m away: scored
+    # by (source, id), the first run's predictions were held against the second run's walks.
+    from laced.demo import run_demo
+
+    frames = [lf.frame for lf in read_track_frames(sample_log())][2000:2400]
+    moved = [TrackFrame(f.stamp_s, [PersonObservation(id=p.id, x_m=p.x_m, y_m=p.y_m + 30.0) for p in f.persons])
+             for f in frames[:200]]
+    log = tmp_path / "restarted.mcap"
+    write_track_log(frames + moved, log)
+    state = run_demo(log, tmp_path / "demo", speed=100)
+    ade, fde = state.rolling()
+    assert len(state.ade) > 100 and ade < 5.0 and fde < 10.0, (len(state.ade), ade, fde)
