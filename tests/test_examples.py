@@ -165,3 +165,19 @@ def test_the_bridge_paces_an_mcap_log_by_its_log_times_across_a_tracker_restart(
     while daemon.status().frames_in - before < 40 and time.monotonic() < deadline:
         time.sleep(0.1)
     assert daemon.status().frames_in - before == 40
+
+
+def test_the_proximity_consumer_lets_go_of_trackers_gone_for_good():
+    # Running for months while trackers come and go, it kept the last 64 frames of every source
+    # it had ever heard of.
+    from laced.messages import PersonObservation, TrackFrame
+    from tools.examples.proximity_alert import TrackPositions
+
+    now = [0.0]
+    positions = TrackPositions(clock=lambda: now[0])
+    for k in range(500):
+        now[0] = float(k)
+        for j in range(3):
+            positions.add(f"cam{k}", TrackFrame(stamp_s=T0 + k + 0.1 * j, persons=[PersonObservation(id="1", x_m=1.0, y_m=2.0)]))
+        assert positions.at(f"cam{k}", T0 + k + 0.1, wait_s=0.0) == {"1": (1.0, 2.0)}
+    assert len(positions._frames) <= 62 and len(positions._heard) <= 62

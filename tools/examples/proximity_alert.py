@@ -96,13 +96,22 @@ class TrackPositions:
     A prediction is made from a track frame already on the wire, but the two come from different
     publishers, so the prediction can arrive first: ``at`` waits a little for its frame."""
 
-    def __init__(self, keep: int = 64) -> None:
+    def __init__(self, keep: int = 64, forget_s: float = 60.0, clock=time.monotonic) -> None:
         self.keep = keep
+        self.forget_s = forget_s
+        self._clock = clock
         self._frames: dict[str, dict[float, dict[str, tuple[float, float]]]] = {}
+        self._heard: dict[str, float] = {}  # when each source's newest frame arrived
         self._arrived = threading.Condition()
 
     def add(self, source: str, frame: TrackFrame) -> None:
+        now = self._clock()
         with self._arrived:
+            # A source not heard of for forget_s is gone (a robot running for months sees
+            # trackers come and go): its frames go too.
+            for gone in [s for s, t in self._heard.items() if t < now - self.forget_s]:
+                del self._heard[gone], self._frames[gone]
+            self._heard[source] = now
             frames = self._frames.setdefault(source, {})
             frames[frame.stamp_s] = {p.id: (p.x_m, p.y_m) for p in frame.persons}
             while len(frames) > self.keep:
