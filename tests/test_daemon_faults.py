@@ -338,7 +338,8 @@ def test_recording_and_state_folders_made_unwritable_mid_run_then_writable_again
             assert "Operation not permitted" in status.snapshot_error
         # writable again: within record.retry_s a new file is opened and recording goes on,
         # and the next snapshot is written
-        assert wait_until(lambda: d.status().recorder_file is not None and d.status().snapshot_error is None, 5)
+        resumed = lambda: (st := d.status()).recorder_file is not None and st.recorder_error is None and st.snapshot_error is None
+        assert wait_until(resumed, 5)
         serving_on(d, later(frames[200:260], frames[199].stamp_s + 100))
         assert "recording resumed" in d.log_text() and "snapshot failed" in d.log_text()
         assert d.terminate(signal.SIGTERM)[0] == 0
@@ -483,5 +484,28 @@ def test_replay_publish_drives_a_live_daemon_and_says_when_nothing_listens(tmp_p
         r = publish("--config", str(elsewhere))  # no daemon serves that site: say so
         assert r.returncode == 0 and "nothing subscribes to laced/elsewhere/tracks/**" in r.stderr, r.stderr
         assert d.status().frames_in == len(frames)
+    finally:
+        d.close()
+
+
+def test_a_source_whose_frames_are_all_rejected_lets_go_of_its_persons_after_source_idle_s(tmp_path):
+    # A tracker reconfigured to another frame_id keeps sending, every frame rejected: its persons
+    # stayed tracked for ever (persons_tracked, and their places among limits.max_persons), while
+    # replay, which sees only accepted frames, forgot the source after limits.source_idle_s.
+    d = Daemon(tmp_path, "--no-learn", *SETTINGS, "--set", "limits.source_idle_s=1.0")
+    try:
+        frames = walker_frames(seed=3, n_persons=6, duration_s=12)
+        feed = Feeder(d, frames[:40])
+        assert wait_until(lambda: d.status().frames_accepted == 40)
+        feed.stop()
+        assert d.status().persons_tracked > 0
+        odom = [TrackFrame(f.stamp_s, f.persons, frame_id="odom") for f in frames[40:]]
+        feed = Feeder(d, odom, pause_s=0.05)
+        assert wait_until(lambda: d.status().rejected.get("wrong_frame", 0) >= 50, 15)
+        status = d.status()
+        feed.stop()
+        assert status.persons_tracked == 0 and status.sources == 1, status
+        assert "source cam: no frame accepted for 1 s: its " in d.log_text()
+        assert d.terminate(signal.SIGTERM)[0] == 0
     finally:
         d.close()

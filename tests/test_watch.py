@@ -149,3 +149,22 @@ def test_a_tracker_that_stopped_leaves_the_view_whatever_the_wall_clock_does(dae
         stop.set()
         viewer.join(10)
     assert state.frames >= 3 and rows == [] and rate == 0.0
+
+
+def test_the_view_lets_go_of_sources_gone_for_good():
+    # A watch left running while trackers come and go: each source's last prediction frame was
+    # kept for ever (hidden from the view once stale, but never freed).
+    from laced.messages import PersonObservation, PersonPrediction, TrackFrame, Trajectory
+
+    state = WatchState()
+    person = PersonPrediction(id="1", on_map=False, laminar_dominance=None, best=0,
+                              trajectories=[Trajectory(points=[(0.0, 0.0)] * 20, log_prob=0.0, probability=1.0)])
+    t0 = 1.7e9
+    for k in range(1000):
+        t = t0 + k
+        source = f"cam{k:04d}"
+        state.add_tracks(source, TrackFrame(stamp_s=t, persons=[PersonObservation(id="1", x_m=0.0, y_m=0.0)]), t)
+        state.add_prediction(PredictionFrame(stamp_s=t, frame_id="map", map_version=1, dt_s=1.0, horizon_s=20.0,
+                                             persons=[person], source=source), t)
+        assert [(r.source, r.id) for r in state.rows(t)][-1] == (source, "1")
+    assert len(state._latest) <= 6 and len(state._tracks) <= 6
