@@ -30,6 +30,9 @@ from laced.selection import select
 
 log = logging.getLogger(__name__)
 
+# Beyond this many half-lives (weight below 0.1 %) forgetting wipes the map: worth a warning.
+FORGOTTEN_HALF_LIVES = 10
+
 # Published coordinates are rounded to 0.1 mm: far below tracking noise, and it halves the JSON.
 POINT_DECIMALS = 4
 
@@ -80,6 +83,7 @@ class Pipeline:
         self._next_source_id = 0
         self._writer = PointWriter()
         self.refiner: OnlineRefiner | None = None
+        self._age_checked = False
         want_learning = config.learn.enabled if learn is None else learn
         if want_learning:
             self.refiner = self._make_refiner()
@@ -158,10 +162,27 @@ class Pipeline:
         predictor's tables now (between frames) rather than on the next frame's clock."""
         if self.refiner is None or not len(obs):
             return []
+        if not self._age_checked:
+            self._age_checked = True
+            self._warn_if_forgotten(obs)
         events = self.refiner.add(obs)
         if events:
             self._warm_up()
         return events
+
+    def _warn_if_forgotten(self, obs: Observations) -> None:
+        """Say so when forgetting will wipe the map: its data ended many half-lives before the
+        first observation learned (a 2012 map served today with a half-life of a week), so the
+        first batch scales all it learned to nothing and the map starts over from that batch."""
+        m = self.lace_map
+        if m.half_life_s is None or not m.n_seen_:
+            return
+        lives = (float(obs.t.max()) - m.t_max_) / m.half_life_s
+        if lives > FORGOTTEN_HALF_LIVES:
+            log.warning("the map's data ends %.3g s before the first observation learned, %.0f forgetting half-lives "
+                        "(%g s): the first refinement batch scales what the map learned by 2^-%.0f, so it starts over "
+                        "from the new observations; serve a recent map, a longer learn.half_life_s, or none",
+                        float(obs.t.max()) - m.t_max_, lives, m.half_life_s, lives)
 
     def _warm_up(self) -> None:
         """A throw-away prediction (its own generator: the frames' draws are untouched), so that

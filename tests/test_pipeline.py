@@ -77,3 +77,24 @@ def test_published_dominance_is_the_lookup_of_the_nearest_usable_cluster_whichev
     np.testing.assert_array_equal(on_lace, d.min(axis=1) <= 1.0)
     np.testing.assert_allclose(kl_lace[on_lace], m.kl_[nearest[on_lace]])
     assert np.isnan(kl_lace[~on_lace]).all()
+
+
+def test_a_half_life_that_will_wipe_the_map_is_warned_about_once(caplog):
+    # The bundled map's data is of 2012: learning today with a half-life of a day scales all it
+    # learned by 2^-5000 at the first batch, which silently replaced the map by that batch.
+    frames = walker_frames(n_persons=4, duration_s=6.0, t0=1.7e9)
+
+    def learn(half_life_s):
+        cfg = load_config(None, {"learn.half_life_s": half_life_s, "learn.batch_observations": 5})
+        pipe = Pipeline({"lace": mapfile.load(default_map())}, cfg, learn=True)
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="laced.pipeline"):
+            for i, f in enumerate(frames):
+                pipe.learn(pipe.process("t", f, i).observations)
+        return pipe, [r.getMessage() for r in caplog.records]
+
+    pipe, said = learn(86_400.0)
+    assert len(said) == 1 and "forgetting half-lives (86400 s): the first refinement batch scales" in said[0]
+    assert pipe.lace_map.n_obs_.sum() < 100  # what it warned of: the 39,848 of 2012 are gone
+    pipe, said = learn(1e10)  # three centuries: 2 % of the map forgotten, nothing said
+    assert said == [] and pipe.lace_map.n_obs_.sum() > 38_000
