@@ -32,7 +32,7 @@ class Ingested:
     ids: person ids (P,); history: float64 (P, O + 1, 2) at now - j dt, NaN before a person's
     track starts; predictable: bool (P,), at least the last two history rows are known;
     observations: new learning-grid observations of this frame; rejected: persons not taken,
-    by reason.
+    by reason; gaps: persons seen before whose track starts over here (a gap over max_gap_s).
     """
 
     ids: list[str]
@@ -40,6 +40,7 @@ class Ingested:
     predictable: np.ndarray
     observations: Observations
     rejected: Counter
+    gaps: int = 0
 
 
 def listed_once(ids: list[str]) -> tuple[dict[str, int], int]:
@@ -130,7 +131,9 @@ class TrackBuffers:
         rows_a = np.asarray(rows, dtype=np.int64)
         s = np.asarray(slots, dtype=np.int64)
         new_xy = xy[rows_a] if len(rows_a) else np.zeros((0, 2))
-        restart = np.asarray(fresh, dtype=bool) | (stamp_s - self._last_t[s] > self.max_gap_s)
+        new = np.asarray(fresh, dtype=bool)
+        gap = ~new & (stamp_s - self._last_t[s] > self.max_gap_s)
+        restart = new | gap
         go_on, go_on_xy = s, new_xy  # most frames: everyone continues their piece
         if restart.any():
             go_on, go_on_xy = s[~restart], new_xy[~restart]
@@ -143,7 +146,7 @@ class TrackBuffers:
             self._oldest[source] = min(self._oldest.get(source, math.inf), stamp_s)
         history = self._history(s, stamp_s)
         predictable = np.isfinite(history[:, -2:]).all(axis=(1, 2)) if len(s) else np.zeros(0, dtype=bool)
-        return Ingested([ids[i] for i in rows], history, predictable, obs, rejected)
+        return Ingested([ids[i] for i in rows], history, predictable, obs, rejected, int(gap.sum()))
 
     def forget_source(self, source: int) -> int:
         """Forget every person of ``source`` (it went silent); how many there were."""

@@ -32,6 +32,8 @@ log = logging.getLogger(__name__)
 
 # Beyond this many half-lives (weight below 0.1 %) forgetting wipes the map: worth a warning.
 FORGOTTEN_HALF_LIVES = 10
+# Frames running in which a source's every track starts over after a gap before that is said.
+GAP_FRAMES_WARNED = 5
 
 # Published coordinates are rounded to 0.1 mm: far below tracking noise, and it halves the JSON.
 POINT_DECIMALS = 4
@@ -84,6 +86,7 @@ class Pipeline:
         self._writer = PointWriter()
         self.refiner: OnlineRefiner | None = None
         self._age_checked = False
+        self._gap_frames: dict[str, int] = {}  # per source: frames running in which every track started over
         want_learning = config.learn.enabled if learn is None else learn
         if want_learning:
             self.refiner = self._make_refiner()
@@ -122,6 +125,7 @@ class Pipeline:
     def forget_source(self, source: str) -> int:
         """Forget a source that went silent and its persons (how many); its place is free."""
         sid = self.sources.pop(source, None)
+        self._gap_frames.pop(source, None)
         return 0 if sid is None else self.buffers.forget_source(sid)
 
     def process(self, source: str, frame: TrackFrame, index: int) -> FrameOutput:
@@ -133,6 +137,7 @@ class Pipeline:
         xy = np.array([(p.x_m, p.y_m) for p in frame.persons], dtype=float).reshape(-1, 2)
         ing = self.buffers.update(sid, frame.stamp_s, ids, xy)
         keep = np.flatnonzero(ing.predictable)
+        self._note_gaps(source, ing.gaps, len(keep))
         out = FrameOutput(
             source=source, index=index, stamp_s=frame.stamp_s, ids=[ing.ids[i] for i in keep],
             history=ing.history[keep], prediction=None, outgoing=None, observations=ing.observations,
@@ -145,6 +150,20 @@ class Pipeline:
         out.prediction = pred
         out.outgoing = self._outgoing(source, frame, out.ids, out.history[:, -1], pred)
         return out
+
+    def _note_gaps(self, source: str, gaps: int, predictable: int) -> None:
+        """A tracker slower than 1 / predict.max_gap_s starts every track over at every frame:
+        nobody is ever predicted and nothing is rejected, so say why once in a while."""
+        if predictable or not gaps:
+            if predictable:
+                self._gap_frames.pop(source, None)
+            return
+        n = self._gap_frames[source] = self._gap_frames.get(source, 0) + 1
+        if n == GAP_FRAMES_WARNED:
+            gap = self.config.predict.max_gap_s
+            log.warning("source %s: every person's track started over in %d frames running (samples more than "
+                        "predict.max_gap_s %g s apart), so none is predicted; a tracker slower than %.3g Hz needs "
+                        "a longer predict.max_gap_s", source, n, gap, 1.0 / gap)
 
     @property
     def drawn_samples(self) -> int:

@@ -98,3 +98,22 @@ def test_a_half_life_that_will_wipe_the_map_is_warned_about_once(caplog):
     assert pipe.lace_map.n_obs_.sum() < 100  # what it warned of: the 39,848 of 2012 are gone
     pipe, said = learn(1e10)  # three centuries: 2 % of the map forgotten, nothing said
     assert said == [] and pipe.lace_map.n_obs_.sum() > 38_000
+
+
+def test_a_tracker_too_slow_for_max_gap_is_told_why_nobody_is_predicted(caplog):
+    # Every 2 s is over predict.max_gap_s (1.5 s): each sample starts its person's track over,
+    # so nobody is ever predicted, and nothing was rejected or logged.
+    def predicted(rate_hz):
+        pipe = Pipeline({"lace": mapfile.load(default_map())}, load_config(None), learn=False)
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="laced.pipeline"):
+            n = sum(pipe.process("slow", f, i).prediction is not None
+                    for i, f in enumerate(walker_frames(n_persons=3, rate_hz=rate_hz, duration_s=30.0)))
+        return n, [r.getMessage() for r in caplog.records]
+
+    n, said = predicted(0.5)
+    assert n == 0 and len(said) == 1
+    assert "source slow: every person's track started over in 5 frames running" in said[0]
+    assert "slower than 0.667 Hz needs a longer predict.max_gap_s" in said[0]
+    n, said = predicted(1.0)
+    assert n > 10 and said == []
