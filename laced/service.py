@@ -478,9 +478,8 @@ class Service:
                     lambda: foxglove.scene_update(source, frame, *predicted, lifetime_s=life), now, out.index)
 
     def _record_events(self, events) -> None:
-        for e in events:
-            self.counts["clusters_added"] += len(getattr(e, "centers", ()))
-            if self.recorder is not None:
+        if self.recorder is not None:
+            for e in events:
                 self.recorder.put(map_events_topic(self.keys), MAP_EVENT_SCHEMA, e)
 
     def _snapshot(self, final: bool = False) -> None:
