@@ -495,21 +495,27 @@ def predicted_path(person: PersonPrediction) -> list[tuple[float, float]]:
     return person.trajectories[person.best].points if person.trajectories else []
 
 
+def forward_elapsed(times: Sequence[float]) -> np.ndarray:
+    """The time elapsed at each of ``times`` since the first, a time before the previous one
+    counting as no time: log times are a wall clock, which can be stepped back (NTP, by hand),
+    and after a step back every later time would seem long past."""
+    t = np.asarray(times)
+    if t.size == 0:
+        return t
+    return np.concatenate([np.zeros(1, dtype=t.dtype), np.cumsum(np.maximum(np.diff(t), 0))])
+
+
 def paced(stamps_s: Sequence[float], speed: float = 1.0, stop: Callable[[], bool] | None = None) -> Iterator[int]:
     """Indices into ``stamps_s`` (unix seconds) as each falls due: the first at once, each later
     one (stamp - previous stamp) / ``speed`` seconds of wall time after the previous one. Ends
     early when ``stop()`` holds. The pace of a recorded feed replayed as a live tracker would
-    send it. A stamp before the previous one counts as no time: log times are a wall clock,
-    which can be stepped back, and every frame after the step would be due at once."""
+    send it. A stamp before the previous one counts as no time (`forward_elapsed`)."""
     if not speed > 0:
         raise ValueError(f"speed must be positive, got {speed}")
-    if len(stamps_s) == 0:
-        return
-    wall0, since, previous = time.perf_counter(), 0.0, stamps_s[0]
-    for i, t in enumerate(stamps_s):
+    wall0 = time.perf_counter()
+    for i, since in enumerate(forward_elapsed(stamps_s).tolist()):
         if stop is not None and stop():
             return
-        since, previous = since + max(0.0, t - previous), t
         delay = wall0 + since / speed - time.perf_counter()
         if delay > 0:
             time.sleep(delay)

@@ -21,6 +21,7 @@ import msgspec
 import numpy as np
 
 from laced import mapfile
+from laced.client import forward_elapsed, paced
 from laced.config import Config, with_overrides
 from laced.errors import DataError
 from laced.evaluation import EvalConfig, EvalResult, evaluate, method_result, score_prediction
@@ -173,11 +174,10 @@ def run_pipeline(frames: Sequence[LoggedFrame], pipeline: Pipeline, on_events: C
     idle_ns, check_ns = int(pipeline.config.limits.source_idle_s * 1e9), int(IDLE_CHECK_S * 1e9)
     last_seen: dict[str, int] = {}
     next_check = -math.inf
-    # Log times are the recording host's wall clock, which can be stepped back; the daemon's
-    # idleness runs on a monotonic clock, so a step back counts as no time passing.
-    now, logged = 0, frames[0].log_time_ns if len(frames) else 0
-    for f, restarted in zip(frames, source_restarts(frames)):
-        now, logged = now + max(0, f.log_time_ns - logged), f.log_time_ns
+    # The daemon's idleness runs on a monotonic clock; log times are the recording host's wall
+    # clock, so a step back of it counts as no time passing.
+    elapsed = forward_elapsed(np.array([f.log_time_ns for f in frames], dtype=np.int64)).tolist()
+    for f, restarted, now in zip(frames, source_restarts(frames), elapsed):
         if now >= next_check:
             for source in [s for s, seen in last_seen.items() if now - seen > idle_ns]:
                 del last_seen[source]
@@ -296,8 +296,6 @@ def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Call
     of frames sent. The pace is the log times (when the daemon recorded each frame; a converted
     dataset's are its stamps): frame stamps are each tracker's clock, and a tracker whose clock
     is off, or that restarted with it behind, would stall the replay or flush the rest at once."""
-    from laced.client import paced
-
     enc = msgspec.json.Encoder()
     publishers: dict[str, Any] = {}
     sent = 0
