@@ -415,10 +415,9 @@ class Service:
             return self._reject(item.key, admitted)
         source, frame, restarted = admitted
         if restarted:
-            self._next_scene.pop(source, None)  # a data time of the old timeline
             log.warning("source %s went back in time (frames stamped before its previous one for %g s): taken as "
                         "restarted, its %d persons forgotten", source, self.config.limits.restart_after_s,
-                        self.pipeline.forget_source(source))
+                        self._forget_tracked(source))
         index = self.counts["frames_processed"]
         self.counts["frames_processed"] += 1
         out = self.pipeline.process(source, frame, index)
@@ -434,17 +433,21 @@ class Service:
     def _forget_idle_sources(self) -> None:
         now = time.perf_counter()
         for source in self.intake.forget_idle(now):
-            persons = self.pipeline.forget_source(source)
-            self._next_scene.pop(source, None)
+            persons = self._forget_tracked(source)
             pub = self._publishers.pop(source, None)
             if pub is not None:
                 pub.undeclare()
             log.info("source %s silent for %g s: forgotten with its %d persons", source,
                      self.config.limits.source_idle_s, persons)
         for source in self.intake.unserved(now):
-            self._next_scene.pop(source, None)
             log.info("source %s: no frame accepted for %g s: its %d persons forgotten", source,
-                     self.config.limits.source_idle_s, self.pipeline.forget_source(source))
+                     self.config.limits.source_idle_s, self._forget_tracked(source))
+
+    def _forget_tracked(self, source: str) -> int:
+        """Forget what was tracked of ``source`` (restarted, silent, or only rejected): its
+        persons and its scene timing, a data time of its old timeline; how many persons."""
+        self._next_scene.pop(source, None)
+        return self.pipeline.forget_source(source)
 
     def _publish(self, source: str, out: FrameOutput, in_encoding: str) -> None:
         want = self.config.predict.encoding
