@@ -154,9 +154,9 @@ class Pipeline:
     def _note_gaps(self, source: str, gaps: int, predictable: int) -> None:
         """A tracker slower than 1 / predict.max_gap_s starts every track over at every frame:
         nobody is ever predicted and nothing is rejected, so say why once in a while."""
+        if predictable:
+            self._gap_frames.pop(source, None)
         if predictable or not gaps:
-            if predictable:
-                self._gap_frames.pop(source, None)
             return
         n = self._gap_frames[source] = self._gap_frames.get(source, 0) + 1
         if n == GAP_FRAMES_WARNED:
@@ -196,12 +196,13 @@ class Pipeline:
         m = self.lace_map
         if m.half_life_s is None or not m.n_seen_:
             return
-        lives = (float(obs.t.max()) - m.t_max_) / m.half_life_s
+        gap_s = float(obs.t.max()) - m.t_max_
+        lives = gap_s / m.half_life_s
         if lives > FORGOTTEN_HALF_LIVES:
             log.warning("the map's data ends %.3g s before the first observation learned, %.0f forgetting half-lives "
                         "(%g s): the first refinement batch scales what the map learned by 2^-%.0f, so it starts over "
                         "from the new observations; serve a recent map, a longer learn.half_life_s, or none",
-                        float(obs.t.max()) - m.t_max_, lives, m.half_life_s, lives)
+                        gap_s, lives, m.half_life_s, lives)
 
     def _warm_up(self) -> None:
         """A throw-away prediction (its own generator: the frames' draws are untouched), so that

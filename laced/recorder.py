@@ -21,9 +21,9 @@ a new file can be opened, tried every ``retry_s``. A file that could not even ge
 
 from __future__ import annotations
 
+import calendar
 import errno
 import logging
-import calendar
 import os
 import queue
 import re
