@@ -179,6 +179,21 @@ def test_recordings_begun_after_the_clock_went_back_sort_after_the_older_ones(tm
     assert not ahead.exists() and left[-1] == rec.files[-1] and rec.files[0].name > ahead.name
 
 
+def test_a_restart_within_the_same_second_begins_a_file_of_its_own(tmp_path):
+    # Names have one-second resolution: a daemon restarted within a second (same instance)
+    # would name its first file like the one just finished and fail to create it.
+    settings = RecordSettings(dir=str(tmp_path), chunk_bytes=4096, flush_interval_s=0.05)
+    frame = TrackFrame(stamp_s=1e9, persons=[PersonObservation(id="1", x_m=1.0, y_m=2.0)])
+    files = []
+    for _ in range(3):
+        rec = Recorder(settings, "test", {"config": "{}"}).start()
+        record_frames(rec, [frame] * 3)
+        rec.close(5.0)
+        files += rec.files
+    assert len(set(files)) == 3 and sorted(files) == files
+    assert [len(list(read_track_frames(f))) for f in files] == [3, 3, 3]
+
+
 def test_a_file_s_age_is_not_read_off_the_wall_clock(tmp_path, monkeypatch):
     # rotate_s was measured on time.time(): a clock stepped a day forward (NTP after a bad RTC)
     # renewed the file at once, one stepped back kept it for a day more than rotate_s.
