@@ -168,7 +168,8 @@ class MapSummary(Message):
 
 # ---------------------------------------------------------------------------- map events
 class RefineEvent(Message, tag="refine", tag_field="kind"):
-    """A batch of observations applied to the map by partial_fit."""
+    """A batch of observations applied to the map by partial_fit. stamp_s: data time, the
+    newest observation of the batch (the trackers' clock)."""
 
     stamp_s: float
     map_version: int
@@ -177,7 +178,8 @@ class RefineEvent(Message, tag="refine", tag_field="kind"):
 
 
 class GrowEvent(Message, tag="grow", tag_field="kind"):
-    """New clusters added where pooled observations lay beyond the growth radius."""
+    """New clusters added where pooled observations lay beyond the growth radius. stamp_s:
+    data time, the newest pooled observation (the trackers' clock)."""
 
     stamp_s: float
     map_version: int
@@ -187,7 +189,8 @@ class GrowEvent(Message, tag="grow", tag_field="kind"):
 
 
 class SnapshotEvent(Message, tag="snapshot", tag_field="kind"):
-    """The refined map written to ``path``."""
+    """The refined map written to ``path``. stamp_s: when it was written, by the daemon
+    host's clock (not data time: a snapshot is not tied to an observation)."""
 
     stamp_s: float
     map_version: int
