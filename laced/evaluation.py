@@ -3,8 +3,8 @@
 Two protocols:
   full  (default): every window, every method predicted to the full horizon.
   paper: the authors' protocol for comparison with their Table I: tracks that pause are dropped
-         (any two positions 5 steps apart closer than 1 m), map-based trajectories stop when they
-         leave the map, and each horizon is scored on the windows still predicted there.
+         (any two positions 5 steps apart closer than 1 m), map-based trajectories stop before
+         their first point off the map, and each horizon is scored on the windows still predicted.
 """
 
 from __future__ import annotations
@@ -178,16 +178,32 @@ def evaluate(
 
 
 def _score_batch(predictor: Predictor, w: Windows, cfg: EvalConfig, rng: np.random.Generator) -> dict:
-    pred = predictor.predict(History(w.history, w.dt_s), cfg.horizon_steps, cfg.drawn_samples, rng)
-    return score_prediction(pred, w.future, cfg, stochastic=not predictor.deterministic)
+    stochastic = not predictor.deterministic
+    steps = cfg.horizon_steps + int(_looks_ahead(cfg, stochastic))
+    pred = predictor.predict(History(w.history, w.dt_s), steps, cfg.drawn_samples, rng)
+    return score_prediction(pred, w.future, cfg, stochastic=stochastic)
+
+
+def _looks_ahead(cfg: EvalConfig, stochastic: bool) -> bool:
+    """Whether a prediction to score needs one step beyond the horizon: under the paper protocol
+    a point counts only if it is on the map itself, which the step leaving it records."""
+    return cfg.protocol == "paper" and stochastic
 
 
 def score_prediction(pred: Prediction, future: np.ndarray, cfg: EvalConfig, stochastic: bool) -> dict:
     """Errors of one batch of predictions (cfg.drawn_samples each) against the true future
-    (W, T, 2); combine batches with `method_result`. Shared by `evaluate` and `laced replay`."""
+    (W, T, 2); combine batches with `method_result`. Shared by `evaluate` and `laced replay`.
+    Under the paper protocol a map-based prediction must reach T + 1 steps (`_looks_ahead`)."""
     valid = None
-    if cfg.protocol == "paper" and stochastic:
-        valid = np.cumprod(pred.on_map, axis=2).astype(bool)
+    if _looks_ahead(cfg, stochastic):
+        t = cfg.horizon_steps
+        if pred.horizon_steps != t + 1:
+            raise ValueError(f"the paper protocol scores {t} steps of a prediction of {t + 1}, got {pred.horizon_steps}")
+        # The authors' code stops a trajectory before its first point without a map cluster
+        # within reach: point h counts where the steps from points 0..h all used the map. The
+        # step beyond the horizon only says that of point T; it is neither scored nor ranked.
+        valid = np.cumprod(pred.on_map, axis=2).astype(bool)[:, :, 1:]
+        pred = Prediction(pred.positions[:, :, :t], pred.step_log_prob[:, :, :t], pred.on_map[:, :, :t], pred.start_cluster)
     chosen, chosen_valid = select(pred, cfg.select, valid, cfg.select_temperature)
     err = displacement(chosen, future)
     # Top-k on exactly k samples: the first k of the draw (samples are exchangeable).

@@ -64,3 +64,39 @@ def test_paper_protocol_stops_trajectories_off_the_map(corridor_map):
     scored = out["methods"]["lace"]["scored_windows"]
     assert scored == sorted(scored, reverse=True)
     assert out["methods"]["cvm"]["scored_windows"] == [len(w)] * 30
+
+
+def _straight_off_the_map(horizon: int):
+    """A LaCE walker heading east at 1 m/s from x = 0 along map centres at x = 0..5 (r_s = 1 m):
+    beta so large that no drawn direction turns it, so its points are exactly x = 1, 2, ...;
+    x = 6 is the last point within reach of a centre, x = 7 the first one off the map."""
+    from laced.lace_map import LaceMap
+    from laced.observations import Observations
+    from laced.predictors.lace import PAPER_SETTINGS
+    from laced.windows import Windows
+
+    centres = np.column_stack([np.arange(6.0), np.zeros(6)])
+    xy = np.repeat(centres, 20, axis=0)
+    obs = Observations(np.arange(len(xy), dtype=float), xy, np.full(len(xy), 1.0), np.zeros(len(xy)))
+    m = LaceMap(6, centers=centres, bounds=(-1, 6, -1, 1)).fit(obs)
+    predictor = LacePredictor(m, radius_m=1.0, **{**PAPER_SETTINGS, "beta_scale": 1e6})
+    history = np.column_stack([np.arange(-3.0, 1.0), np.zeros(4)])[None]
+    future = np.column_stack([np.arange(1.0, horizon + 1), np.zeros(horizon)])[None]
+    w = Windows(history, future, np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64), 1.0)
+    return predictor, w
+
+
+def test_paper_protocol_scores_a_trajectory_only_at_points_on_the_map():
+    # The authors' code stops a trajectory before its first point with no centre within r_s:
+    # x = 7 is never predicted, so horizons 1..6 are scored and 7..10 are not (the step that
+    # landed on x = 7 started on the map, which is no reason to score where it landed).
+    predictor, w = _straight_off_the_map(10)
+    for select in ("most-likely", "per-horizon"):
+        cfg = EvalConfig(horizon_steps=10, seeds=(0,), protocol="paper", select=select, select_samples=None)
+        out = evaluate({"lace": predictor}, w, cfg)
+        assert out.to_json()["methods"]["lace"]["scored_windows"] == [1] * 6 + [0] * 4
+        np.testing.assert_allclose(out.methods["lace"].errors[0, 0, :6], 0.0, atol=1e-12)
+        assert np.isnan(out.methods["lace"].errors[0, 0, 6:]).all()
+    # The full protocol keeps every step, off the map as CVM.
+    full = evaluate({"lace": predictor}, w, EvalConfig(horizon_steps=10, seeds=(0,), select="most-likely"))
+    np.testing.assert_allclose(full.methods["lace"].errors[0, 0], 0.0, atol=1e-12)
