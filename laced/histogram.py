@@ -46,10 +46,17 @@ class VelocityGrid:
         return (np.arange(self.n_direction) + 0.5) * self.direction_bin_rad
 
     def cell(self, speed: np.ndarray, direction: np.ndarray) -> np.ndarray:
-        """State index of each (speed m/s, direction rad); faster than the grid goes to the last bin."""
+        """State index of each (speed m/s, direction rad); faster than the grid goes to the last bin.
+        A speed of 0 has no direction: `VelocityGrid.directionless` says which to spread."""
         s = np.clip((np.asarray(speed) / self.speed_bin_m_s).astype(np.int64), 0, self.n_speed - 1)
         d = (np.asarray(direction) % TWO_PI / self.direction_bin_rad).astype(np.int64) % self.n_direction
         return s * self.n_direction + d
+
+    @staticmethod
+    def directionless(speed: np.ndarray) -> np.ndarray:
+        """Which velocities have no direction (bool): a step of length 0, whose arctan2 of 0 is
+        a convention, not a heading. They count towards every direction of their speed alike."""
+        return np.asarray(speed) <= 0
 
     def cell_direction(self, cell: np.ndarray) -> np.ndarray:
         """Direction bin centre (rad) of state indices."""
@@ -78,7 +85,8 @@ class VelocityGrid:
         (N, n_direction): M_i(s * n_direction + d) = speed[i, s] * direction[i, d].
 
         Speeds beyond the grid are clipped to its edge, as in the raw histogram, which also
-        keeps M away from underflow for tracking glitches.
+        keeps M away from underflow for tracking glitches. A velocity without a direction
+        (`directionless`) has a direction factor of 1 for every direction: it tells the speed only.
         """
         # In place: these run on every partial_fit chunk, and each temporary costs a pass.
         v = np.clip(np.asarray(speed, dtype=float), 0.0, self.max_speed_m_s)
@@ -90,6 +98,9 @@ class VelocityGrid:
         np.abs(mw, out=mw)
         np.minimum(mw, TWO_PI - mw, out=mw)
         _gaussian(mw, sigma_direction_rad)
+        still = self.directionless(v)
+        if still.any():
+            mw[still] = 1.0
         return mv, mw
 
 

@@ -221,7 +221,14 @@ class LaceMap(BaseEstimator):
             direction = X.direction[order]
             grid = self.grid
             cells = grid.cell(speed, direction)
-            np.add.at(self._counts, (labels, cells), 1.0)
+            still = grid.directionless(speed)
+            if still.any():
+                # No direction: a share of the observation in every direction bin of its speed.
+                ring = cells[still, None] - cells[still, None] % grid.n_direction + np.arange(grid.n_direction)
+                np.add.at(self._counts, (labels[still, None], ring), 1.0 / grid.n_direction)
+                np.add.at(self._counts, (labels[~still], cells[~still]), 1.0)
+            else:
+                np.add.at(self._counts, (labels, cells), 1.0)
             sigma_w = np.deg2rad(self.sigma_direction_deg)
             prior = 1.0 / grid.n_states
             work = self._workspace(min(self.chunk_size, len(labels)))

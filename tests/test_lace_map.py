@@ -136,3 +136,21 @@ def test_rejects_non_finite_observations():
     obs.speed[3] = np.nan
     with pytest.raises(ValueError, match="NaN or infinite"):
         LaceMap(5).fit(obs)
+
+
+def test_a_step_of_zero_length_has_no_direction():
+    # A person standing exactly still moves by (0, 0), whose arctan2 is 0: counted as is, the
+    # observation said "0.1 m/s towards +x" and a cluster of standing people pulled every walker
+    # drawing from it east. With no direction it weighs every direction of its speed alike.
+    n = 200
+    xy = np.zeros((n, 2))
+    still = Observations(np.arange(n, dtype=float), xy, np.zeros(n), np.zeros(n))
+    m = LaceMap(1, bounds=(-1, 1, -1, 1)).fit(still)
+    for table in (m.raw_, m.laminar_):
+        slow = table[0, 0]  # the slowest speed bin, every direction
+        np.testing.assert_allclose(slow, slow.mean(), rtol=1e-9)
+        assert slow.sum() > 0.5
+    # Refining with the same observations as a second batch gives the same as one fit.
+    half = LaceMap(1, bounds=(-1, 1, -1, 1), centers=m.cluster_centers_).fit(still[: n // 2]).partial_fit(still[n // 2 :])
+    np.testing.assert_allclose(half.laminar_, m.laminar_, rtol=1e-12)
+    np.testing.assert_allclose(half.raw_, m.raw_, rtol=1e-12)

@@ -100,6 +100,8 @@ def test_measurement_factors_follow_the_formula():
     dv = v[:, None] - grid.speed_centres
     dw = wrap_angle(direction[:, None] - grid.direction_centres)
     expected = np.exp(-((dv**2)[:, :, None] / (2 * sv**2) + (dw**2)[:, None, :] / (2 * sw**2)))
+    # A speed of 0 has no direction (arctan2(0, 0) = 0 is a convention): only its speed term.
+    expected[speed == 0] = np.exp(-(dv[speed == 0] ** 2) / (2 * sv**2))[:, :, None]
     got = grid.measurement(speed, direction, sw, sv)
     np.testing.assert_allclose(got, expected.reshape(len(speed), -1), rtol=1e-12, atol=1e-300)
 
