@@ -49,7 +49,16 @@ def import_lace_mat(mat_path: str | Path, divergences_csv: str | Path, bounds: B
         bounds.require_some(centers, "cluster centres")
     n_speed, n_direction = hist.shape[0], hist.shape[1]
     laminar = np.transpose(hist, (2, 0, 1))
-    laminar = laminar / laminar.reshape(k, -1).sum(axis=1)[:, None, None]
+    total = laminar.reshape(k, -1).sum(axis=1)
+    # Normalising a histogram without mass (or with a negative or NaN entry) would hand the
+    # predictor NaN probabilities to sample and score with.
+    bad = ~(np.isfinite(laminar).all(axis=(1, 2)) & (laminar >= 0).all(axis=(1, 2)) & (total > 0))
+    if bad.any():
+        raise MapFileError(
+            f"{mat_path}: histogram of cluster {int(np.flatnonzero(bad)[0]) + 1} is no distribution "
+            "(it needs finite, non-negative entries summing to more than 0)"
+        )
+    laminar = laminar / total[:, None, None]
     n_obs = np.bincount(idx - 1, minlength=k).astype(float) if idx.size else np.ones(k)
     model = LaceMap(k, n_speed_bins=n_speed, n_direction_bins=n_direction)
     model._set_learned(

@@ -64,3 +64,18 @@ def test_import_authors_map():
     np.testing.assert_allclose(model.laminar_.reshape(500, -1).sum(axis=1), 1.0)
     assert 0.2 < model.kl_.min() and model.kl_.max() < 1.2
     assert model.n_seen_ == 155_884
+
+
+def test_import_rejects_a_cluster_without_a_distribution(tmp_path):
+    # Normalising an all-zero histogram gave NaN probabilities, which the predictor's sampling
+    # tables and scores carried on silently; a negative or NaN entry is no distribution either.
+    for bad in (0.0, -1.0, np.nan):
+        mat, csv, centers, hist, idx = write_reference(tmp_path)
+        hist = hist.copy()
+        hist[:, :, 2] = 0.0
+        hist[3, 4, 2] = bad
+        s = np.zeros((1, 1), dtype=[("centers", "O"), ("idx", "O"), ("histogram", "O")])
+        s[0, 0] = (centers, idx, hist)
+        scipy.io.savemat(mat, {"clustered_Laminar_flow": s})
+        with pytest.raises(MapFileError, match="cluster 3"):
+            import_lace_mat(mat, csv)
