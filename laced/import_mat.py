@@ -43,6 +43,10 @@ def import_lace_mat(mat_path: str | Path, divergences_csv: str | Path, bounds: B
     table = table[order]
     if not np.array_equal(table[:, 0], np.arange(1, k + 1)):
         raise MapFileError(f"{divergences_csv}: cluster_number must run 1..{k}")
+    bad_kl = ~(np.isfinite(table[:, 1]) & (table[:, 1] >= 0))
+    if bad_kl.any():
+        # beta = 10 ** KL: NaN would make NaN headings, and a divergence is never negative.
+        raise MapFileError(f"{divergences_csv}: kl_divs of cluster {int(np.flatnonzero(bad_kl)[0]) + 1} must be finite and >= 0")
     if np.abs(table[:, 3:5] - centers).max() > 1e-3:
         raise MapFileError(f"{divergences_csv}: x, y do not match the centres of {mat_path.name}")
     if bounds is not None:

@@ -79,3 +79,16 @@ def test_import_rejects_a_cluster_without_a_distribution(tmp_path):
         scipy.io.savemat(mat, {"clustered_Laminar_flow": s})
         with pytest.raises(MapFileError, match="cluster 3"):
             import_lace_mat(mat, csv)
+
+
+def test_import_rejects_a_divergence_that_is_not_one(tmp_path):
+    # beta = 10 ** KL: a NaN KL made NaN headings, a negative one is no KL divergence.
+    for bad in ("nan", "-0.5", "inf"):
+        mat, csv, *_ = write_reference(tmp_path)
+        lines = csv.read_text().splitlines()
+        row = lines[1].split(",")
+        row[1] = bad
+        lines[1] = ",".join(row)
+        csv.write_text("\n".join(lines) + "\n")
+        with pytest.raises(MapFileError, match=f"kl_divs of cluster {row[0]}"):
+            import_lace_mat(mat, csv)
