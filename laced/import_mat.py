@@ -43,13 +43,26 @@ def import_lace_mat(mat_path: str | Path, divergences_csv: str | Path, bounds: B
     table = table[order]
     if not np.array_equal(table[:, 0], np.arange(1, k + 1)):
         raise MapFileError(f"{divergences_csv}: cluster_number must run 1..{k}")
+    bad_kl = ~(np.isfinite(table[:, 1]) & (table[:, 1] >= 0))
+    if bad_kl.any():
+        # beta = 10 ** KL: NaN would make NaN headings, and a divergence is never negative.
+        raise MapFileError(f"{divergences_csv}: kl_divs of cluster {int(np.flatnonzero(bad_kl)[0]) + 1} must be finite and >= 0")
     if np.abs(table[:, 3:5] - centers).max() > 1e-3:
         raise MapFileError(f"{divergences_csv}: x, y do not match the centres of {mat_path.name}")
     if bounds is not None:
         bounds.require_some(centers, "cluster centres")
     n_speed, n_direction = hist.shape[0], hist.shape[1]
     laminar = np.transpose(hist, (2, 0, 1))
-    laminar = laminar / laminar.reshape(k, -1).sum(axis=1)[:, None, None]
+    total = laminar.reshape(k, -1).sum(axis=1)
+    # Normalising a histogram without mass (or with a negative or NaN entry) would hand the
+    # predictor NaN probabilities to sample and score with.
+    bad = ~(np.isfinite(laminar).all(axis=(1, 2)) & (laminar >= 0).all(axis=(1, 2)) & (total > 0))
+    if bad.any():
+        raise MapFileError(
+            f"{mat_path}: histogram of cluster {int(np.flatnonzero(bad)[0]) + 1} is no distribution "
+            "(it needs finite, non-negative entries summing to more than 0)"
+        )
+    laminar = laminar / total[:, None, None]
     n_obs = np.bincount(idx - 1, minlength=k).astype(float) if idx.size else np.ones(k)
     model = LaceMap(k, n_speed_bins=n_speed, n_direction_bins=n_direction)
     model._set_learned(
