@@ -657,14 +657,16 @@ ProtocolOpt = Annotated[Optional[str], typer.Option(help="Which run of a --proto
 @plot_app.command("map")
 @user_errors
 def plot_map(
-    map_files: Annotated[list[Path], typer.Argument(help="Map file(s), LaCE or CLiFF; one panel each.")],
+    map_files: Annotated[Optional[list[Path]], typer.Argument(help="Map file(s), LaCE or CLiFF; one panel each. Default: the bundled default maps (LaCE and CLiFF).")] = None,
     output: OutOpt = Path("map.png"),
     bounds: BoundsOpt = None,
 ) -> None:
     """Most likely flow direction per cluster / location as coloured arrows."""
     from laced import plots
+    from laced.resources import default_cliff_map, default_map
 
-    _wrote(plots.flow_map([(p.name, mapfile.load(p)) for p in map_files], output, _bounds(bounds)))
+    paths = map_files or [default_map(), default_cliff_map()]
+    _wrote(plots.flow_map([(p.name, mapfile.load(p)) for p in paths], output, _bounds(bounds)))
 
 
 @plot_app.command("cluster")

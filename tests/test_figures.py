@@ -60,6 +60,14 @@ def test_map_figure_for_both_kinds(files):
     assert image.shape[1] > 1.8 * image.shape[0]  # two panels side by side
 
 
+def test_map_figure_defaults_to_the_bundled_maps(tmp_path):
+    # README, "Figures": every figure has defaults (the bundled maps), as `plot kl` does.
+    out = tmp_path / "map.png"
+    run("map", "-o", out)
+    check_png(out)
+    assert matplotlib.image.imread(out).shape[1] > 1.8 * matplotlib.image.imread(out).shape[0]  # LaCE and CLiFF
+
+
 def test_cluster_figure(files):
     out = files["dir"] / "cluster.png"
     run("cluster", "7", files["train"], "--map", files["lace"], "-o", out)
