@@ -37,6 +37,9 @@ def user_errors(fn):
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
+        except BrokenPipeError:
+            # `laced info --json MAP | head -n 1`: the reader had what it wanted; not an error.
+            _stdout_gone()
         except (LacedError, ValueError) as exc:
             _error_line(str(exc))
         except OSError as exc:
@@ -50,6 +53,12 @@ def user_errors(fn):
             _error_line(f"out of memory: {str(exc) or 'an allocation failed'}; check the sizes and steps given")
 
     return wrapper
+
+
+def _stdout_gone() -> None:
+    """The reader of stdout stopped reading: point stdout at /dev/null, so that Python's own
+    flush of it at exit does not fail on the closed pipe again."""
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 def _error_line(message: str):
@@ -603,9 +612,7 @@ def watch(
             try:
                 echo(client, sys.stdout, count, timeout, stop)
             except BrokenPipeError:
-                # The reader stopped reading (`| head -n 1`): done, as after --count. Python's
-                # own flush of stdout at exit would fail on the pipe again.
-                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                _stdout_gone()  # the reader stopped reading (`| head -n 1`): done, as after --count
             return
         import time
 

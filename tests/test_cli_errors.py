@@ -1,6 +1,7 @@
 """Wrong usage of the offline commands: one line on stderr naming what is wrong, exit code 2."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -341,3 +342,20 @@ def test_a_publish_pace_that_is_not_positive_is_named_before_any_work():
     for speed in ("0", "-2", "nan"):
         r = runner.invoke(app, ["replay", str(sample_log()), "--publish", "--speed", speed, "--connect", "tcp/127.0.0.1:9"])
         one_line_error(r, "--speed must be a positive pace factor")
+
+
+@pytest.mark.parametrize("command", [["info", "--json"], ["config", "show"]])
+def test_output_into_a_reader_that_stopped_ends_quietly(command):
+    # `laced info --json MAP | head -n 1`: printed 'laced: error: [Errno 32] Broken pipe' and
+    # exited 2 whenever the reader had gone before the output was written.
+    from laced.resources import default_map
+
+    args = [*command, str(default_map())] if command[0] == "info" else command
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # the reader is gone before anything is written: every write fails
+    try:
+        proc = subprocess.run([sys.executable, "-m", "laced", *args], stdout=write_end, stderr=subprocess.PIPE,
+                              text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
