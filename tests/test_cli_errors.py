@@ -359,3 +359,12 @@ def test_output_into_a_reader_that_stopped_ends_quietly(command):
     finally:
         os.close(write_end)
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+
+
+def test_the_daemon_bench_explains_its_arguments():
+    # README: `python tools/daemon_bench.py 60`; its --help (and --no-record) were read as the
+    # number of seconds: a ValueError traceback.
+    r = subprocess.run([sys.executable, str(TOOLS / "daemon_bench.py"), "--help"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "seconds" in r.stdout and "--no-record" in r.stdout, r.stderr
+    r = subprocess.run([sys.executable, str(TOOLS / "daemon_bench.py"), "sixty"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "invalid float value" in r.stderr

@@ -178,6 +178,12 @@ def daemon_figures(seconds: float = 60.0, record: bool = True) -> dict:
 
 
 if __name__ == "__main__":
+    import argparse
     import json
 
-    print(json.dumps(daemon_figures(float(sys.argv[1]) if len(sys.argv) > 1 else 60.0, "--no-record" not in sys.argv), indent=1))
+    parser = argparse.ArgumentParser(description="Daemon figures of tools/bench.py, printed as JSON (latencies in ms).")
+    parser.add_argument("seconds", nargs="?", type=float, default=60.0,
+                        help="length of the 200-person load (s; the 50-person loads take 20 s each); default 60")
+    parser.add_argument("--no-record", dest="record", action="store_false", help="run the daemon without recording")
+    args = parser.parse_args()
+    print(json.dumps(daemon_figures(args.seconds, args.record), indent=1))
