@@ -37,6 +37,9 @@ def user_errors(fn):
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
+        except BrokenPipeError:
+            # `laced info --json MAP | head -n 1`: the reader had what it wanted; not an error.
+            _stdout_gone()
         except (LacedError, ValueError) as exc:
             _error_line(str(exc))
         except OSError as exc:
@@ -50,6 +53,12 @@ def user_errors(fn):
             _error_line(f"out of memory: {str(exc) or 'an allocation failed'}; check the sizes and steps given")
 
     return wrapper
+
+
+def _stdout_gone() -> None:
+    """The reader of stdout stopped reading: point stdout at /dev/null, so that Python's own
+    flush of it at exit does not fail on the closed pipe again."""
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 def _error_line(message: str):
@@ -603,9 +612,7 @@ def watch(
             try:
                 echo(client, sys.stdout, count, timeout, stop)
             except BrokenPipeError:
-                # The reader stopped reading (`| head -n 1`): done, as after --count. Python's
-                # own flush of stdout at exit would fail on the pipe again.
-                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                _stdout_gone()  # the reader stopped reading (`| head -n 1`): done, as after --count
             return
         import time
 
@@ -657,14 +664,16 @@ ProtocolOpt = Annotated[Optional[str], typer.Option(help="Which run of a --proto
 @plot_app.command("map")
 @user_errors
 def plot_map(
-    map_files: Annotated[list[Path], typer.Argument(help="Map file(s), LaCE or CLiFF; one panel each.")],
+    map_files: Annotated[Optional[list[Path]], typer.Argument(help="Map file(s), LaCE or CLiFF; one panel each. Default: the bundled default maps (LaCE and CLiFF).")] = None,
     output: OutOpt = Path("map.png"),
     bounds: BoundsOpt = None,
 ) -> None:
     """Most likely flow direction per cluster / location as coloured arrows."""
     from laced import plots
+    from laced.resources import default_cliff_map, default_map
 
-    _wrote(plots.flow_map([(p.name, mapfile.load(p)) for p in map_files], output, _bounds(bounds)))
+    paths = map_files or [default_map(), default_cliff_map()]
+    _wrote(plots.flow_map([(p.name, mapfile.load(p)) for p in paths], output, _bounds(bounds)))
 
 
 @plot_app.command("cluster")
