@@ -107,7 +107,8 @@ class RecordSettings(Section):
         "start a new file after this many bytes of messages (the maps each file begins with come on top)",
         ge=65_536)] = 256 * 1024 * 1024
     rotate_s: Annotated[float, _f(
-        "start a new file after this many seconds (not while the file holds no message)", gt=0)] = 3600.0
+        "start a new file after this many seconds, as the next frame comes (not while the file holds no message)",
+        gt=0)] = 3600.0
     keep_bytes: Annotated[int, _f(
         "before each new file, the oldest recordings (laced-*.mcap) in dir, earlier runs' too, are deleted "
         "until the rest take at most this many bytes; the file being written comes on top; 0: keep all",

@@ -375,13 +375,16 @@ class Service:
             try:
                 self._answer_queries()
                 if isinstance(item, _Frame):
+                    # A file is renewed only as a frame comes to be recorded, not as soon as it
+                    # is old: a daemon gone quiet would begin one holding the maps and nothing
+                    # else (7 MB), and the last events of a run would end up apart from its frames.
+                    if self.recorder is not None and self.recorder.file_wanted:
+                        self.recorder.new_file(self._map_files())
                     self._handle_frame(item)
                 now = time.monotonic()
                 if now >= self._next_snapshot:
                     self._snapshot()
                     self._next_snapshot = time.monotonic() + self.config.snapshot.interval_s
-                if self.recorder is not None and self.recorder.file_wanted:
-                    self.recorder.new_file(self._map_files())
                 if now >= next_idle:
                     self._forget_idle_sources()
                     next_idle = now + IDLE_CHECK_S

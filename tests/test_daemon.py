@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from laced import mapfile
 from laced.config import Config
 from laced.cli import app
-from laced.mcaplog import LogContents, read_log
+from laced.mcaplog import LogContents, read_log, read_track_frames
 from laced.messages import MapSummary, PredictionFrame
 from laced.replay import ReplayLog, config_for, replay
 from tests.daemon_proc import Daemon, drive, seed_snapshots, wait_until
@@ -290,3 +290,21 @@ def test_a_learning_daemon_s_files_carry_the_map_as_it_was_when_each_began(tmp_p
             assert msgspec.json.decode(sent[0])["map_version"] == m.version_, f
         versions.append(m.version_)
     assert versions[-1] > versions[0] and versions == sorted(versions)
+
+
+def test_a_daemon_gone_quiet_begins_no_file_until_a_frame_comes(tmp_path):
+    # A file was renewed as soon as it was record.rotate_s old: a daemon whose trackers went
+    # quiet began one holding the maps (7 MB) and nothing else, and the run's last events (its
+    # final batch, its snapshot) went there, apart from the frames; that file alone did not
+    # replay ("no track frames in the log").
+    d = Daemon(tmp_path, "--learn", "--set", "learn.batch_observations=20", *SETTINGS, "--set", "record.rotate_s=1")
+    try:
+        got, sub, _ = drive(d, {"cam": (walker_frames(seed=6, n_persons=4, duration_s=8), "application/json")})
+        assert wait_until(lambda: d.status().predictions_out == len(got["cam"]) > 20)
+        sub.undeclare()
+        time.sleep(2.5)  # quiet for over two rotate_s (the age is checked at every flush, 0.5 s)
+        assert d.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        d.close()
+    files = d.recordings()
+    assert files and all(read_track_frames(f) for f in files), [len(read_track_frames(f)) for f in files]
