@@ -107,6 +107,15 @@ def drive(d: Daemon, feeds: dict[str, tuple[list, str]], pause_s: float = 0.004)
     return got, sub, pubs
 
 
+def settled(d: Daemon, frames: int, received: list) -> bool:
+    """Whether the daemon has handled the ``frames`` sent (none rejected) and every prediction it
+    published has arrived. Queries are answered between frames, so frames_accepted counts only
+    frames whose predictions are out; predictions_out alone can equal what arrived while the
+    last frames still wait in the daemon's inbox."""
+    s = d.status()
+    return s.frames_accepted == frames and s.predictions_out == len(received)
+
+
 def wait_until(fn, timeout_s=10.0):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

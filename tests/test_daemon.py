@@ -18,7 +18,7 @@ from laced.cli import app
 from laced.mcaplog import LogContents, read_log, read_track_frames
 from laced.messages import MapSummary, PredictionFrame
 from laced.replay import ReplayLog, config_for, replay
-from tests.daemon_proc import Daemon, drive, seed_snapshots, wait_until
+from tests.daemon_proc import Daemon, drive, seed_snapshots, settled, wait_until
 from tests.walkers import walker_frames
 
 SCHEMAS = Path(__file__).resolve().parents[1] / "schemas"
@@ -182,7 +182,7 @@ def test_learning_daemon_killed_hard_loses_at_most_about_a_second(tmp_path):
     try:
         frames = walker_frames(seed=3, n_persons=20)
         got, sub, _ = drive(d, {"cam": (frames, "application/json")}, pause_s=0.01)
-        assert wait_until(lambda: d.status().predictions_out == len(got["cam"]))
+        assert wait_until(lambda: settled(d, len(frames), got["cam"]))
         status = d.status()
         assert status.refinement_batches > 0 and status.map_version > d.first_status.map_version
         time.sleep(1.0)  # a killed daemon may lose the last flush interval (0.2 s here), no more
@@ -227,8 +227,9 @@ def test_a_recording_replays_on_its_own_whatever_maps_the_daemon_served(tmp_path
     d = Daemon(tmp_path, "--no-learn", *SETTINGS, "--map", str(default_map()), "--map", str(cliff),
                "--set", "predict.method=cliff", "--set", "record.scene_max_hz=0.25")
     try:
-        got, sub, _ = drive(d, {"cam": (walker_frames(seed=4, n_persons=5, duration_s=12), "application/json")})
-        assert wait_until(lambda: d.status().predictions_out == len(got["cam"]) > 50)
+        frames = walker_frames(seed=4, n_persons=5, duration_s=12)
+        got, sub, _ = drive(d, {"cam": (frames, "application/json")})
+        assert wait_until(lambda: settled(d, len(frames), got["cam"])) and len(got["cam"]) > 50
         sub.undeclare()
         assert d.terminate(signal.SIGTERM)[0] == 0
         log_ = ReplayLog.read(d.recordings())
@@ -251,8 +252,9 @@ def _later_files_fed(tmp_path, *args):
     each one published (its prediction messages as recorded)."""
     d = Daemon(tmp_path, *args, *SETTINGS, "--set", "record.rotate_s=2")
     try:
-        got, sub, _ = drive(d, {"cam": (walker_frames(seed=5, n_persons=8, duration_s=30), "application/json")}, pause_s=0.02)
-        assert wait_until(lambda: d.status().predictions_out == len(got["cam"]) > 100)
+        frames = walker_frames(seed=5, n_persons=8, duration_s=30)
+        got, sub, _ = drive(d, {"cam": (frames, "application/json")}, pause_s=0.02)
+        assert wait_until(lambda: settled(d, len(frames), got["cam"])) and len(got["cam"]) > 100
         sub.undeclare()
         assert d.terminate(signal.SIGTERM)[0] == 0
     finally:
@@ -299,8 +301,9 @@ def test_a_daemon_gone_quiet_begins_no_file_until_a_frame_comes(tmp_path):
     # replay ("no track frames in the log").
     d = Daemon(tmp_path, "--learn", "--set", "learn.batch_observations=20", *SETTINGS, "--set", "record.rotate_s=1")
     try:
-        got, sub, _ = drive(d, {"cam": (walker_frames(seed=6, n_persons=4, duration_s=8), "application/json")})
-        assert wait_until(lambda: d.status().predictions_out == len(got["cam"]) > 20)
+        frames = walker_frames(seed=6, n_persons=4, duration_s=8)
+        got, sub, _ = drive(d, {"cam": (frames, "application/json")})
+        assert wait_until(lambda: settled(d, len(frames), got["cam"])) and len(got["cam"]) > 20
         sub.undeclare()
         time.sleep(2.5)  # quiet for over two rotate_s (the age is checked at every flush, 0.5 s)
         assert d.terminate(signal.SIGTERM)[0] == 0

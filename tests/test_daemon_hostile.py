@@ -18,7 +18,7 @@ from laced.config import load_config
 from laced.messages import PersonObservation, TrackFrame
 from laced.pipeline import Pipeline
 from laced.resources import default_map
-from tests.daemon_proc import Daemon, wait_until
+from tests.daemon_proc import Daemon, settled, wait_until
 from tests.walkers import walker_frames
 
 LIMITS = ["--set", "limits.max_payload_bytes=65536", "--set", "limits.max_persons_per_frame=50"]
@@ -105,7 +105,7 @@ def hostile_run(tmp_path_factory):
                 expected_fields.setdefault(reason, set()).add(field)
             time.sleep(0.004)
         assert wait_until(lambda: d.status().frames_in == len(good) + sum(sent.values()), 15)
-        assert wait_until(lambda: d.status().predictions_out == len(received), 15)
+        assert wait_until(lambda: settled(d, len(good), received), 15)
         status = d.status()
         map_bytes = [r.ok.payload.to_bytes() for r in d.session.get(d.keys.map + "?format=lace", timeout=10) if r.ok]
         sub.undeclare()

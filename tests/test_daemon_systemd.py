@@ -7,7 +7,7 @@ import signal
 
 from laced.demo import wait_for_status
 from laced.transport import client_settings, open_session
-from tests.daemon_proc import Daemon, drive, wait_until
+from tests.daemon_proc import Daemon, drive, settled, wait_until
 from tests.faults import frozen_thread, thread_id
 from tests.netutil import NotifyListener
 from tests.walkers import walker_frames
@@ -41,8 +41,9 @@ def test_ready_status_watchdog_and_stopping_from_the_real_daemon(tmp_path):
         assert len(replies) == 1
 
         d.connect(d.endpoint)
-        got, sub, _ = drive(d, {"cam": (walker_frames(seed=4, n_persons=8, duration_s=10), "application/json")})
-        assert wait_until(lambda: d.status().predictions_out == len(got["cam"]) > 0)
+        frames = walker_frames(seed=4, n_persons=8, duration_s=10)
+        got, sub, _ = drive(d, {"cam": (frames, "application/json")})
+        assert wait_until(lambda: settled(d, len(frames), got["cam"])) and got["cam"]
         sub.undeclare()
         messages = notify.collect(2.6)
         assert pings(messages) >= 4  # every 0.5 s

@@ -95,7 +95,7 @@ def test_the_daemon_serves_learns_and_records_under_its_units_sandbox(tmp_path):
     # NOTIFY_SOCKET and a watchdog: Zenoh, the worker, the recorder, snapshots and the notify
     # socket all work under the filter, and SIGTERM still ends it cleanly.
     from laced.mcaplog import LogContents, read_log
-    from tests.daemon_proc import Daemon, drive, wait_until
+    from tests.daemon_proc import Daemon, drive, settled, wait_until
     from tests.netutil import NotifyListener
     from tests.walkers import walker_frames
 
@@ -104,8 +104,9 @@ def test_the_daemon_serves_learns_and_records_under_its_units_sandbox(tmp_path):
                wrapper=sandboxed("laced.service"), env={"NOTIFY_SOCKET": notify.name, "WATCHDOG_USEC": "2000000"})
     try:
         notify.wait_for("READY", 10)
-        got, sub, _ = drive(d, {"cam": (walker_frames(seed=6, n_persons=10, duration_s=12), "application/json")})
-        assert wait_until(lambda: d.status().predictions_out == len(got["cam"]) > 0)
+        frames = walker_frames(seed=6, n_persons=10, duration_s=12)
+        got, sub, _ = drive(d, {"cam": (frames, "application/json")})
+        assert wait_until(lambda: settled(d, len(frames), got["cam"])) and got["cam"]
         status = d.status()
         assert status.refinement_batches > 0 and not status.rejected and status.recorder_errors == 0
         notify.wait_for("WATCHDOG", 3)
