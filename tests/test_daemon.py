@@ -38,7 +38,8 @@ def served(tmp_path_factory):
         got, sub, pubs = drive(d, feeds)
         d.session.put(d.keys.tracks("cam1"), b'{"stamp_s": 1.4e9, "persons": [{"id": 1, "x_m": "left", "y_m": 0}]}')
         d.session.put(d.keys.tracks("cam1"), b"x" * 2_000_000)
-        assert wait_until(lambda: d.status().predictions_out == sum(len(v) for v in got.values())
+        n_frames = sum(len(frames) for frames, _ in feeds.values())
+        assert wait_until(lambda: settled(d, n_frames, [p for v in got.values() for p in v])
                           and sum(d.status().rejected.values()) >= 2)
         status = d.status()
         summary = [r.ok.payload.to_bytes() for r in d.session.get(d.keys.map, timeout=5) if r.ok]
