@@ -374,12 +374,14 @@ class Service:
                 continue
             try:
                 self._answer_queries()
+                rec = self.recorder
+                # A full or old file is renewed as the next frame comes, not as soon as it is due:
+                # a daemon gone quiet would begin one holding the maps and nothing else (7 MB),
+                # and a run's last events would end up apart from its frames. After a write
+                # error there is no file: the retry is answered at once (recorder_error clears).
+                if rec is not None and rec.file_wanted and (isinstance(item, _Frame) or not rec.recording):
+                    rec.new_file(self._map_files())
                 if isinstance(item, _Frame):
-                    # A file is renewed only as a frame comes to be recorded, not as soon as it
-                    # is old: a daemon gone quiet would begin one holding the maps and nothing
-                    # else (7 MB), and the last events of a run would end up apart from its frames.
-                    if self.recorder is not None and self.recorder.file_wanted:
-                        self.recorder.new_file(self._map_files())
                     self._handle_frame(item)
                 now = time.monotonic()
                 if now >= self._next_snapshot:
