@@ -10,6 +10,7 @@ processing latency comes from its status queryable.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -142,8 +143,22 @@ class WatchState:
 
     def _ends(self, p: PersonPrediction, dt_s: float) -> tuple[tuple[float, float] | None, ...]:
         points = predicted_path(p)  # points[k - 1] is at stamp_s + k dt
-        steps = [int(round(h / dt_s)) for h in self.horizons_s]
-        return tuple(tuple(points[k - 1]) if 1 <= k <= len(points) else None for k in steps)
+        return tuple(path_at(points, h / dt_s) for h in self.horizons_s)
+
+
+def path_at(points: list[tuple[float, float]], k: float) -> tuple[float, float] | None:
+    """The path at step ``k`` (points[j - 1] is step j; between steps linearly interpolated), None
+    outside steps 1..len(points). Not rounded to a step: at dt 0.4 s that shows the path at
+    4.8 s under "@5 s"."""
+    j = round(k)
+    if abs(k - j) < 1e-9:
+        return tuple(points[j - 1]) if 1 <= j <= len(points) else None
+    lo = math.floor(k)
+    if lo < 1 or lo + 1 > len(points):
+        return None
+    f = k - lo
+    (x0, y0), (x1, y1) = points[lo - 1], points[lo]
+    return (x0 + f * (x1 - x0), y0 + f * (y1 - y0))
 
 
 def _xy(p: tuple[float, float] | None) -> str:

@@ -168,3 +168,22 @@ def test_the_view_lets_go_of_sources_gone_for_good():
                                              persons=[person], source=source), t)
         assert [(r.source, r.id) for r in state.rows(t)][-1] == (source, "1")
     assert len(state._latest) <= 6 and len(state._tracks) <= 6
+
+
+def test_the_ends_are_where_the_path_is_at_each_horizon_whatever_the_time_step():
+    # A map of dt 0.4 s (a 2.5 Hz site): 5 s is step 12.5, and rounding it to step 12 showed the
+    # path at 4.8 s under "@5 s". A walker at 1 m/s along x: the path at h s is at x = h.
+    from laced.messages import PersonPrediction, Trajectory
+
+    dt = 0.4
+    points = [(dt * k, 0.0) for k in range(1, 51)]
+    person = PersonPrediction(id="1", on_map=True, laminar_dominance=0.5, best=0,
+                              trajectories=[Trajectory(points=points, log_prob=0.0, probability=1.0)])
+    state = WatchState()
+    state.add_prediction(PredictionFrame(stamp_s=1.7e9, frame_id="map", map_version=1, dt_s=dt, horizon_s=20.0,
+                                         persons=[person], source="cam"), 0.0)
+    (row,) = state.rows(0.0)
+    assert [e[0] for e in row.ends] == pytest.approx([5.0, 10.0, 20.0], abs=1e-9)
+    # a horizon beyond the path, or before its first point, has no end
+    assert watch_module.path_at(points, 0.5) is None
+    assert watch_module.path_at(points, 51.0) is None and watch_module.path_at(points, 50.5) is None
