@@ -463,7 +463,8 @@ def replay(
         cfg = config_for(log_, load_config(config_file) if config_file else None, {})
         session = open_session(client_settings(connect))
         try:
-            sent = publish_frames(log_, session, Keys(cfg.prefix, cfg.site), speed)
+            sent = publish_frames(log_, session, Keys(cfg.prefix, cfg.site), speed,
+                                  max_frames_per_s=cfg.limits.max_frames_per_s)
         finally:
             session.close()
         console.print(f"published {sent:,} frames to {connect}")

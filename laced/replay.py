@@ -290,12 +290,42 @@ def replay(
     return out
 
 
+def over_rate_limit(frames: Sequence[LoggedFrame], speed: float, max_frames_per_s: float) -> dict[str, int]:
+    """Per source, how many of its frames sent at the log's pace times ``speed`` a daemon's
+    token bucket (`laced.intake`: ``max_frames_per_s`` a second, bursts of one second's worth)
+    would reject as rate_limit; only the sources with any."""
+    elapsed = forward_elapsed(np.array([f.log_time_ns for f in frames], dtype=np.int64)) / 1e9 / speed
+    tokens: dict[str, tuple[float, float]] = {}  # source: (tokens, refilled at)
+    over: dict[str, int] = {}
+    for f, now in zip(frames, elapsed.tolist()):
+        have, then = tokens.get(f.source, (max_frames_per_s, now))
+        have = min(max_frames_per_s, have + (now - then) * max_frames_per_s)
+        if have < 1.0:
+            over[f.source] = over.get(f.source, 0) + 1
+        else:
+            have -= 1.0
+        tokens[f.source] = (have, now)
+    return over
+
+
 def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Callable[[], bool] | None = None,
-            on_frame: Callable[[LoggedFrame, float], None] | None = None) -> int:
+            on_frame: Callable[[LoggedFrame, float], None] | None = None, max_frames_per_s: float | None = None) -> int:
     """Put the logged frames onto Zenoh at the recorded pace times ``speed``; returns the number
     of frames sent. The pace is the log times (when the daemon recorded each frame; a converted
     dataset's are its stamps): frame stamps are each tracker's clock, and a tracker whose clock
-    is off, or that restarted with it behind, would stall the replay or flush the rest at once."""
+    is off, or that restarted with it behind, would stall the replay or flush the rest at once.
+    With ``max_frames_per_s`` (the daemon's ``limits.max_frames_per_s``), a pace the daemon
+    would reject part of is warned about before sending."""
+    if max_frames_per_s is not None:
+        over = over_rate_limit(log_.frames, speed, max_frames_per_s)
+        if over:
+            # Else the frames went out, "published N frames" was all it said, and the daemon
+            # (at the default 50 frames/s, a 2.5 Hz log at --speed 60) predicted a third of them.
+            n = sum(over.values())
+            log.warning("at --speed %g, %d of the %d frames (%s) come faster than limits.max_frames_per_s = %g "
+                        "frames/s per source and a daemon with that limit rejects them (rate_limit): lower --speed "
+                        "or raise the daemon's limit (--set limits.max_frames_per_s=...)", speed, n,
+                        len(log_.frames), ", ".join(f"{s}: {k}" for s, k in sorted(over.items())), max_frames_per_s)
     enc = msgspec.json.Encoder()
     publishers: dict[str, Any] = {}
     sent = 0

@@ -488,6 +488,42 @@ def test_replay_publish_drives_a_live_daemon_and_says_when_nothing_listens(tmp_p
         d.close()
 
 
+def test_replay_publish_warns_of_a_pace_the_daemons_rate_limit_rejects(tmp_path):
+    # A 2.5 Hz site log (THOR-MAGNI) at --speed 60 is 150 frames/s: a daemon at the default
+    # limits.max_frames_per_s (50) rejected two thirds of it as rate_limit while the command said
+    # only "published N frames". The count it warns of is the daemon's own token bucket's.
+    from laced.config import Limits
+    from laced.framing import write_track_log
+    from laced.intake import Intake, Rejection
+    from laced.keys import Keys
+    from laced.replay import over_rate_limit
+
+    from laced.messages import PersonObservation
+
+    frames = [TrackFrame(stamp_s=1.0e9 + 0.4 * k, persons=[PersonObservation(id="1", x_m=0.01 * k, y_m=0.0)])
+              for k in range(300)]
+    log_file = tmp_path / "site.mcap"
+    write_track_log(frames, log_file)
+    logged = ReplayLog.read([log_file]).frames
+    intake = Intake(Keys(), Limits())
+    t0 = logged[0].log_time_ns
+    verdicts = [intake.admit("laced/default/tracks/tracker", b"{}", 2, "application/json", 0.0,
+                             (f.log_time_ns - t0) / 1e9 / 60) for f in logged]
+    rejected = sum(isinstance(v, Rejection) and v.reason == "rate_limit" for v in verdicts)
+    assert rejected > len(logged) / 2 and over_rate_limit(logged, 60, 50.0) == {"tracker": rejected}
+    assert over_rate_limit(logged, 20, 50.0) == {}  # 50 frames/s: all pass
+    port = free_port()
+    listen = zenoh.Config()
+    listen.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    listen.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(listen):  # something to connect to; nothing subscribes
+        r = subprocess.run(laced_command("replay", str(log_file), "--publish", "--speed", "60", "--connect",
+                                         f"tcp/127.0.0.1:{port}"), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert f"at --speed 60, {rejected} of the {len(logged)} frames (tracker: {rejected}) come faster than " \
+           "limits.max_frames_per_s = 50" in r.stderr, r.stderr
+
+
 def test_a_source_whose_frames_are_all_rejected_lets_go_of_its_persons_after_source_idle_s(tmp_path):
     # A tracker reconfigured to another frame_id keeps sending, every frame rejected: its persons
     # stayed tracked for ever (persons_tracked, and their places among limits.max_persons), while
