@@ -738,7 +738,7 @@ def plot_curves(
 def plot_examples(
     tracks: Annotated[Optional[list[Path]], typer.Argument(help="Track files. Default: the bundled sample's test split.")] = None,
     map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s), any kind; default: the bundled default maps.")] = None,
-    methods: Annotated[str, typer.Option(help="Comma-separated methods, one column each.")] = "cvm,cliff,lace",
+    methods: Annotated[Optional[str], typer.Option(help="Comma-separated methods, one column each. Default: cvm and the method of each map (cvm,cliff,lace with the bundled maps).")] = None,
     count: Annotated[int, typer.Option(help="Number of windows (rows), drawn at random.")] = 3,
     window: Annotated[Optional[list[int]], typer.Option(help="Pick windows by index instead (repeatable).")] = None,
     min_travel: Annotated[float, typer.Option(help="Draw only windows whose person ends this far away (m).")] = 5.0,
@@ -758,8 +758,9 @@ def plot_examples(
     from laced.methods import parse_methods, preset as method_preset
     from laced.resources import default_cliff_map, default_map
 
-    names = parse_methods(methods)
     maps = load_maps(map_files or [default_map(), default_cliff_map()])
+    # Not always cvm,cliff,lace: a site with a LaCE map only was told 'cliff' needs a CLiFF map.
+    names = parse_methods(methods or ",".join(["cvm"] + [k for k in ("cliff", "lace") if k in maps]))
     cfg = EvalConfig(obs_steps=obs, horizon_steps=horizon, n_samples=samples)
     windows, preds = example_predictions(
         _default_tracks(tracks, "test"), maps, names, cfg, _bounds(bounds), count, seed, window or (),

@@ -106,6 +106,14 @@ def test_examples_figure(files):
     check_png(picked)
 
 
+def test_examples_default_to_the_methods_of_the_maps_given(files):
+    # A site with a LaCE map only: the default methods were cvm,cliff,lace whatever the maps, so
+    # the figure failed with "method 'cliff' needs a CLiFF map" for a method nobody asked for.
+    out = files["dir"] / "lace-only.png"
+    run("examples", files["test"], "--map", files["lace"], "--count", "1", "--horizon", "10", "-o", out)
+    check_png(out)
+
+
 def test_fde_needs_per_window_errors(files, tmp_path):
     result = json.loads(files["result"].read_text())
     del result["per_window"]
