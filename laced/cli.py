@@ -515,7 +515,8 @@ def demo(
     from laced.resources import sample_log
 
     def view(st) -> Table:
-        t = Table(title=f"laced demo · sample log at {speed:g}x · daemon log {st.log_file}", title_justify="left")
+        what = "sample log" if log_file is None else log_file.name  # --log: the operator's log, not the sample
+        t = Table(title=f"laced demo · {what} at {speed:g}x · daemon log {st.log_file}", title_justify="left")
         for col in ("frames sent", "predictions", "persons predicted", "latency p50 / p99 (ms)", f"rolling ADE / FDE @20 s (m), last {len(st.ade)}"):
             t.add_column(col, justify="right")
         p50, p99 = st.latency_p(50), st.latency_p(99)
