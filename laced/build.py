@@ -6,6 +6,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from laced.cliff_map import CliffMap
 from laced.datasets import load_tracks
 from laced.errors import DataError
@@ -40,13 +42,28 @@ def observations_from_files(paths: Sequence[str | Path], dt_s: float, max_gap_s:
     return obs
 
 
+# A median walking speed above this (the top of a LaCE map's speed bins) is not people walking
+# in metres and seconds: positions in millimetres or centimetres.
+MAX_MEDIAN_SPEED_M_S = 5.0
+
+
 def _observations(paths: Sequence[str | Path], opts, stage: Stage) -> Observations:
     """The tracks' observations on the map's time step; bounds that miss all of them are an error
-    that says where the data is."""
+    that says where the data is, and so are speeds no walker has (positions not in metres)."""
     stage("reading and resampling tracks")
     obs = observations_from_files(paths, opts.dt_s, opts.max_gap_s)
     if opts.bounds is not None:
         opts.bounds.require_some(obs.xy, "observations")
+    median = float(np.median(obs.speed))
+    if median > MAX_MEDIAN_SPEED_M_S:
+        # Else a map of positions in millimetres was built without a word: every observation in
+        # the fastest speed bin, every prediction off the map of the site in metres.
+        raise DataError(
+            f"the median speed of the {len(obs):,} observations is {median:,.1f} m/s, faster than anyone "
+            f"walks (over {MAX_MEDIAN_SPEED_M_S:g} m/s): are x_m, y_m in metres? (millimetres give 1000 "
+            f"times, centimetres 100 times the speed; they lie in x {obs.xy[:, 0].min():,.6g}.."
+            f"{obs.xy[:, 0].max():,.6g}, y {obs.xy[:, 1].min():,.6g}..{obs.xy[:, 1].max():,.6g})"
+        )
     return obs
 
 

@@ -220,6 +220,19 @@ def test_a_max_gap_below_the_sampling_interval_is_named(corridor_csvs, corridor_
     one_line_error(r, "no evaluation windows", "sampled every 1 s", "max_gap_s = 0.5")
 
 
+def test_positions_not_in_metres_are_named_before_a_map_is_built(corridor_tracks, tmp_path):
+    # A site's export in millimetres built a map without a word: every observation in the
+    # fastest speed bin (5 m/s and over), the map's area 1000 times the site's.
+    mm = Tracks(corridor_tracks.t, corridor_tracks.person, corridor_tracks.xy * 1000.0)
+    path = write_csv(tmp_path / "mm.csv", mm)
+    for kind_args in (["--clusters", "30"], ["--kind", "cliff"]):
+        r = runner.invoke(app, ["build", str(path), "-o", str(tmp_path / "mm.map"), *kind_args])
+        one_line_error(r, "m/s, faster than anyone walks", "are x_m, y_m in metres?")
+        assert not (tmp_path / "mm.map").exists()
+    metres = write_csv(tmp_path / "m.csv", corridor_tracks)  # the same walks in metres build
+    assert runner.invoke(app, ["build", str(metres), "-o", str(tmp_path / "m.lace"), "--clusters", "30"]).exit_code == 0
+
+
 def test_an_empty_mcap_log_says_it_is_empty(tmp_path):
     # The reader's EndOfFile has no text, and the message ended in "()".
     log = tmp_path / "empty.mcap"
