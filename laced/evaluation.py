@@ -104,7 +104,8 @@ class EvalResult:
 
     @property
     def horizons_s(self) -> list[float]:
-        return [float(h * self.windows.dt_s) for h in range(1, self.config.horizon_steps + 1)]
+        # Rounded off the float product: at dt 0.4 s, 3 steps were 1.2000000000000002 s in the JSON.
+        return [round(h * self.windows.dt_s, 9) for h in range(1, self.config.horizon_steps + 1)]
 
     def to_json(self, per_window: bool = False) -> dict[str, Any]:
         """Summary curves per method; with ``per_window`` also each window's current position

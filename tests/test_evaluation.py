@@ -64,3 +64,13 @@ def test_paper_protocol_stops_trajectories_off_the_map(corridor_map):
     scored = out["methods"]["lace"]["scored_windows"]
     assert scored == sorted(scored, reverse=True)
     assert out["methods"]["cvm"]["scored_windows"] == [len(w)] * 30
+
+
+def test_horizons_are_the_times_of_the_steps_at_any_time_step():
+    # A 2.5 Hz site resampled at its own 0.4 s: the JSON said 1.2000000000000002 s for step 3
+    # (19.200000000000003 for step 48), so a horizon looked up as 1.2 was not found.
+    seg = resample(l_corridor_tracks(n_persons=10, seed=2), dt_s=0.4)
+    cfg = EvalConfig(obs_steps=3, horizon_steps=50, seeds=(0,), protocol="full")
+    result = evaluate({"cvm": CvmPredictor()}, prepare_windows(seg, cfg, None), cfg).to_json()
+    assert result["horizons_s"][2] == 1.2 and result["horizons_s"][47] == 19.2 and result["horizons_s"][-1] == 20.0
+    assert result["horizons_s"] == [float(f"{0.4 * h:.6f}") for h in range(1, 51)]
