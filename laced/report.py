@@ -91,7 +91,9 @@ def coverage_line(result: dict[str, Any]) -> list[Text]:
     if not on:
         return []
     radius = result["config"].get("radius_m")
-    reach = f"within {radius:g} m of a centre" if radius is not None else "within reach"
+    # A CLiFF-map has grid locations, not cluster centres.
+    near = " or ".join(w for k, w in (("lace", "a centre"), ("cliff", "a CLiFF location")) if k in on) or "the map"
+    reach = f"within {radius:g} m of {near}" if radius is not None else "within reach"
     return [Text(
         f"windows starting on the map ({reach}; off it a method steps as CVM): "
         + ", ".join(f"{label(name)} {100 * v:.0f} %" for name, v in on.items()),

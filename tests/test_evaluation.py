@@ -74,3 +74,20 @@ def test_horizons_are_the_times_of_the_steps_at_any_time_step():
     result = evaluate({"cvm": CvmPredictor()}, prepare_windows(seg, cfg, None), cfg).to_json()
     assert result["horizons_s"][2] == 1.2 and result["horizons_s"][47] == 19.2 and result["horizons_s"][-1] == 20.0
     assert result["horizons_s"] == [float(f"{0.4 * h:.6f}") for h in range(1, 51)]
+
+
+def test_the_map_reach_is_said_of_what_each_kind_of_map_has(corridor_map, corridor_cliff_map):
+    # CLiFF-LHMP alone was said to start "within 1 m of a centre": a CLiFF-map has grid locations.
+    from laced.predictors import CliffPredictor
+    from laced.report import coverage_line
+
+    cfg = EvalConfig(seeds=(0,), protocol="full")
+    windows = prepare_windows(resample(l_corridor_tracks(n_persons=8, seed=3, t0=2e9)), cfg, None)
+    for predictors, said in (({"cliff": CliffPredictor(corridor_cliff_map)}, "within 1 m of a CLiFF location;"),
+                             ({"lace": LacePredictor(corridor_map)}, "within 1 m of a centre;"),
+                             ({"cliff": CliffPredictor(corridor_cliff_map), "lace": LacePredictor(corridor_map)},
+                              "within 1 m of a centre or a CLiFF location;")):
+        result = evaluate(predictors, windows, cfg).to_json()
+        result["config"]["radius_m"] = 1.0
+        (line,) = coverage_line(result)
+        assert said in line.plain, line.plain
