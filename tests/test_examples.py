@@ -181,3 +181,24 @@ def test_the_proximity_consumer_lets_go_of_trackers_gone_for_good():
             positions.add(f"cam{k}", TrackFrame(stamp_s=T0 + k + 0.1 * j, persons=[PersonObservation(id="1", x_m=1.0, y_m=2.0)]))
         assert positions.at(f"cam{k}", T0 + k + 0.1, wait_s=0.0) == {"1": (1.0, 2.0)}
     assert len(positions._frames) <= 62 and len(positions._heard) <= 62
+
+
+def test_the_proximity_window_is_within_s_whatever_the_time_step():
+    # At dt 0.4 s (a 2.5 Hz site) --within 5 looked round(12.5) = 12 steps, 4.8 s, ahead: a walker
+    # entering the radius at 4.9 s was not reported; --within 3 looked 3.2 s ahead and reported
+    # one entering at 3.1 s.
+    from laced.messages import PersonPrediction, PredictionFrame, Trajectory
+    from tools.examples.proximity_alert import near
+
+    dt = 0.4
+    points = [(10.0 - 1.0 * dt * k, 0.0) for k in range(1, 51)]  # 1 m/s towards the robot at 0, 0
+    person = PersonPrediction(id="1", on_map=True, laminar_dominance=0.5, best=0,
+                              trajectories=[Trajectory(points=points, log_prob=0.0, probability=1.0)])
+    frame = PredictionFrame(stamp_s=1.7e9, frame_id="map", map_version=1, dt_s=dt, horizon_s=20.0,
+                            persons=[person], source="cam")
+    robot = np.zeros(2)
+    (row,) = near(frame, robot, 5.1, 5.0)  # enters at 4.9 s
+    assert row["in_s"] == pytest.approx(4.9, abs=1e-6)
+    assert near(frame, robot, 6.9, 3.0) == []  # enters at 3.1 s, after the 3 s asked for
+    (row,) = near(frame, robot, 7.1, 3.0)
+    assert row["in_s"] == pytest.approx(2.9, abs=1e-6)

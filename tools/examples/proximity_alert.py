@@ -63,7 +63,9 @@ def near(frame: PredictionFrame, robot: np.ndarray, radius_m: float, within_s: f
     person already near is reported at 0 s); without it, the first predicted point (at dt) is
     the earliest time."""
     rows = []
-    steps = int(round(within_s / frame.dt_s))
+    # Up to the first point at or after within_s (entries later than within_s are dropped below):
+    # rounding within_s / dt looked 4.8 s ahead for --within 5 at dt 0.4 s, and 3.2 s for 3.
+    steps = int(np.ceil(within_s / frame.dt_s - 1e-9))
     now = now or {}
     for p in frame.persons:
         paths = [predicted_path(p)] + [t.points for t in p.trajectories]  # the path, then the samples
@@ -75,6 +77,7 @@ def near(frame: PredictionFrame, robot: np.ndarray, radius_m: float, within_s: f
             pts = np.concatenate([np.broadcast_to(np.asarray(now[p.id], dtype=float), (len(pts), 1, 2)), pts], axis=1)
             t_first = 0.0
         times = entry_times(pts, robot, radius_m, frame.dt_s, t_first)
+        times = np.where(times <= within_s + 1e-9, times, np.nan)
         hit = np.isfinite(times)
         if not hit.any():
             continue
