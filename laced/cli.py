@@ -472,7 +472,8 @@ def replay(
         cfg = config_for(log_, load_config(config_file) if config_file else None, {})
         session = open_session(client_settings(connect))
         try:
-            sent = publish_frames(log_, session, Keys(cfg.prefix, cfg.site), speed)
+            sent = publish_frames(log_, session, Keys(cfg.prefix, cfg.site), speed,
+                                  max_frames_per_s=cfg.limits.max_frames_per_s)
         finally:
             session.close()
         console.print(f"published {sent:,} frames to {connect}")
@@ -523,7 +524,8 @@ def demo(
     from laced.resources import sample_log
 
     def view(st) -> Table:
-        t = Table(title=f"laced demo · sample log at {speed:g}x · daemon log {st.log_file}", title_justify="left")
+        what = "sample log" if log_file is None else log_file.name  # --log: the operator's log, not the sample
+        t = Table(title=f"laced demo · {what} at {speed:g}x · daemon log {st.log_file}", title_justify="left")
         for col in ("frames sent", "predictions", "persons predicted", "latency p50 / p99 (ms)", f"rolling ADE / FDE @20 s (m), last {len(st.ade)}"):
             t.add_column(col, justify="right")
         p50, p99 = st.latency_p(50), st.latency_p(99)
@@ -746,7 +748,7 @@ def plot_curves(
 def plot_examples(
     tracks: Annotated[Optional[list[Path]], typer.Argument(help="Track files. Default: the bundled sample's test split.")] = None,
     map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s), any kind; default: the bundled default maps.")] = None,
-    methods: Annotated[str, typer.Option(help="Comma-separated methods, one column each.")] = "cvm,cliff,lace",
+    methods: Annotated[Optional[str], typer.Option(help="Comma-separated methods, one column each. Default: cvm and the method of each map (cvm,cliff,lace with the bundled maps).")] = None,
     count: Annotated[int, typer.Option(help="Number of windows (rows), drawn at random.")] = 3,
     window: Annotated[Optional[list[int]], typer.Option(help="Pick windows by index instead (repeatable).")] = None,
     min_travel: Annotated[float, typer.Option(help="Draw only windows whose person ends this far away (m).")] = 5.0,
@@ -766,8 +768,9 @@ def plot_examples(
     from laced.methods import parse_methods, preset as method_preset
     from laced.resources import default_cliff_map, default_map
 
-    names = parse_methods(methods)
     maps = load_maps(map_files or [default_map(), default_cliff_map()])
+    # Not always cvm,cliff,lace: a site with a LaCE map only was told 'cliff' needs a CLiFF map.
+    names = parse_methods(methods or ",".join(["cvm"] + [k for k in ("cliff", "lace") if k in maps]))
     cfg = EvalConfig(obs_steps=obs, horizon_steps=horizon, n_samples=samples)
     windows, preds = example_predictions(
         _default_tracks(tracks, "test"), maps, names, cfg, _bounds(bounds), count, seed, window or (),
