@@ -86,6 +86,16 @@ class Rejection:
         return f"{key}: {self.field}: {self.message}"
 
 
+def take_token(tokens: float, refilled_s: float, now_s: float, rate_per_s: float) -> tuple[bool, float]:
+    """A source's token bucket (``rate_per_s`` frames a second, bursts of one second's worth),
+    refilled from ``refilled_s`` to ``now_s``: whether a frame at ``now_s`` passes, and the
+    tokens left. The daemon's rate limit, and what `laced replay --publish` warns of."""
+    tokens = min(rate_per_s, tokens + (now_s - refilled_s) * rate_per_s)
+    if tokens < 1.0:
+        return False, tokens
+    return True, tokens - 1.0
+
+
 @dataclass
 class _Source:
     tokens: float
@@ -145,12 +155,10 @@ class Intake:
                 return Rejection("too_many_sources", "key", f"a new source while limits.max_sources {lim.max_sources} are active")
             state = self._sources[source] = _Source(tokens=lim.max_frames_per_s, refilled_s=mono_s)
         state.last_seen_s = mono_s
-        # Token bucket: max_frames_per_s per second, bursts of one second's worth.
-        state.tokens = min(lim.max_frames_per_s, state.tokens + (mono_s - state.refilled_s) * lim.max_frames_per_s)
+        passes, state.tokens = take_token(state.tokens, state.refilled_s, mono_s, lim.max_frames_per_s)
         state.refilled_s = mono_s
-        if state.tokens < 1.0:
+        if not passes:
             return Rejection("rate_limit", "key", f"more than limits.max_frames_per_s {lim.max_frames_per_s:g} frames/s")
-        state.tokens -= 1.0
         kind = transport.JSON if encoding in JSON_ENCODINGS else transport.MSGPACK if encoding in MSGPACK_ENCODINGS else None
         if kind is None:
             return Rejection("unknown_encoding", "encoding", f"{encoding!r} is neither JSON nor msgpack")

@@ -25,7 +25,7 @@ from laced.client import forward_elapsed, paced
 from laced.config import Config, with_overrides
 from laced.errors import DataError
 from laced.evaluation import EvalConfig, EvalResult, evaluate, method_result, score_prediction
-from laced.intake import IDLE_CHECK_S
+from laced.intake import IDLE_CHECK_S, take_token
 from laced.methods import make_predictors
 from laced.keys import Keys
 from laced.mcaplog import (
@@ -298,12 +298,9 @@ def over_rate_limit(frames: Sequence[LoggedFrame], speed: float, max_frames_per_
     tokens: dict[str, tuple[float, float]] = {}  # source: (tokens, refilled at)
     over: dict[str, int] = {}
     for f, now in zip(frames, elapsed.tolist()):
-        have, then = tokens.get(f.source, (max_frames_per_s, now))
-        have = min(max_frames_per_s, have + (now - then) * max_frames_per_s)
-        if have < 1.0:
+        passes, have = take_token(*tokens.get(f.source, (max_frames_per_s, now)), now, max_frames_per_s)
+        if not passes:
             over[f.source] = over.get(f.source, 0) + 1
-        else:
-            have -= 1.0
         tokens[f.source] = (have, now)
     return over
 
