@@ -148,6 +148,7 @@ class Status(Message):
     recorder_error: Union[str, None] = None
     snapshot_errors: int = 0
     snapshot_error: Union[str, None] = None
+    persons_on_map: int = 0  # of persons_predicted, those with a map centre within predict.radius_m
 
 
 class MapSummary(Message):

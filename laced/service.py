@@ -64,6 +64,8 @@ WAKE_S = 0.2  # the worker's longest sleep on an empty inbox (shorter under a sh
 STATUS_INTERVAL_S = 2.0  # STATUS= to systemd
 CLIENT_CONNECT_S = 60.0  # a client waits this long at start for its router to come up
 STARTUP_EXTEND_S = 60.0  # asked of systemd before each slow start step (map load, connect)
+ON_MAP_BLOCK = 1000  # persons predicted per judgement of the share of them on the map
+ON_MAP_FEW = 0.05  # a share on the map below this is warned about (replaying the bundled log: 88 %)
 
 
 @dataclass(frozen=True)
@@ -173,6 +175,8 @@ class Service:
         self.intake = Intake(self.keys, config.limits, config.frame_id)
         self.rejections = RejectionLog(config.limits.log_interval_s)
         self.counts: Counter = Counter()
+        self._on_map_block = [0, 0]  # persons predicted, of them on the map, since the last judgement
+        self._few_on_map = False
         self.latency_ms: deque = deque(maxlen=2048)
         # written by the snapshot thread, read by the worker's status
         self.last_snapshot: str | None = None
@@ -463,7 +467,26 @@ class Service:
             pub = self._publishers[source] = self.session.declare_publisher(self.keys.predictions(source))
         pub.put(data, encoding=enc)
         self.counts["predictions_out"] += 1
-        self.counts["persons_predicted"] += len(out.ids)
+        self._count_on_map(len(out.ids), sum(out.outgoing.on_map))
+
+    def _count_on_map(self, predicted: int, on_map: int) -> None:
+        """Count the persons predicted and those on the map, and judge each ON_MAP_BLOCK of them:
+        a map of another site, or tracks in another frame under the map's frame_id, was served
+        without a word (every prediction then a constant-velocity one). Said once per streak."""
+        self.counts["persons_predicted"] += predicted
+        self.counts["persons_on_map"] += on_map
+        block = self._on_map_block
+        block[0] += predicted
+        block[1] += on_map
+        if block[0] < ON_MAP_BLOCK:
+            return
+        few = block[1] < ON_MAP_FEW * block[0]
+        if few and not self._few_on_map:
+            log.warning("only %.1f %% of the last %d persons predicted stood on the map (within predict.radius_m "
+                        "%g m of it): is %s the map of this site, and are the tracks in its frame?",
+                        100.0 * block[1] / block[0], block[0], self.config.predict.radius_m, self.map_source)
+        self._few_on_map = few
+        block[:] = [0, 0]
 
     def _record_frame(self, key: str, source: str, frame: TrackFrame, out: FrameOutput) -> None:
         rec = self.recorder
@@ -568,6 +591,7 @@ class Service:
             persons_tracked=self.pipeline.buffers.n_tracked,
             predictions_out=self.counts["predictions_out"],
             persons_predicted=self.counts["persons_predicted"],
+            persons_on_map=self.counts["persons_on_map"],
             observations_learned=ref.learned if ref else 0,
             observations_pooled=ref.pooled if ref else 0,
             refinement_batches=ref.batches if ref else 0,

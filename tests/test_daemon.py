@@ -312,3 +312,27 @@ def test_a_daemon_gone_quiet_begins_no_file_until_a_frame_comes(tmp_path):
         d.close()
     files = d.recordings()
     assert files and all(read_track_frames(f) for f in files), [len(read_track_frames(f)) for f in files]
+
+
+def test_tracks_that_stand_off_the_map_are_counted_and_said(tmp_path):
+    # Tracks of another site (or in another frame under the map's frame_id) were served without a
+    # word: every prediction a constant-velocity one, the status saying nothing of it.
+    d = Daemon(tmp_path, "--no-learn", *SETTINGS)
+    try:
+        seen = []
+        accepted = 0
+        for source, centre in (("here", (-12.5, 2.5)), ("elsewhere", (5000.0, 5000.0))):
+            # over 2000 persons predicted each: the judged blocks of 1000 include one of these alone
+            frames = walker_frames(seed=7, n_persons=16, duration_s=20, centre=centre)
+            accepted += len(frames)
+            got, sub, _ = drive(d, {source: (frames, "application/json")}, pause_s=0.002)
+            assert wait_until(lambda: d.status().frames_accepted == accepted)
+            sub.undeclare()
+            seen.append(d.status())
+            assert ("stood on the map" in d.log_text()) is (source == "elsewhere")
+        here, both = seen
+        assert here.persons_predicted > 2000 and 0.8 * here.persons_predicted < here.persons_on_map
+        assert both.persons_predicted > 2 * here.persons_predicted - 100 and both.persons_on_map == here.persons_on_map
+        assert d.log_text().count("stood on the map") == 1  # once per streak
+    finally:
+        d.close()
