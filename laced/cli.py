@@ -515,13 +515,18 @@ def demo(
     speed: Annotated[float, typer.Option(help="Replay pace: 60 sends an hour of tracks in a minute.")] = 60.0,
     out: Annotated[Path, typer.Option(help="Folder for the daemon's recording, snapshots and log.")] = Path("laced-demo"),
     log_file: Annotated[Optional[Path], typer.Option("--log", help="Track log to replay (default: the bundled sample log).")] = None,
+    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s) to serve (default: the bundled default map); a site's own log wants its own map.")] = None,
 ) -> None:
-    """Run the daemon with the default map, feed it the sample log over Zenoh, show live scores."""
+    """Run the daemon with the default map (or --map), feed it the sample log (or --log) over Zenoh, show live scores."""
     from rich.live import Live
     from rich.table import Table
 
+    from laced.commands import load_maps
     from laced.demo import run_demo
     from laced.resources import sample_log
+
+    if map_files:
+        load_maps(map_files, [])  # a missing or foreign file is named here, not as the daemon's exit code
 
     def view(st) -> Table:
         what = "sample log" if log_file is None else log_file.name  # --log: the operator's log, not the sample
@@ -537,7 +542,8 @@ def demo(
         return t
 
     with Live(console=err_console, refresh_per_second=4, transient=False) as live:
-        state = run_demo(log_file or sample_log(), out, speed, on_update=lambda st: live.update(view(st)))
+        state = run_demo(log_file or sample_log(), out, speed, on_update=lambda st: live.update(view(st)),
+                         extra_args=[a for p in map_files or [] for a in ("--map", str(p))])
     err_console.print()
     s = state.status
     if s is not None:

@@ -230,6 +230,25 @@ def test_demo_runs_the_daemon_on_a_log_and_leaves_a_replayable_recording(tmp_pat
     assert list((out / "state").glob("snapshot-*.lace"))
 
 
+def test_demo_serves_the_maps_it_is_given(tmp_path):
+    # A site's own log was always served on the bundled ATC map: demo had no --map.
+    from laced.mcaplog import LogContents
+    from laced.resources import default_cliff_map, default_map
+
+    small = tmp_path / "small.mcap"
+    write_track_log([lf.frame for lf in read_track_frames(sample_log())][2000:2200], small)
+    out = tmp_path / "demo"
+    args = ["demo", "--log", str(small), "--speed", "100", "--out", str(out)]
+    r = runner.invoke(app, [*args, "--map", str(default_map()), "--map", str(default_cliff_map())])
+    assert r.exit_code == 0, r.output
+    (rec,) = sorted((out / "recordings").glob("*.mcap"))
+    contents = LogContents({}, {})
+    read_track_frames(rec, contents)
+    assert sorted(contents.attachments) == ["map.cliff", "map.lace"]  # the bundled default serves LaCE alone
+    r = runner.invoke(app, [*args, "--map", str(tmp_path / "nowhere.lace")])
+    assert r.exit_code == 2 and "nowhere.lace" in r.output
+
+
 def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_map_is_missing(tmp_path, caplog):
     import pytest
 
