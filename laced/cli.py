@@ -311,10 +311,18 @@ def eval_(
     for cfg in configs:
         with _progress() as progress:
             task = progress.add_task(f"predicting ({cfg.protocol})", total=None)
-            result = evaluate_tracks(
-                _default_tracks(tracks, "test"), maps, names, cfg, _bounds(bounds), opts,
-                max_gap, progress=lambda done, total: progress.update(task, completed=done, total=total),
-            )
+            try:
+                result = evaluate_tracks(
+                    _default_tracks(tracks, "test"), maps, names, cfg, _bounds(bounds), opts,
+                    max_gap, progress=lambda done, total: progress.update(task, completed=done, total=total),
+                )
+            except LacedError as exc:
+                # --protocol both where the paper protocol keeps no window (every track pauses,
+                # common in a small room): the full run is still reported and written.
+                if len(configs) == 1 or cfg.protocol != "paper":
+                    raise
+                err_console.print(f"[yellow]the paper protocol is left out: {exc}[/]")
+                continue
         result.extra_config["preset"] = preset
         runs[cfg.protocol] = result.to_json(per_window=per_window)
         console.print(eval_table(runs[cfg.protocol]))
@@ -322,7 +330,7 @@ def eval_(
         console.print(comparison_table(runs))
     if json_out:
         json_out.parent.mkdir(parents=True, exist_ok=True)
-        out = runs[protocols[0]] if len(runs) == 1 else {"protocols": runs}
+        out = runs[protocols[0]] if len(protocols) == 1 else {"protocols": runs}
         json_out.write_text(json.dumps(out, indent=1))
         console.print(f"wrote {json_out}")
     if plot:

@@ -311,6 +311,24 @@ def test_table_i_and_the_curves_figure_name_the_samples_the_single_output_used(
     assert len(titles) == 2 and all("weighted of 20" in t for t in titles), titles
 
 
+def test_protocol_both_reports_the_full_run_when_the_paper_protocol_keeps_no_window(corridor_map, tmp_path):  # noqa: F811
+    # Every track pauses (standing 6 s): the paper protocol drops them all, and --protocol both
+    # stopped with its error after printing the full run, whose JSON was never written.
+    t = np.arange(40.0)
+    x = np.where(t < 10, t, np.where(t < 16, 10.0, t - 6.0))
+    rows = [(2e9 + k + 100 * p, p, x[k] + 3 * p, 0.5 * p) for p in range(3) for k in range(len(t))]
+    csv = tmp_path / "pausing.csv"
+    np.savetxt(csv, np.array(rows), delimiter=",", fmt=["%.3f", "%d", "%.3f", "%.3f"])
+    js = tmp_path / "both.json"
+    r = runner.invoke(app, ["eval", str(csv), "--map", str(corridor_map), "--seeds", "1", "--protocol", "both",
+                            "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    assert "paper protocol is left out" in r.output and "--protocol full scores them all" in r.output
+    assert list(json.loads(js.read_text())["protocols"]) == ["full"]
+    r = runner.invoke(app, ["eval", str(csv), "--map", str(corridor_map), "--seeds", "1", "--protocol", "paper"])
+    one_line_error(r, "no evaluation windows under the paper protocol")
+
+
 def test_options_that_would_do_nothing_are_refused(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
     # Each of these ran and silently ignored the option the user gave.
     from laced.resources import sample_log
