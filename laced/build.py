@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,11 @@ from laced.observations import Observations
 from laced.tracks import gap_hint, resample
 
 Stage = Callable[[str], None]
+log = logging.getLogger(__name__)
+# Observations per cluster below which its laminar component rests on a handful of steps over
+# hundreds of (speed, direction) cells: the paper's 500 clusters suit a day of a mall (ATC's
+# middle area: about 260 each), not an hour of a small room.
+FEW_PER_CLUSTER = 20
 
 
 @dataclass(frozen=True)
@@ -71,6 +77,10 @@ def build_lace_map(paths: Sequence[str | Path], opts: BuildOptions = BuildOption
     """Build a LaCE map from track files (the `laced build` command)."""
     stage = stage or (lambda _: None)
     obs = _observations(paths, opts, stage)
+    if len(obs) < FEW_PER_CLUSTER * opts.clusters:
+        log.warning("%s clusters from %s observations, about %.1f each: each cluster's flow rests on a handful of "
+                    "steps; --clusters %s or fewer suits this data (at least %d observations each)", f"{opts.clusters:,}",
+                    f"{len(obs):,}", len(obs) / opts.clusters, f"{max(1, len(obs) // FEW_PER_CLUSTER):,}", FEW_PER_CLUSTER)
     stage(f"clustering and filtering {len(obs):,} observations")
     model = LaceMap(
         opts.clusters,

@@ -27,6 +27,18 @@ def corridor_csvs(tmp_path_factory):
     return train, test
 
 
+def test_a_map_of_more_clusters_than_its_data_fills_is_said_at_build(corridor_csvs, tmp_path, caplog):
+    # The paper's 500 clusters built silently from an hour of a small room (THOR-MAGNI: 18
+    # observations a cluster, over 900 cells each).
+    train, _ = corridor_csvs
+    r = runner.invoke(app, ["build", str(train), "-o", str(tmp_path / "thin.lace"), "--clusters", "200"])
+    assert r.exit_code == 0, r.output
+    assert "200 clusters from 2,340 observations, about 11.7 each" in caplog.text and "--clusters 117 or fewer" in caplog.text
+    caplog.clear()
+    r = runner.invoke(app, ["build", str(train), "-o", str(tmp_path / "fine.lace"), "--clusters", "60"])
+    assert r.exit_code == 0 and "observations, about" not in caplog.text, r.output
+
+
 def test_build_info_eval_round_trip(corridor_csvs, tmp_path):
     train, test = corridor_csvs
     out = tmp_path / "c.lace"
