@@ -239,11 +239,28 @@ def thor(args) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("part", choices=["validation", "test", "thor"])
-    ap.add_argument("--atc", type=Path, default=SHARED / "atc-1024")
-    ap.add_argument("--thor", type=Path, default=SHARED / "thor-magni")
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--json", type=Path, help="also write the figures here")
+    ap.add_argument("--atc", type=Path, default=SHARED / "atc-1024",
+                    help="folder of the atc-1024 CSVs (validation, test; default: ../shared/data/atc-1024)")
+    ap.add_argument("--thor", type=Path, default=SHARED / "thor-magni",
+                    help="folder of magni-A.csv and magni-B.csv (thor; default: ../shared/data/thor-magni)")
+    ap.add_argument("--seeds", type=int, default=3, help="random seeds each LaCE-LHMP figure is averaged over (default: 3)")
+    ap.add_argument("--json", type=Path, help="also write the figures here (ADE, FDE in m)")
     args = ap.parse_args()
+    # Checked before the work: --seeds 0 and a --json into a missing folder failed at the end, a
+    # missing THOR-MAGNI file with a DataError traceback.
+    if args.seeds < 1:
+        ap.error(f"--seeds must be at least 1, got {args.seeds}")
+    if args.json and not args.json.parent.is_dir():
+        ap.error(f"--json {args.json}: no folder {args.json.parent}")
+    if args.part == "thor":
+        missing = [f.name for f in (args.thor / "magni-A.csv", args.thor / "magni-B.csv") if not f.is_file()]
+        if missing:
+            ap.error(f"{args.thor}: no {' or '.join(missing)}")
+    else:
+        hours = range(9, 15) if args.part == "validation" else range(9, 21)
+        missing = [h for h in hours if not any(args.atc.glob(f"atc-1024-{h}_*.csv"))]
+        if missing:
+            ap.error(f"{args.atc}: no atc-1024 files of hours {', '.join(map(str, missing))} (atc-1024-H_*.csv)")
     result = {"validation": validation, "test": test, "thor": thor}[args.part](args)
     if args.json:
         args.json.write_text(json.dumps(result, indent=1, default=float) + "\n")

@@ -21,6 +21,9 @@ from laced.transport import JSON, MSGPACK, client_settings, open_session
 
 AREA = (-24.0, -1.0, -9.0, 14.0)  # inside the bundled map's middle area
 PROBE_LOOPS = 300
+WARMUP_S = 2.0  # of each load, not measured
+# Shorter, the 200-person load measured no frame and stopped with a TypeError once its daemon had run.
+MIN_SECONDS = WARMUP_S + 1.0
 
 
 def cpu_probe_us() -> float:
@@ -140,7 +143,7 @@ def _load(n_persons: int, seconds: float, record: bool, msgpack: bool = False) -
             session = open_session(client_settings(endpoint), retry_s=30.0, alive=lambda: daemon.poll() is None)
             try:
                 wait_for_status(session, keys, 30.0, daemon)
-                figures = _run(session, keys, psutil.Process(daemon.pid), n_persons, 10.0, seconds, 2.0, msgpack)
+                figures = _run(session, keys, psutil.Process(daemon.pid), n_persons, 10.0, seconds, WARMUP_S, msgpack)
                 st = wait_for_status(session, keys, 5.0, daemon)
             finally:
                 session.close()
@@ -186,4 +189,6 @@ if __name__ == "__main__":
                         help="length of the 200-person load (s; the 50-person loads take 20 s each); default 60")
     parser.add_argument("--no-record", dest="record", action="store_false", help="run the daemon without recording")
     args = parser.parse_args()
+    if not MIN_SECONDS <= args.seconds < float("inf"):
+        parser.error(f"seconds must be at least {MIN_SECONDS:g} (the first {WARMUP_S:g} s are not measured), got {args.seconds:g}")
     print(json.dumps(daemon_figures(args.seconds, args.record), indent=1))

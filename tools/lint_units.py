@@ -88,10 +88,13 @@ def lint(unit_dir: Path, laced: str, max_exposure: float, analyze: str) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("unit_dir", nargs="?", type=Path, default=Path(__file__).resolve().parent.parent / "deploy")
+    parser.add_argument("unit_dir", nargs="?", type=Path, default=Path(__file__).resolve().parent.parent / "deploy",
+                        help="folder of the systemd units to lint (default: the repository's deploy/)")
     parser.add_argument("--laced", default=default_laced(), help=f"executable to put in place of {PRODUCTION_LACED}")
     parser.add_argument("--max-exposure", type=float, default=1.5, help="highest allowed exposure (0-10)")
     args = parser.parse_args(argv)
+    if not args.unit_dir.is_dir():  # was a FileNotFoundError traceback
+        parser.error(f"{args.unit_dir}: no such folder")
     analyze = shutil.which("systemd-analyze")
     if analyze is None:
         print("systemd-analyze not found: install systemd (apt-get install -y systemd)", file=sys.stderr)

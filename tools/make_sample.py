@@ -52,10 +52,16 @@ def write_csv_gz(rows: np.ndarray, path: Path, header: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--atc", type=Path, default=Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "atc-1024")
-    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "laced" / "data")
+    ap.add_argument("--atc", type=Path, default=Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "atc-1024",
+                    help="folder of the atc-1024 CSVs (atc-1024-H_{train,test}.csv; default: ../shared/data/atc-1024)")
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "laced" / "data",
+                    help="where to write the sample and the maps (default: the package's laced/data)")
     ap.add_argument("--cliff-only", action="store_true", help="rebuild only default.cliff from the shipped sample")
     args = ap.parse_args()
+    # Checked before anything is written: with none of these files it was a ValueError traceback.
+    wanted = [args.atc / f"atc-1024-{h}_{split}.csv" for h in HOURS for split in ("train", "test")]
+    if not args.cliff_only and not all(any(f.exists() for f in wanted[i::2]) for i in (0, 1)):
+        ap.error(f"{args.atc}: no atc-1024 train and test files of hours {HOURS[0]}-{HOURS[-1]} (atc-1024-H_train.csv, atc-1024-H_test.csv)")
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.cliff_only:
         make_sample_and_lace_map(args)

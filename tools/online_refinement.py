@@ -61,9 +61,17 @@ def by_hour(out, method: str) -> dict[int, tuple[float, float, int]]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--atc", type=Path, default=DEFAULT_ATC)
-    ap.add_argument("--json", type=Path)
+    ap.add_argument("--atc", type=Path, default=DEFAULT_ATC,
+                    help="folder of the atc-1024 CSVs, hours 9-20 (default: ../shared/data/atc-1024)")
+    ap.add_argument("--json", type=Path, help="also write the table's figures (ADE, FDE in m; predictions) here")
     args = ap.parse_args()
+    # Both checked before the minutes of work: a missing folder was a DataError traceback, a
+    # --json into a missing folder one at the very end, the table lost.
+    missing = [h for h in (9, *HOURS) if not hour_files(args.atc, [h])]
+    if missing:
+        ap.error(f"{args.atc}: no atc-1024 files of hours {', '.join(map(str, missing))} (atc-1024-H_*.csv)")
+    if args.json and not args.json.parent.is_dir():
+        ap.error(f"--json {args.json}: no folder {args.json.parent}")
     t0 = time.time()
     config = Config()
     opts = BuildOptions(clusters=500)

@@ -156,9 +156,15 @@ def install(prog: list[tuple[int, int, int, int]]) -> None:
             raise OSError(ctypes.get_errno(), f"prctl{args[:2]} failed")
 
 
+USAGE = "usage: sandbox_run.py UNIT -- COMMAND [ARGS...]"
+
+
 def main(argv: list[str]) -> int:
+    if argv[:1] in (["-h"], ["--help"]):
+        print(f"{USAGE}\n\n{__doc__.strip()}")
+        return 0
     if "--" not in argv or argv.index("--") != 1 or len(argv) < 3:
-        print("usage: sandbox_run.py UNIT -- COMMAND [ARGS...]", file=sys.stderr)
+        print(USAGE, file=sys.stderr)
         return 2
     if platform.machine() != "x86_64":
         print(f"sandbox_run.py supports x86_64 only, not {platform.machine()}", file=sys.stderr)
@@ -167,7 +173,16 @@ def main(argv: list[str]) -> int:
         print("systemd-analyze not found: install systemd", file=sys.stderr)
         return 2
     command = argv[2:]
-    install(build_filter(Path(argv[0])))
+    unit = Path(argv[0])
+    # Both were tracebacks: a unit path mistyped, a command not on PATH (found only after the
+    # filter is in, so looked up before).
+    if not unit.is_file():
+        print(f"sandbox_run.py: error: {unit}: no such unit file", file=sys.stderr)
+        return 2
+    if shutil.which(command[0]) is None:
+        print(f"sandbox_run.py: error: {command[0]}: command not found", file=sys.stderr)
+        return 127
+    install(build_filter(unit))
     os.execvp(command[0], command)
     return 127
 

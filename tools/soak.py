@@ -191,11 +191,11 @@ def soak(persons: int, rate_hz: float, minutes: float, interval_s: float, keep: 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--persons", type=int, default=500)
-    ap.add_argument("--rate", type=float, default=10.0, help="frames per second")
-    ap.add_argument("--minutes", type=float, default=10.0)
-    ap.add_argument("--interval", type=float, default=30.0, help="seconds between report rows")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--persons", type=int, default=500, help="persons in every frame (default: %(default)s)")
+    ap.add_argument("--rate", type=float, default=10.0, help="frames per second (Hz; default: %(default)s)")
+    ap.add_argument("--minutes", type=float, default=10.0, help="length of the run (min; default: %(default)s)")
+    ap.add_argument("--interval", type=float, default=30.0, help="seconds between report rows (s; default: %(default)s)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the walkers (default: %(default)s)")
     ap.add_argument("--keep", type=Path, help="keep the daemon's log, snapshots and recordings here")
     ap.add_argument("--set", dest="settings", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a setting of laced serve (repeatable), e.g. record.scene=false")
@@ -204,6 +204,15 @@ def main() -> int:
     ap.add_argument("--publisher", metavar="ENDPOINT", help=argparse.SUPPRESS)
     ap.add_argument("--seconds", type=float, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    # Checked before the daemon starts: --rate 0 stopped the publisher with a ZeroDivisionError
+    # (the soak then ran its minutes without a frame), --minutes 0 ended in an IndexError, a
+    # --json into a missing folder in a traceback after the run.
+    for name, value in (("--persons", args.persons), ("--rate", args.rate), ("--minutes", args.minutes),
+                        ("--interval", args.interval)):
+        if not 0 < value < float("inf"):
+            ap.error(f"{name} must be positive and finite, got {value:g}")
+    if args.json and not args.json.parent.is_dir():
+        ap.error(f"--json {args.json}: no folder {args.json.parent}")
     if args.publisher:
         publish(args.publisher, args.persons, args.rate, args.seconds, args.seed, args.msgpack)
         return 0

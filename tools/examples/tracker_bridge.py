@@ -65,8 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--msgpack", action="store_true", help="encode frames as msgpack (default JSON)")
     args = ap.parse_args(argv)
     try:
-        if not args.speed > 0:
-            raise LacedError(f"--speed must be positive, got {args.speed}")
+        # --rate 0 (or a gap of 0) stopped in the framing with a ValueError traceback
+        for name, value, unit in (("--speed", args.speed, ""), ("--rate", args.rate, " Hz"), ("--max-gap", args.max_gap, " s")):
+            if not 0 < value < float("inf"):
+                raise LacedError(f"{name} must be positive and finite, got {value:g}{unit}")
         frames = window(read_frames(args.log, args.rate, args.max_gap, args.source), args.start, args.duration)
         if not frames:
             raise LacedError(f"{args.log}: no track frames to send")
