@@ -30,6 +30,7 @@ def assert_one_line_error(r: subprocess.CompletedProcess, *fragments: str, code:
 @pytest.mark.parametrize("script, args, fragments", [
     # missing data folders: tracebacks (ValueError, DataError) or a bare exit 1
     ("make_sample.py", ["--atc", "{tmp}/none", "--out", "{tmp}/out"], ["none", "hours 10-13"]),
+    ("make_sample.py", ["--cliff-only", "--out", "{tmp}"], ["--cliff-only", "no atc-sample_train.csv.gz"]),
     ("online_refinement.py", ["--atc", "{tmp}/none"], ["none", "hours 9, 10"]),
     ("ablation.py", ["validation", "--atc", "{tmp}/none"], ["none", "hours 9, 10"]),
     ("ablation.py", ["thor", "--thor", "{tmp}/none"], ["none", "magni-A.csv"]),

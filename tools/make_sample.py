@@ -62,6 +62,8 @@ def main() -> None:
     wanted = [args.atc / f"atc-1024-{h}_{split}.csv" for h in HOURS for split in ("train", "test")]
     if not args.cliff_only and not all(any(f.exists() for f in wanted[i::2]) for i in (0, 1)):
         ap.error(f"{args.atc}: no atc-1024 train and test files of hours {HOURS[0]}-{HOURS[-1]} (atc-1024-H_train.csv, atc-1024-H_test.csv)")
+    if args.cliff_only and not (args.out / "atc-sample_train.csv.gz").is_file():
+        ap.error(f"--cliff-only rebuilds from the sample in --out, and {args.out} has no atc-sample_train.csv.gz")
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.cliff_only:
         make_sample_and_lace_map(args)
