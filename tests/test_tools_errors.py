@@ -46,6 +46,9 @@ def assert_one_line_error(r: subprocess.CompletedProcess, *fragments: str, code:
     ("lint_units.py", ["{tmp}/none"], ["none", "no such folder"]),
     ("examples/tracker_bridge.py", [str(sample_tracks("test")), "--rate", "0"], ["--rate", "got 0 Hz"]),
     ("examples/tracker_bridge.py", [str(sample_tracks("test")), "--max-gap", "0"], ["--max-gap", "got 0 s"]),
+    # not checked: ended at once without a word, or said no prediction had come (port 9: nothing listens)
+    *(("examples/proximity_alert.py", ["--robot=0,0", "--radius", "2", "--connect", "tcp/127.0.0.1:9", *bad], [bad[0], "must be"])
+      for bad in (["--count", "0"], ["--duration", "-1"], ["--timeout", "0"], ["--resolution", "-1"])),
 ])
 def test_a_bad_argument_or_missing_input_is_one_line(script, args, fragments, tmp_path):
     r = run_tool(script, *(a.format(tmp=tmp_path) for a in args), cwd=tmp_path)

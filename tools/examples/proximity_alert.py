@@ -150,6 +150,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not args.radius > 0 or not args.within > 0:
         ap.error("--radius and --within must be positive")
+    # Were not checked: --count 0 or a --duration <= 0 ended at once with nothing said, a
+    # --timeout <= 0 reported that no prediction had come.
+    for name, value in (("--count", args.count), ("--duration", args.duration), ("--timeout", args.timeout)):
+        if value is not None and not value > 0:
+            ap.error(f"{name} must be positive, got {value:g}")
+    if not args.resolution >= 0:
+        ap.error(f"--resolution must be at least 0 s, got {args.resolution:g}")
     reported: dict[tuple[str, str], float] = {}
     frames = 0
     try:
