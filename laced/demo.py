@@ -80,6 +80,10 @@ def wait_for_status(session, keys: Keys, timeout_s: float, process: subprocess.P
     raise LacedError(f"the daemon did not answer {keys.status} within {timeout_s:g} s")
 
 
+QUIET_S = 0.3  # after the last frame sent, nothing arriving for this long ends the demo once all are handled...
+DRAIN_S = 10.0  # ...or for this long whatever the daemon says
+
+
 def run_demo(
     log_path: Path,
     out_dir: Path,
@@ -154,7 +158,7 @@ def _follow(session, keys: Keys, log_: ReplayLog, speed: float, truth: TrackTrut
     decoder = msgspec.json.Decoder(PredictionFrame)
     sender.start()
     last_update = 0.0
-    idle_since = None
+    idle_since = handled_at = None
     try:
         while True:
             try:
@@ -173,8 +177,14 @@ def _follow(session, keys: Keys, log_: ReplayLog, speed: float, truth: TrackTrut
                 if run is not None:
                     _score(msg, truth, number, state, run)
             elif not sender.is_alive():
-                idle_since = idle_since or time.monotonic()
-                if time.monotonic() - idle_since > 1.0:
+                now = time.monotonic()
+                idle_since = idle_since or now
+                # Done once the daemon has handled every frame sent and nothing came for a moment
+                # since. A second of quiet was taken for the end: a daemon behind on a loaded
+                # machine then had its last predictions left unscored.
+                if handled_at is None and now - idle_since > QUIET_S and _handled(session, keys) >= state.frames_sent:
+                    handled_at = now
+                if (handled_at is not None and now - max(handled_at, idle_since) > QUIET_S) or now - idle_since > DRAIN_S:
                     break
             now = time.monotonic()
             if on_update is not None and now - last_update > 0.25:
@@ -183,6 +193,17 @@ def _follow(session, keys: Keys, log_: ReplayLog, speed: float, truth: TrackTrut
     finally:
         sub.undeclare()
     return state
+
+
+def _handled(session, keys: Keys) -> int:
+    """Frames the daemon has taken off its inbox: accepted, dropped or rejected (its status is
+    answered between frames, so the accepted ones' predictions are out); -1 without an answer."""
+    try:
+        st = wait_for_status(session, keys, 1.0)
+    except LacedError:
+        return -1
+    frames_rejected = sum(n for reason, n in st.rejected.items() if not reason.startswith("person_"))
+    return st.frames_accepted + st.frames_dropped + frames_rejected
 
 
 def _score(msg: PredictionFrame, truth: TrackTruth, number: dict, state: DemoState, run: int) -> None:
