@@ -17,7 +17,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from laced import mapfile
-from laced.errors import LacedError
+from laced.errors import LacedError, NoWindowsError
 
 app = typer.Typer(
     name="laced",
@@ -316,7 +316,7 @@ def eval_(
                     _default_tracks(tracks, "test"), maps, names, cfg, _bounds(bounds), opts,
                     max_gap, progress=lambda done, total: progress.update(task, completed=done, total=total),
                 )
-            except LacedError as exc:
+            except NoWindowsError as exc:
                 # --protocol both where the paper protocol keeps no window (every track pauses,
                 # common in a small room): the full run is still reported and written.
                 if len(configs) == 1 or cfg.protocol != "paper":

@@ -12,7 +12,7 @@ import numpy as np
 
 from laced.build import observations_from_files
 from laced.datasets import load_tracks
-from laced.errors import LacedError
+from laced.errors import LacedError, NoWindowsError
 from laced.evaluation import EvalConfig, EvalResult, Progress, evaluate, prepare_windows
 from laced.geometry import Bounds
 from laced.methods import MethodOptions, make_predictors
@@ -71,12 +71,12 @@ def _windows(track_paths, maps, cfg: EvalConfig, bounds: Bounds | None, max_gap_
         need = cfg.obs_steps + 1 + cfg.horizon_steps
         if cfg.protocol == "paper" and len(cut_windows(seg, cfg.obs_steps, cfg.horizon_steps, bounds)):
             kept = int(paper_track_filter(seg).sum())
-            raise LacedError(
+            raise NoWindowsError(
                 f"no evaluation windows under the paper protocol: it drops every track that pauses (two "
                 f"positions 5 steps apart closer than 1 m), which left {kept} of {seg.n_segments} tracks and "
                 f"none of them with {need} consecutive points at {dt_s:g} s; --protocol full scores them all"
             )
-        raise LacedError(
+        raise NoWindowsError(
             f"no evaluation windows in {len(track_paths)} file(s): no track has "
             f"{need} consecutive points at {dt_s:g} s"
             + (f" with its current point inside {bounds}" if bounds else "")

@@ -9,6 +9,10 @@ class DataError(LacedError):
     """Input tracks that cannot be read: wrong format, bad values, nothing usable."""
 
 
+class NoWindowsError(DataError):
+    """Tracks that give no evaluation window under a protocol's rules (too short, all pausing)."""
+
+
 class MapFileError(LacedError):
     """A map file that is missing, truncated, foreign or from a newer laced."""
 
