@@ -531,7 +531,9 @@ def track_frame(
 ) -> TrackFrame:
     """A validated TrackFrame from arrays: ``ids`` (n, strings or integers), ``positions``
     (n x 2, metres), ``velocities`` (n x 2, m/s, optional). LacedError names the bad field."""
-    ids = np.asarray(ids).tolist() if isinstance(ids, np.ndarray) else [int(i) if isinstance(i, np.integer) else i for i in ids]
+    # Numpy scalars (iterating an id array gives them) as the Python values they hold: a numpy
+    # string is a str to msgspec's checks but not to its encoder, and failed at publish.
+    ids = np.asarray(ids).tolist() if isinstance(ids, np.ndarray) else [i.item() if isinstance(i, np.generic) else i for i in ids]
     xy = _per_person(positions, "positions", "x_m, y_m", len(ids))
     if len(ids) != len(xy):
         raise LacedError(f"{len(ids)} ids but {len(xy)} positions")

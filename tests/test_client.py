@@ -61,6 +61,10 @@ def test_track_frames_from_arrays_are_validated_naming_the_field():
     assert track_frame([], [], 1.0).persons == []
     # numpy integers, as iterating an id array gives them, are integers
     assert [p.id for p in track_frame(list(np.array([7, 8])), np.zeros((2, 2)), 1.0).persons] == ["7", "8"]
+    # and numpy strings are strings: the frame encodes (a TypeError at publish, naming nothing)
+    frame = track_frame(list(np.array(["a", "b"])), np.zeros((2, 2)), 1.0)
+    assert [type(p.id) for p in frame.persons] == [str, str]
+    assert transport.encode(frame)[0].startswith(b'{"stamp_s":1.0,"persons":[{"id":"a"')
     for args, message in [
         ((["a"], [[np.nan, 0.0]], 1.0), r"position of person 'a' is not finite: \[nan, 0.0\]"),
         ((["a"], [[2e6, 0.0]], 1.0), r"Expected `float` <= 1000000.0 - at `\$.persons\[0\].x_m`"),
