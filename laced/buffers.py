@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -32,7 +32,8 @@ class Ingested:
     ids: person ids (P,); history: float64 (P, O + 1, 2) at now - j dt, NaN before a person's
     track starts; predictable: bool (P,), at least the last two history rows are known;
     observations: new learning-grid observations of this frame; rejected: persons not taken,
-    by reason; gaps: persons seen before whose track starts over here (a gap over max_gap_s).
+    by reason, and the frame index of the first entry refused for each reason (for the log);
+    gaps: persons seen before whose track starts over here (a gap over max_gap_s).
     """
 
     ids: list[str]
@@ -41,6 +42,7 @@ class Ingested:
     observations: Observations
     rejected: Counter
     gaps: int = 0
+    first_rejected: dict[str, int] = field(default_factory=dict)
 
 
 def listed_once(ids: list[str]) -> tuple[dict[str, int], int]:
@@ -103,10 +105,12 @@ class TrackBuffers:
     def update(self, source: int, stamp_s: float, ids: list[str], xy: np.ndarray) -> Ingested:
         """Add one frame of ``source`` (an integer id) at ``stamp_s``: ids (N,), xy float64 (N, 2)."""
         rejected: Counter = Counter()
+        first: dict[str, int] = {}
         self._expire(source, stamp_s)
         last_of, twice = listed_once(ids)
         if twice:
             rejected["duplicate_person"] += twice
+            first["duplicate_person"] = next(i for i, pid in enumerate(ids) if pid not in last_of)
         rows, slots, fresh = [], [], []
         for pid, i in last_of.items():
             key = (source, pid)
@@ -114,6 +118,7 @@ class TrackBuffers:
             if slot is None:
                 if not self._free:
                     rejected["persons_limit"] += 1
+                    first.setdefault("persons_limit", i)
                     continue
                 slot = self._free.pop()
                 self._slot[key] = slot
@@ -124,6 +129,7 @@ class TrackBuffers:
             else:
                 if stamp_s <= self._last_t[slot]:
                     rejected["stale_sample"] += 1  # repeated or out-of-order sample: no motion
+                    first.setdefault("stale_sample", i)
                     continue
                 fresh.append(False)
             rows.append(i)
@@ -146,7 +152,7 @@ class TrackBuffers:
             self._oldest[source] = min(self._oldest.get(source, math.inf), stamp_s)
         history = self._history(s, stamp_s)
         predictable = np.isfinite(history[:, -2:]).all(axis=(1, 2)) if len(s) else np.zeros(0, dtype=bool)
-        return Ingested([ids[i] for i in rows], history, predictable, obs, rejected, int(gap.sum()))
+        return Ingested([ids[i] for i in rows], history, predictable, obs, rejected, int(gap.sum()), first)
 
     def forget_source(self, source: int) -> int:
         """Forget every person of ``source`` (it went silent); how many there were."""

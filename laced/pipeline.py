@@ -54,6 +54,7 @@ class FrameOutput:
     outgoing: Outgoing | None
     observations: Observations
     rejected: Counter = field(default_factory=Counter)
+    first_rejected: dict[str, int] = field(default_factory=dict)  # reason: frame index of its first entry
 
     @property
     def message(self) -> PredictionFrame | None:
@@ -141,7 +142,7 @@ class Pipeline:
         out = FrameOutput(
             source=source, index=index, stamp_s=frame.stamp_s, ids=[ing.ids[i] for i in keep],
             history=ing.history[keep], prediction=None, outgoing=None, observations=ing.observations,
-            rejected=ing.rejected,
+            rejected=ing.rejected, first_rejected=ing.first_rejected,
         )
         if len(keep) == 0:
             return out

@@ -38,7 +38,7 @@ import numpy as np
 from laced import foxglove, mapfile, transport
 from laced.config import Config
 from laced.errors import LacedError, MapFileError
-from laced.intake import IDLE_CHECK_S, Intake, Rejection, RejectionLog
+from laced.intake import IDLE_CHECK_S, PERSON_REASONS, Intake, Rejection, RejectionLog
 from laced.keys import Keys
 from laced.mcaplog import (
     MAP_EVENT_SCHEMA, PREDICTION_SCHEMA, SCENE_SCHEMA, TRACK_SCHEMA, map_events_topic, scene_topic,
@@ -431,7 +431,9 @@ class Service:
         self.counts["frames_processed"] += 1
         out = self.pipeline.process(source, frame, index)
         for reason, n in out.rejected.items():
-            self.rejections.add(f"person_{reason}", f"{item.key}: $.persons: {n} in the frame at {frame.stamp_s!r}", n)
+            i = out.first_rejected[reason]
+            self.rejections.add(f"person_{reason}", f"{item.key}: $.persons[{i}].id: {frame.persons[i].id!r} (the first of {n} "
+                                f"in the frame at {frame.stamp_s!r}): {PERSON_REASONS[f'person_{reason}']}", n)
         if out.outgoing is not None:
             self._publish(source, out, item.encoding)
         self.latency_ms.append((time.perf_counter() - item.t_recv) * 1e3)

@@ -74,11 +74,12 @@ def test_expiry_limits_and_stale_samples():
     xy = np.zeros((3, 2))
     ing = buf.update(0, 100.0, ["a", "b", "c"], xy)
     assert ing.ids == ["a", "b"] and ing.rejected["persons_limit"] == 1 and buf.n_tracked == 2
+    assert ing.first_rejected == {"persons_limit": 2}  # the entry the log names
     ing = buf.update(0, 100.0, ["a"], xy[:1])
-    assert ing.ids == [] and ing.rejected["stale_sample"] == 1
+    assert ing.ids == [] and ing.rejected["stale_sample"] == 1 and ing.first_rejected == {"stale_sample": 0}
     # listed twice in one frame: neither entry is taken, the person keeps their last sample
     ing = buf.update(0, 101.0, ["a", "a"], np.array([[5.0, 0.0], [6.0, 0.0]]))
-    assert ing.ids == [] and ing.rejected["duplicate_person"] == 2
+    assert ing.ids == [] and ing.rejected["duplicate_person"] == 2 and ing.first_rejected == {"duplicate_person": 0}
     ing = buf.update(0, 101.4, ["a"], np.array([[1.4, 0.0]]))
     assert ing.ids == ["a"] and not ing.rejected
     np.testing.assert_allclose(ing.history[0, -2:], [[0.4, 0], [1.4, 0]])
@@ -91,6 +92,8 @@ def test_expiry_limits_and_stale_samples():
     # a source gone silent is forgotten as a whole, its slots reused
     assert buf.forget_source(0) == 2 and buf.n_tracked == 0
     assert buf.update(1, 201.0, ["x", "y"], xy[:2]).ids == ["x", "y"]
+    ing = TrackBuffers(1.0, 3, 1.5, 3.0, 10).update(0, 100.0, ["b", "a", "b"], xy)
+    assert ing.ids == ["a"] and ing.first_rejected == {"duplicate_person": 0}
 
 
 def test_invalid_settings_are_named():

@@ -111,7 +111,7 @@ def hostile_run(tmp_path_factory):
         sub.undeclare()
         code, _ = d.terminate(signal.SIGTERM)
         yield dict(d=d, good=good, sent=sent, fields=expected_fields, received=received, status=status,
-                   served_map=mapfile.from_bytes(map_bytes[0]), code=code)
+                   served_map=mapfile.from_bytes(map_bytes[0]), code=code, twice=p0.id)
     finally:
         d.close()
 
@@ -139,6 +139,11 @@ def test_each_reason_is_logged_once_per_interval_with_key_and_field(hostile_run)
         assert key.startswith("laced/default/tracks"), (reason, key)
         if reason in hostile_run["fields"]:
             assert field in hostile_run["fields"][reason], (reason, field, message)
+    # a person refused inside an accepted frame is named by its entry and id (it said
+    # "$.persons: 2 in the frame at ...", leaving the tracker's engineer to guess whom)
+    (line,) = [(field, message) for reason, _, field, message in lines if reason == "person_duplicate_person"]
+    assert line[0] == "$.persons[0].id" and line[1].startswith(f"{hostile_run['twice']!r} (the first of 2 in the frame at ")
+    assert "listed more than once" in line[1]
     assert "Traceback" not in text and "worker error" not in text
 
 
