@@ -104,7 +104,11 @@ class Subscription:
         self._subscriber: Any = None
 
     def _declare(self, on_sample: Callable[[zenoh.Sample], None], indirect: bool) -> "Subscription":
-        handler = zenoh.handlers.Callback(on_sample, indirect=indirect)
+        def on_put(sample: zenoh.Sample) -> None:
+            if not transport.is_delete(sample):  # else counted as undecodable
+                on_sample(sample)
+
+        handler = zenoh.handlers.Callback(on_put, indirect=indirect)
         self._subscriber = self._client.session.declare_subscriber(self.key, handler)
         self._client._subscriptions.add(self)
         return self

@@ -315,6 +315,8 @@ class Service:
 
     # ------------------------------------------------------------------ zenoh callbacks
     def _on_sample(self, sample) -> None:
+        if transport.is_delete(sample):  # counted as a malformed frame, "Input data was truncated"
+            return
         t_recv = time.perf_counter()
         size = len(sample.payload)
         with self._lock:

@@ -169,6 +169,12 @@ def is_msgpack(encoding: Any) -> bool:
     return encoding_name(encoding) == MSGPACK
 
 
+def is_delete(sample: zenoh.Sample) -> bool:
+    """A DELETE sample (a publisher's ``delete()``, a bridge dropping a key): it carries no
+    message, so it is no bad one either, and subscribers of messages skip it."""
+    return sample.kind == zenoh.SampleKind.DELETE
+
+
 _json = msgspec.json.Encoder()
 _msgpack = msgspec.msgpack.Encoder()
 

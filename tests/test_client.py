@@ -214,6 +214,7 @@ def test_undecodable_replies_and_samples_are_errors_not_values(daemon):
             c.status(timeout_s=2)
         q.undeclare()
         with c.predictions(timeout_s=2) as stream:
+            c.session.delete(c.keys.predictions("x"))  # no message: skipped, not undecodable
             c.session.put(c.keys.predictions("x"), b'{"stamp_s": "soon"}')
             c.session.put(c.keys.predictions("x"), msgspec.json.encode(_prediction(7.0)))
             assert stream.get() == _prediction(7.0)

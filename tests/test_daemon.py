@@ -38,6 +38,9 @@ def served(tmp_path_factory):
         got, sub, pubs = drive(d, feeds)
         d.session.put(d.keys.tracks("cam1"), b'{"stamp_s": 1.4e9, "persons": [{"id": 1, "x_m": "left", "y_m": 0}]}')
         d.session.put(d.keys.tracks("cam1"), b"x" * 2_000_000)
+        # a DELETE on a track key (a publisher's delete(), a bridge dropping the key) is no frame:
+        # it was counted in and rejected as malformed, "Input data was truncated"
+        d.session.delete(d.keys.tracks("cam1"))
         n_frames = sum(len(frames) for frames, _ in feeds.values())
         assert wait_until(lambda: settled(d, n_frames, [p for v in got.values() for p in v])
                           and sum(d.status().rejected.values()) >= 2)
