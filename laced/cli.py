@@ -481,7 +481,7 @@ def replay(
         session = open_session(client_settings(connect))
         try:
             sent = publish_frames(log_, session, Keys(cfg.prefix, cfg.site), speed,
-                                  max_frames_per_s=cfg.limits.max_frames_per_s)
+                                  max_frames_per_s=cfg.limits.max_frames_per_s, restart_after_s=cfg.limits.restart_after_s)
         finally:
             session.close()
         console.print(f"published {sent:,} frames to {connect}")

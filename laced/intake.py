@@ -24,7 +24,7 @@ import math
 import re
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import msgspec
@@ -97,12 +97,42 @@ def take_token(tokens: float, refilled_s: float, now_s: float, rate_per_s: float
 
 
 @dataclass
+class Timeline:
+    """The stamps of one source as the daemon orders them: each frame must come after the last
+    accepted one, except that a source staying behind it for ``restart_after_s`` (of the clock
+    of ``mono_s``) has restarted and starts over. The daemon's check, and what `laced replay
+    --publish` warns of."""
+
+    last_stamp_s: float = -math.inf
+    behind_since_s: float | None = None  # since when its frames have all been behind last_stamp_s
+
+    def order(self, stamp_s: float, mono_s: float, restart_after_s: float) -> str:
+        """'ok' or 'restarted' (accepted, the latter starting a new timeline), or 'repeat' or
+        'behind' (rejected)."""
+        if stamp_s == self.last_stamp_s:
+            # A repeat (a stalled tracker republishing its last frame) is no step back: counted
+            # toward a restart, it made the source forget its persons every restart_after_s.
+            return "repeat"
+        behind = stamp_s < self.last_stamp_s
+        if behind:
+            # One frame out of order is dropped; a source that stays behind its own past has
+            # restarted (or its clock stepped back), and would otherwise be refused until its new
+            # times pass the old ones: up to max_stamp_ahead_s after one frame stamped ahead.
+            if self.behind_since_s is None:
+                self.behind_since_s = mono_s
+            if mono_s - self.behind_since_s < restart_after_s:
+                return "behind"
+        self.behind_since_s = None
+        self.last_stamp_s = stamp_s
+        return "restarted" if behind else "ok"
+
+
+@dataclass
 class _Source:
     tokens: float
     refilled_s: float
-    last_stamp_s: float = -math.inf
+    timeline: Timeline = field(default_factory=Timeline)
     last_seen_s: float = 0.0
-    behind_since_s: float | None = None  # since when its frames have all been behind last_stamp_s
     admitted_s: float | None = None  # its last accepted frame, until `Intake.unserved` reports it
 
 
@@ -185,23 +215,14 @@ class Intake:
         if stamp > now_s + lim.max_stamp_ahead_s:
             return Rejection("stamp_in_future", "$.stamp_s",
                              f"{stamp!r} is {stamp - now_s:.0f} s ahead of this host's clock (limits.max_stamp_ahead_s {lim.max_stamp_ahead_s:g})")
-        if stamp == state.last_stamp_s:
-            # A repeat (a stalled tracker republishing its last frame) is no step back: counted
-            # toward a restart, it made the source forget its persons every restart_after_s.
+        order = state.timeline.order(stamp, mono_s, lim.restart_after_s)
+        if order == "repeat":
             return Rejection("out_of_order", "$.stamp_s", f"{stamp!r} repeats the stamp of the source's previous frame")
-        behind = stamp < state.last_stamp_s
-        if behind:
-            # One frame out of order is dropped; a source that stays behind its own past has
-            # restarted (or its clock stepped back), and would otherwise be refused until its new
-            # times pass the old ones: up to max_stamp_ahead_s after one frame stamped ahead.
-            if state.behind_since_s is None:
-                state.behind_since_s = mono_s
-            if mono_s - state.behind_since_s < lim.restart_after_s:
-                return Rejection("out_of_order", "$.stamp_s", f"{stamp!r} is not after the source's previous frame {state.last_stamp_s!r}")
-        state.behind_since_s = None
-        state.last_stamp_s = stamp
+        if order == "behind":
+            return Rejection("out_of_order", "$.stamp_s",
+                             f"{stamp!r} is not after the source's previous frame {state.timeline.last_stamp_s!r}")
         state.admitted_s = mono_s
-        return Admitted(source, frame, restarted=behind)
+        return Admitted(source, frame, restarted=order == "restarted")
 
     def forget_idle(self, mono_s: float) -> list[str]:
         """Forget the sources silent for ``limits.source_idle_s``; their names."""

@@ -25,7 +25,7 @@ from laced.client import forward_elapsed, paced
 from laced.config import Config, with_overrides
 from laced.errors import DataError
 from laced.evaluation import EvalConfig, EvalResult, evaluate, method_result, score_prediction
-from laced.intake import IDLE_CHECK_S, take_token
+from laced.intake import IDLE_CHECK_S, Timeline, take_token
 from laced.methods import make_predictors
 from laced.keys import Keys
 from laced.mcaplog import (
@@ -305,14 +305,31 @@ def over_rate_limit(frames: Sequence[LoggedFrame], speed: float, max_frames_per_
     return over
 
 
+def behind_after_restarts(frames: Sequence[LoggedFrame], speed: float, restart_after_s: float) -> dict[str, int]:
+    """Per source, how many of its frames sent at the log's pace times ``speed`` a daemon rejects
+    as out_of_order (`laced.intake.Timeline`): where a tracker restarted in the log its stamps go
+    back, and a daemon takes it as restarted only once it has stayed behind for
+    ``restart_after_s``; only the sources with any."""
+    elapsed = forward_elapsed(np.array([f.log_time_ns for f in frames], dtype=np.int64)) / 1e9 / speed
+    timelines: dict[str, Timeline] = {}
+    behind: dict[str, int] = {}
+    for f, now in zip(frames, elapsed.tolist()):
+        timeline = timelines.setdefault(f.source, Timeline())
+        if timeline.order(f.frame.stamp_s, now, restart_after_s) in ("repeat", "behind"):
+            behind[f.source] = behind.get(f.source, 0) + 1
+    return behind
+
+
 def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Callable[[], bool] | None = None,
-            on_frame: Callable[[LoggedFrame, float], None] | None = None, max_frames_per_s: float | None = None) -> int:
+            on_frame: Callable[[LoggedFrame, float], None] | None = None, max_frames_per_s: float | None = None,
+            restart_after_s: float | None = None) -> int:
     """Put the logged frames onto Zenoh at the recorded pace times ``speed``; returns the number
     of frames sent. The pace is the log times (when the daemon recorded each frame; a converted
     dataset's are its stamps): frame stamps are each tracker's clock, and a tracker whose clock
     is off, or that restarted with it behind, would stall the replay or flush the rest at once.
     With ``max_frames_per_s`` (the daemon's ``limits.max_frames_per_s``), a pace the daemon
-    would reject part of is warned about before sending."""
+    would reject part of is warned about before sending; with ``restart_after_s``
+    (``limits.restart_after_s``), so are the frames it rejects after a tracker restart."""
     if max_frames_per_s is not None:
         over = over_rate_limit(log_.frames, speed, max_frames_per_s)
         if over:
@@ -323,6 +340,18 @@ def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Call
                         "frames/s per source and a daemon with that limit rejects them (rate_limit): lower --speed "
                         "or raise the daemon's limit (--set limits.max_frames_per_s=...)", speed, n,
                         len(log_.frames), ", ".join(f"{s}: {k}" for s, k in sorted(over.items())), max_frames_per_s)
+    if restart_after_s is not None:
+        behind = behind_after_restarts(log_.frames, speed, restart_after_s)
+        if behind:
+            # The daemon that recorded the log rejected a restarted tracker's frames for
+            # restart_after_s too, but those are not in the log: here it rejects the next ones,
+            # speed times as much log time, and the command said only "published N frames".
+            n = sum(behind.values())
+            log.warning("%d of the %d frames (%s) come after a tracker restarted in the log (stamps going back): a "
+                        "daemon rejects them (out_of_order) until the source has stayed behind its last stamp for "
+                        "limits.restart_after_s = %g s (%g s of the log at --speed %g)", n, len(log_.frames),
+                        ", ".join(f"{s}: {k}" for s, k in sorted(behind.items())), restart_after_s,
+                        restart_after_s * speed, speed)
     enc = msgspec.json.Encoder()
     publishers: dict[str, Any] = {}
     sent = 0

@@ -524,6 +524,45 @@ def test_replay_publish_warns_of_a_pace_the_daemons_rate_limit_rejects(tmp_path)
            "limits.max_frames_per_s = 50" in r.stderr, r.stderr
 
 
+def test_replay_publish_warns_of_the_frames_a_daemon_rejects_after_a_tracker_restart_in_the_log(tmp_path):
+    # The log holds a tracker's frames after its restart (stamps going back), not the ones the
+    # recording daemon rejected before it took the source as restarted. Published again, the
+    # daemon rejected restart_after_s of them once more, speed times as much log time (at
+    # --speed 4, 8 s of an 8 Hz tracker), while the command said only "published N frames".
+    from laced.config import Limits
+    from laced.framing import write_track_log
+    from laced.intake import Intake, Rejection
+    from laced.keys import Keys
+    from laced.messages import PersonObservation
+    from laced.client import forward_elapsed
+    from laced.replay import behind_after_restarts
+
+    stamps = [1.0e9 + 0.125 * k for k in range(100)] * 2  # restarted after 12.5 s, its clock back to the start
+    frames = [TrackFrame(stamp_s=t, persons=[PersonObservation(id="1", x_m=0.01 * k, y_m=0.0)])
+              for k, t in enumerate(stamps)]
+    log_file = tmp_path / "restarted.mcap"
+    write_track_log(frames, log_file)
+    logged = ReplayLog.read([log_file]).frames
+    intake = Intake(Keys(), Limits())
+    elapsed = forward_elapsed(np.array([f.log_time_ns for f in logged], dtype=np.int64)) / 1e9 / 4
+    verdicts = [intake.admit("laced/default/tracks/tracker", msgspec.json.encode(f.frame), 1, "application/json",
+                             f.frame.stamp_s, now) for f, now in zip(logged, elapsed.tolist())]
+    rejected = sum(isinstance(v, Rejection) and v.reason == "out_of_order" for v in verdicts)
+    assert rejected == 64 and behind_after_restarts(logged, 4, 2.0) == {"tracker": rejected}
+    assert behind_after_restarts(logged[:100], 4, 2.0) == {}
+    port = free_port()
+    listen = zenoh.Config()
+    listen.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    listen.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(listen):  # something to connect to; nothing subscribes
+        r = subprocess.run(laced_command("replay", str(log_file), "--publish", "--speed", "4", "--connect",
+                                         f"tcp/127.0.0.1:{port}"), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "64 of the 200 frames (tracker: 64) come after a tracker restarted in the log (stamps going back): a " \
+           "daemon rejects them (out_of_order) until the source has stayed behind its last stamp for " \
+           "limits.restart_after_s = 2 s (8 s of the log at --speed 4)" in " ".join(r.stderr.split()), r.stderr
+
+
 def test_a_source_whose_frames_are_all_rejected_lets_go_of_its_persons_after_source_idle_s(tmp_path):
     # A tracker reconfigured to another frame_id keeps sending, every frame rejected: its persons
     # stayed tracked for ever (persons_tracked, and their places among limits.max_persons), while
