@@ -214,7 +214,8 @@ class Intake:
                              f"{stamp!r} is {now_s - stamp:.0f} s behind this host's clock (limits.max_stamp_age_s {lim.max_stamp_age_s:g})")
         if stamp > now_s + lim.max_stamp_ahead_s:
             return Rejection("stamp_in_future", "$.stamp_s",
-                             f"{stamp!r} is {stamp - now_s:.0f} s ahead of this host's clock (limits.max_stamp_ahead_s {lim.max_stamp_ahead_s:g})")
+                             f"{stamp!r} is {stamp - now_s:.0f} s ahead of this host's clock (limits.max_stamp_ahead_s "
+                             f"{lim.max_stamp_ahead_s:g}){_unit_hint(stamp, now_s)}")
         order = state.timeline.order(stamp, mono_s, lim.restart_after_s)
         if order == "repeat":
             return Rejection("out_of_order", "$.stamp_s", f"{stamp!r} repeats the stamp of the source's previous frame")
@@ -241,6 +242,20 @@ class Intake:
         for s in gone:
             self._sources[s].admitted_s = None
         return gone
+
+
+# Trackers stamping in these units instead of seconds (ROS 2 and many C++ clocks count in ns).
+_SUBSECOND_UNITS = ((1e3, "milliseconds"), (1e6, "microseconds"), (1e9, "nanoseconds"))
+_HINT_WITHIN_S = 365 * 86400.0
+
+
+def _unit_hint(stamp: float, now_s: float) -> str:
+    """What a stamp far ahead is likely to be, when it reads as this host's time in a finer unit
+    (the bare "1797273004000 s ahead" left the tracker's engineer to work it out)."""
+    for scale, unit in _SUBSECOND_UNITS:
+        if abs(stamp / scale - now_s) < _HINT_WITHIN_S:
+            return f": {unit} rather than seconds?"
+    return ""
 
 
 def _split(text: str) -> tuple[str, str]:

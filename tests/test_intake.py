@@ -46,6 +46,11 @@ def test_stamp_window_around_the_host_clock():
     intake = Intake(Keys(), Limits(max_stamp_age_s=60, max_stamp_ahead_s=10))
     assert admit(intake, frame(NOW - 61)).reason == "stamp_too_old"
     assert admit(intake, frame(NOW + 11)).reason == "stamp_in_future"
+    # stamps in a finer unit than seconds say so (ROS 2 and C++ clocks count nanoseconds)
+    for scale, unit in [(1e3, "milliseconds"), (1e6, "microseconds"), (1e9, "nanoseconds")]:
+        r = admit(intake, frame(NOW * scale))
+        assert r.reason == "stamp_in_future" and r.message.endswith(f"(limits.max_stamp_ahead_s 10): {unit} rather than seconds?")
+    assert admit(intake, frame(NOW + 11)).message.endswith("(limits.max_stamp_ahead_s 10)")
     assert admit(intake, frame(5e8)).reason == "stamp_too_old"  # before limits.min_stamp_s
     source, f, restarted = admit(intake, frame(NOW - 59))
     assert source == "cam" and f.stamp_s == NOW - 59 and not restarted
