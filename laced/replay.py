@@ -320,6 +320,14 @@ def behind_after_restarts(frames: Sequence[LoggedFrame], speed: float, restart_a
     return behind
 
 
+def _warn_rejected(per_source: dict[str, int], total: int, before: str, why: str) -> None:
+    """Warn of the frames a daemon would reject, counted per source: "{before}N of the {total}
+    frames (per source) {why}"."""
+    if per_source:
+        log.warning("%s%d of the %d frames (%s) %s", before, sum(per_source.values()), total,
+                    ", ".join(f"{s}: {k}" for s, k in sorted(per_source.items())), why)
+
+
 def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Callable[[], bool] | None = None,
             on_frame: Callable[[LoggedFrame, float], None] | None = None, max_frames_per_s: float | None = None,
             restart_after_s: float | None = None) -> int:
@@ -331,27 +339,20 @@ def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Call
     would reject part of is warned about before sending; with ``restart_after_s``
     (``limits.restart_after_s``), so are the frames it rejects after a tracker restart."""
     if max_frames_per_s is not None:
-        over = over_rate_limit(log_.frames, speed, max_frames_per_s)
-        if over:
-            # Else the frames went out, "published N frames" was all it said, and the daemon
-            # (at the default 50 frames/s, a 2.5 Hz log at --speed 60) predicted a third of them.
-            n = sum(over.values())
-            log.warning("at --speed %g, %d of the %d frames (%s) come faster than limits.max_frames_per_s = %g "
-                        "frames/s per source and a daemon with that limit rejects them (rate_limit): lower --speed "
-                        "or raise the daemon's limit (--set limits.max_frames_per_s=...)", speed, n,
-                        len(log_.frames), ", ".join(f"{s}: {k}" for s, k in sorted(over.items())), max_frames_per_s)
+        # Else the frames went out, "published N frames" was all it said, and the daemon (at the
+        # default 50 frames/s, a 2.5 Hz log at --speed 60) predicted a third of them.
+        _warn_rejected(over_rate_limit(log_.frames, speed, max_frames_per_s), len(log_.frames), f"at --speed {speed:g}, ",
+                       f"come faster than limits.max_frames_per_s = {max_frames_per_s:g} frames/s per source and a daemon "
+                       "with that limit rejects them (rate_limit): lower --speed or raise the daemon's limit "
+                       "(--set limits.max_frames_per_s=...)")
     if restart_after_s is not None:
-        behind = behind_after_restarts(log_.frames, speed, restart_after_s)
-        if behind:
-            # The daemon that recorded the log rejected a restarted tracker's frames for
-            # restart_after_s too, but those are not in the log: here it rejects the next ones,
-            # speed times as much log time, and the command said only "published N frames".
-            n = sum(behind.values())
-            log.warning("%d of the %d frames (%s) come after a tracker restarted in the log (stamps going back): a "
-                        "daemon rejects them (out_of_order) until the source has stayed behind its last stamp for "
-                        "limits.restart_after_s = %g s (%g s of the log at --speed %g)", n, len(log_.frames),
-                        ", ".join(f"{s}: {k}" for s, k in sorted(behind.items())), restart_after_s,
-                        restart_after_s * speed, speed)
+        # The daemon that recorded the log rejected a restarted tracker's frames for
+        # restart_after_s too, but those are not in the log: here it rejects the next ones,
+        # speed times as much log time.
+        _warn_rejected(behind_after_restarts(log_.frames, speed, restart_after_s), len(log_.frames), "",
+                       "come after a tracker restarted in the log (stamps going back): a daemon rejects them "
+                       "(out_of_order) until the source has stayed behind its last stamp for limits.restart_after_s = "
+                       f"{restart_after_s:g} s ({restart_after_s * speed:g} s of the log at --speed {speed:g})")
     enc = msgspec.json.Encoder()
     publishers: dict[str, Any] = {}
     sent = 0

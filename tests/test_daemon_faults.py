@@ -488,6 +488,19 @@ def test_replay_publish_drives_a_live_daemon_and_says_when_nothing_listens(tmp_p
         d.close()
 
 
+def _publish_to_no_daemon(log_file, speed: str) -> subprocess.CompletedProcess:
+    """``laced replay LOG --publish --speed SPEED`` to a Zenoh peer with no daemon (it succeeds)."""
+    port = free_port()
+    listen = zenoh.Config()
+    listen.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    listen.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(listen):  # something to connect to; nothing subscribes
+        r = subprocess.run(laced_command("replay", str(log_file), "--publish", "--speed", speed, "--connect",
+                                         f"tcp/127.0.0.1:{port}"), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return r
+
+
 def test_replay_publish_warns_of_a_pace_the_daemons_rate_limit_rejects(tmp_path):
     # A 2.5 Hz site log (THOR-MAGNI) at --speed 60 is 150 frames/s: a daemon at the default
     # limits.max_frames_per_s (50) rejected two thirds of it as rate_limit while the command said
@@ -512,14 +525,7 @@ def test_replay_publish_warns_of_a_pace_the_daemons_rate_limit_rejects(tmp_path)
     rejected = sum(isinstance(v, Rejection) and v.reason == "rate_limit" for v in verdicts)
     assert rejected > len(logged) / 2 and over_rate_limit(logged, 60, 50.0) == {"tracker": rejected}
     assert over_rate_limit(logged, 20, 50.0) == {}  # 50 frames/s: all pass
-    port = free_port()
-    listen = zenoh.Config()
-    listen.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
-    listen.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(listen):  # something to connect to; nothing subscribes
-        r = subprocess.run(laced_command("replay", str(log_file), "--publish", "--speed", "60", "--connect",
-                                         f"tcp/127.0.0.1:{port}"), capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
+    r = _publish_to_no_daemon(log_file, "60")
     assert f"at --speed 60, {rejected} of the {len(logged)} frames (tracker: {rejected}) come faster than " \
            "limits.max_frames_per_s = 50" in r.stderr, r.stderr
 
@@ -533,8 +539,8 @@ def test_replay_publish_warns_of_the_frames_a_daemon_rejects_after_a_tracker_res
     from laced.framing import write_track_log
     from laced.intake import Intake, Rejection
     from laced.keys import Keys
-    from laced.messages import PersonObservation
     from laced.client import forward_elapsed
+    from laced.messages import PersonObservation
     from laced.replay import behind_after_restarts
 
     stamps = [1.0e9 + 0.125 * k for k in range(100)] * 2  # restarted after 12.5 s, its clock back to the start
@@ -550,14 +556,7 @@ def test_replay_publish_warns_of_the_frames_a_daemon_rejects_after_a_tracker_res
     rejected = sum(isinstance(v, Rejection) and v.reason == "out_of_order" for v in verdicts)
     assert rejected == 64 and behind_after_restarts(logged, 4, 2.0) == {"tracker": rejected}
     assert behind_after_restarts(logged[:100], 4, 2.0) == {}
-    port = free_port()
-    listen = zenoh.Config()
-    listen.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
-    listen.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(listen):  # something to connect to; nothing subscribes
-        r = subprocess.run(laced_command("replay", str(log_file), "--publish", "--speed", "4", "--connect",
-                                         f"tcp/127.0.0.1:{port}"), capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
+    r = _publish_to_no_daemon(log_file, "4")
     assert "64 of the 200 frames (tracker: 64) come after a tracker restarted in the log (stamps going back): a " \
            "daemon rejects them (out_of_order) until the source has stayed behind its last stamp for " \
            "limits.restart_after_s = 2 s (8 s of the log at --speed 4)" in " ".join(r.stderr.split()), r.stderr
