@@ -237,6 +237,7 @@ def replay(
     )
     stochastic = not pipeline.predictor.deterministic
     parts, hist, fut, person, t_now = [], [], [], [], []
+    predicted = 0  # frames that gave a prediction
     out = ReplayResult(result=None, frames=0, map_version_start=pipeline.map_version)  # type: ignore[arg-type]
     total = len(log_.frames)
     runs = source_runs(log_.frames)  # the numbering of frames_to_tracks
@@ -246,6 +247,7 @@ def replay(
             progress(n, total)
         if o.prediction is None:
             continue
+        predicted += 1
         if keep_predictions:
             out.predictions.append(o.message)
         who = np.array([number[(o.source, pid, runs[n])] for pid in o.ids], dtype=np.int64)
@@ -263,6 +265,13 @@ def replay(
         t_now.append(now[ok])
     if progress is not None:
         progress(total, total)
+    if not predicted:
+        # Said as "no person was observed for the horizon after a prediction", of a log in which
+        # no prediction was made at all (a tracker too slow for max_gap_s, frames with no persons).
+        raise DataError(
+            f"no prediction in the log to score: no person in its {out.frames:,} frames was tracked for the map's time "
+            f"step ({dt:g} s) without a gap longer than predict.max_gap_s ({config.predict.max_gap_s:g} s)"
+        )
     if not parts:
         raise DataError(
             f"no prediction in the log could be scored: no person was observed for the {steps * dt:g} s "

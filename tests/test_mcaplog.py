@@ -276,3 +276,25 @@ def test_replay_takes_a_new_source_the_daemon_took_at_max_sources_between_two_id
     published = _published(logged, Config())
     assert len(published) == 63 * 62 + 2  # every frame from its source's second on
     assert published == _published(logged, with_overrides(Config(), {"limits.max_sources": 100}))
+
+
+def test_a_log_that_gave_no_prediction_says_why_not_that_its_predictions_went_unobserved(tmp_path):
+    # A 0.5 Hz tracker (every sample a new track) or frames without persons: replay said "no
+    # person was observed for the 20 s after a prediction", of logs in which none was made.
+    from laced.messages import PersonObservation, TrackFrame
+
+    slow = [TrackFrame(stamp_s=1.4e9 + 2 * k, persons=[PersonObservation(id=1, x_m=-20 + 2.0 * k, y_m=2.0)])
+            for k in range(40)]
+    short = [TrackFrame(stamp_s=1.4e9 + 0.1 * k, persons=[PersonObservation(id=1, x_m=-20 + 0.1 * k, y_m=2.0)])
+             for k in range(100)]
+    empty = [TrackFrame(stamp_s=1.4e9 + 0.1 * k, persons=[]) for k in range(100)]
+    for name, frames, message in [
+        ("slow", slow, "no prediction in the log to score: no person in its 40 frames was tracked for the map's time "
+                       "step (1 s) without a gap longer than predict.max_gap_s (1.5 s)"),
+        ("empty", empty, "no prediction in the log to score: no person in its 100 frames was tracked"),
+        ("short", short, "no prediction in the log could be scored: no person was observed for the 20 s after a "
+                         "prediction (the horizon)"),
+    ]:
+        write_track_log(frames, tmp_path / f"{name}.mcap")
+        r = runner.invoke(app, ["replay", str(tmp_path / f"{name}.mcap")])
+        assert r.exit_code == 2 and message in " ".join(r.output.split()), (name, r.output)
