@@ -333,10 +333,11 @@ def publish(log_: ReplayLog, session, keys: Keys, speed: float = 1.0, stop: Call
             if pub is None:
                 pub = publishers[f.source] = session.declare_publisher(keys.tracks(f.source))
             t_put = time.perf_counter()
+            if on_frame is not None:
+                # Before the put: an answer to the frame can come back before put() returns.
+                on_frame(f, t_put)
             pub.put(enc.encode(f.frame), encoding="application/json")
             sent += 1
-            if on_frame is not None:
-                on_frame(f, t_put)
         if sent and not any(pub.matching_status.matching for pub in publishers.values()):
             log.warning("nothing subscribes to %s: no daemon serving %s received the frames", keys.tracks_all, keys.base)
     finally:

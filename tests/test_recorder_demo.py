@@ -349,6 +349,32 @@ def test_publish_paces_by_the_recorded_times_not_each_tracker_s_clock(tmp_path):
     assert 39 * 0.05 / 4.0 <= elapsed < 2.5  # the recorded pace: 0.49 s (by stamps: over 5 s)
 
 
+def test_publish_hands_each_frame_over_before_an_answer_to_it_can_come(tmp_path):
+    # The demo matches each prediction to the frame it answers by what on_frame recorded; called
+    # after put(), an answer could come first, and the demo left about one prediction in eight of
+    # the bundled log unscored (and out of its latency), a different share in every run.
+    from laced.keys import Keys
+    from laced.replay import ReplayLog, publish
+    from laced.transport import client_settings, open_session
+    from tests.netutil import free_port
+
+    frames = [lf.frame for lf in read_track_frames(sample_log())][:20]
+    path = tmp_path / "small.mcap"
+    write_track_log(frames, path)
+    keys, handed, early = Keys(), set(), []
+    session = open_session(client_settings(listen=f"tcp/127.0.0.1:{free_port()}"))  # a peer, alone
+    try:
+        # A subscriber of the same session: Zenoh delivers to it within put(), before it returns.
+        sub = session.declare_subscriber(keys.tracks_all, lambda sample: early.append(
+            msgspec.json.decode(sample.payload.to_bytes(), type=TrackFrame).stamp_s not in handed))
+        assert publish(ReplayLog.read([path]), session, keys, speed=1000.0,
+                       on_frame=lambda f, t_put: handed.add(f.frame.stamp_s)) == 20
+        sub.undeclare()
+    finally:
+        session.close()
+    assert early == [False] * 20
+
+
 def test_the_recorder_error_is_cleared_once_recording_resumes(tmp_path):
     # The status kept saying what stopped recording long after a new file was recording (a
     # snapshot's error is cleared by the next snapshot written).
