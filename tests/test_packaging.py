@@ -1,4 +1,4 @@
-"""What a user installs: the sdist and the wheel built from this tree."""
+"""What a user installs: the sdist and the wheel built from this tree, and the pinned versions."""
 
 from __future__ import annotations
 
@@ -8,9 +8,12 @@ import sys
 import tarfile
 import tomllib
 import zipfile
+from importlib import metadata
 from pathlib import Path
 
 import pytest
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
 
 import laced
 
@@ -91,3 +94,33 @@ def test_the_wheel_s_metadata_and_entry_point(built):
     assert re.search(r"^Requires-Python: (.+)$", meta, re.M).group(1) == ">=3.11"
     assert "Provides-Extra: test" in meta and "License-Expression: MIT" in meta
     assert re.search(r"^laced = laced\.cli:main$", entry_points, re.M)
+
+
+def _pins() -> dict[str, str]:
+    pins = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            name, version = line.split("==")
+            pins[canonicalize_name(name)] = version
+    return pins
+
+
+def test_constraints_pin_every_distribution_laced_and_its_tests_install():
+    # cloudpickle (of joblib) and narwhals (of scikit-learn) were installed but not pinned, so
+    # an install with -c constraints.txt took whatever version was newest that day.
+    pins = _pins()
+    needed, todo = {}, [("laced", {"test"})]
+    while todo:
+        name, extras = todo.pop()
+        for spec in metadata.distribution(name).requires or []:
+            req = Requirement(spec)
+            if req.marker is not None and not any(req.marker.evaluate({"extra": e}) for e in extras | {""}):
+                continue
+            key = canonicalize_name(req.name)
+            if key not in needed:
+                needed[key] = metadata.version(req.name)
+                todo.append((req.name, set(req.extras)))
+    unpinned = sorted(k for k in needed if k not in pins)
+    assert unpinned == []
+    assert {k: v for k, v in needed.items() if pins[k] != v} == {}  # the venv was installed with them
