@@ -167,6 +167,37 @@ def test_the_bridge_paces_an_mcap_log_by_its_log_times_across_a_tracker_restart(
     assert daemon.status().frames_in - before == 40
 
 
+def test_the_bridge_warns_when_its_stamps_run_past_what_the_daemon_takes(daemon, tmp_path):
+    # Restamped from the first frame's send time, the stamps keep the log's spacing: sent faster,
+    # they run ahead of the clock, and beyond limits.max_stamp_ahead_s (300 s) the daemon rejects
+    # every frame (stamp_in_future). The bridge said only "published 40 frames" (an hour's log at
+    # --speed 2 lost everything after its first ten minutes).
+    import msgspec
+
+    from laced.keys import Keys
+    from laced.mcaplog import TRACK_SCHEMA, LogWriter
+    from laced.messages import PersonObservation, TrackFrame
+
+    keys, enc, t0, path = Keys(), msgspec.json.Encoder(), 1.36e9, tmp_path / "slow.mcap"
+    with open(path, "wb") as fh:
+        w = LogWriter(fh, 4096)
+        for i in range(40):  # a frame every 10 s: 390 s of data, sent in 3.9 s
+            frame = TrackFrame(stamp_s=t0 + 10.0 * i, persons=[PersonObservation(id="p", x_m=0.1 * i, y_m=0.0)])
+            w.write(keys.tracks("slow"), TRACK_SCHEMA, enc.encode(frame), int((t0 + 10.0 * i) * 1e9), i, metadata={"source": "slow"})
+        w.finish()
+    before = daemon.status().rejected.get("stamp_in_future", 0)
+    bridge = subprocess.run([sys.executable, str(EXAMPLES / "tracker_bridge.py"), str(path), "--connect", daemon.endpoint,
+                             "--speed", "100"], capture_output=True, text=True, timeout=60)
+    assert bridge.returncode == 0, bridge.stderr
+    # frame i is 9.9 i s ahead of the clock as it goes out: 31..39 beyond 300 s
+    assert bridge.stderr.startswith("tracker_bridge: warning: at --speed 100 the stamps run ahead of the clock: 9 of "
+                                    "the 40 frames go out more than limits.max_stamp_ahead_s = 300 s ahead")
+    deadline = time.monotonic() + 10
+    while daemon.status().rejected.get("stamp_in_future", 0) - before < 9 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert daemon.status().rejected.get("stamp_in_future", 0) - before == 9
+
+
 def test_the_proximity_consumer_lets_go_of_trackers_gone_for_good():
     # Running for months while trackers come and go, it kept the last 64 frames of every source
     # it had ever heard of.

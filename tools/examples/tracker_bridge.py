@@ -11,7 +11,9 @@ received each frame), not the stamps, which are each tracker's clock and go back
 restarted; --start and --duration count in the same time. Their stamps are shifted so the first frame is
 stamped with the time it is sent, as a live tracker stamps its frames; --keep-stamps sends the
 log's stamps unchanged. With --speed other than 1 the stamps keep the log's spacing (data
-time), so the daemon sees the persons move at their real speed.
+time), so the daemon sees the persons move at their real speed; faster, they run ahead of the
+clock, and a daemon rejects frames more than limits.max_stamp_ahead_s (300 s) ahead: the bridge
+warns before sending when some will be.
 
 Everything goes through `laced.client`: the same messages, keys and Zenoh settings as the daemon.
 """
@@ -24,8 +26,10 @@ import time
 from pathlib import Path
 
 import msgspec
+import numpy as np
 
-from laced.client import add_arguments, from_arguments, paced
+from laced.client import add_arguments, forward_elapsed, from_arguments, paced
+from laced.config import Limits
 from laced.datasets import load_tracks
 from laced.errors import LacedError
 from laced.framing import frames_from_tracks
@@ -49,6 +53,14 @@ def window(frames: list, start_s: float, duration_s: float | None) -> list:
     t0 = frames[0][2] + start_s
     t1 = float("inf") if duration_s is None else t0 + duration_s
     return [f for f in frames if t0 <= f[2] <= t1]
+
+
+def stamps_ahead(frames: list, speed: float) -> np.ndarray:
+    """How far ahead of the clock (s) each frame's stamp is as it goes out, restamped from the
+    first frame's send time: the stamps keep the log's spacing while the frames come ``speed``
+    times as fast."""
+    stamps = np.array([f[1].stamp_s for f in frames])
+    return stamps - stamps[0] - forward_elapsed([f[2] for f in frames]) / speed
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,6 +91,13 @@ def main(argv: list[str] | None = None) -> int:
             for source in sorted({f[0] for f in frames}):
                 client.wait_for_subscriber(max(deadline - time.monotonic(), 0.0), source)
             offset = 0.0 if args.keep_stamps else time.time() - frames[0][1].stamp_s
+            limit = Limits().max_stamp_ahead_s
+            ahead = 0 if args.keep_stamps else int(np.count_nonzero(stamps_ahead(frames, args.speed) > limit))
+            if ahead:
+                print(f"tracker_bridge: warning: at --speed {args.speed:g} the stamps run ahead of the clock: {ahead} of the "
+                      f"{len(frames)} frames go out more than limits.max_stamp_ahead_s = {limit:g} s ahead, and a daemon "
+                      "with that limit rejects them (stamp_in_future): lower --speed, send a shorter --duration, "
+                      "or --keep-stamps", file=sys.stderr)
             persons = 0
             t_start = time.perf_counter()
             for i in paced([f[2] for f in frames], args.speed):
