@@ -521,7 +521,8 @@ def replay(
 @user_errors
 def demo(
     speed: Annotated[float, typer.Option(help="Replay pace: 60 sends an hour of tracks in a minute.")] = 60.0,
-    out: Annotated[Path, typer.Option(help="Folder for the daemon's recording, snapshots and log.")] = Path("laced-demo"),
+    out: Annotated[Path, typer.Option(help="Folder for the daemon's recording, snapshots and log (an earlier run's "
+                                           "snapshots are removed: each run starts from its map).")] = Path("laced-demo"),
     log_file: Annotated[Optional[Path], typer.Option("--log", help="Track log to replay (default: the bundled sample log).")] = None,
     map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s) to serve (default: the bundled default map); a site's own log wants its own map.")] = None,
 ) -> None:

@@ -5,7 +5,8 @@ replays the bundled sample log into it over Zenoh at a high pace, and follows th
 coming back: frames, persons, end-to-end latency (track put -> prediction received) and the
 rolling ADE/FDE of the live predictions (their single output, as `laced replay` scores
 them) against where each person really went (from the log). At the end the daemon is stopped
-with SIGTERM, leaving the MCAP recording it wrote.
+with SIGTERM, leaving the MCAP recording it wrote. Each run starts from the map it is given: the
+snapshots an earlier run left in the state folder are removed first.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from laced.keys import Keys
 from laced.mcaplog import frames_to_tracks, source_runs
 from laced.messages import PredictionFrame, Status
 from laced.replay import ReplayLog, TrackTruth, publish
+from laced.service import SNAPSHOT_GLOB
 from laced.transport import client_settings, open_session
 
 ROLLING = 500  # predictions in the rolling ADE/FDE
@@ -105,9 +107,14 @@ def run_demo(
     state = DemoState(frames_total=len(log_.frames), log_file=str(out_dir / "serve.log"))
     # The sample comes faster than any tracker would send it: lift the per-source frame limit.
     rate = max(50.0, 4.0 * speed * len(log_.frames) / max(1.0, log_.frames[-1].frame.stamp_s - log_.frames[0].frame.stamp_s))
+    state_dir = out_dir / "state"
+    # The daemon loads the newest snapshot of its state folder over any --map: an earlier run's
+    # would be served instead (the sample learned again on top of it, or a site's --map ignored).
+    for earlier in state_dir.glob(SNAPSHOT_GLOB):
+        earlier.unlink()
     cmd = [
         sys.executable, "-m", "laced", "serve", "--listen", endpoint, "--record", str(record_dir),
-        "--state-dir", str(out_dir / "state"), "--set", f"limits.max_frames_per_s={rate:.0f}", *(extra_args or []),
+        "--state-dir", str(state_dir), "--set", f"limits.max_frames_per_s={rate:.0f}", *(extra_args or []),
     ]
     with open(out_dir / "serve.log", "wb") as serve_log:
         proc = subprocess.Popen(cmd, stdout=serve_log, stderr=subprocess.STDOUT)

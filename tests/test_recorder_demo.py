@@ -249,6 +249,28 @@ def test_demo_serves_the_maps_it_is_given(tmp_path):
     assert r.exit_code == 2 and "nowhere.lace" in r.output
 
 
+def test_a_demo_starts_from_its_map_not_from_an_earlier_demo_s_snapshot(tmp_path):
+    # The daemon loads the newest snapshot of its state folder over any --map: a second `make run`
+    # served the map the first had learned (the sample log learned again on top of it), and
+    # `laced demo --map site.lace` after a default run served the bundled map's snapshot.
+    import shutil
+
+    from laced.resources import default_map
+    from laced.service import snapshot_path
+
+    small = tmp_path / "small.mcap"
+    write_track_log([lf.frame for lf in read_track_frames(sample_log())][2000:2200], small)
+    out = tmp_path / "demo"
+    (out / "state").mkdir(parents=True)
+    earlier = snapshot_path(out / "state", 7, now_ms=1_700_000_000_000)
+    shutil.copyfile(default_map(), earlier)
+    r = runner.invoke(app, ["demo", "--log", str(small), "--speed", "100", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    served = (out / "serve.log").read_text()
+    assert "loaded bundled default map" in served and "loaded snapshot" not in served
+    assert not earlier.exists()
+
+
 def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_map_is_missing(tmp_path, caplog):
     import pytest
 
