@@ -57,7 +57,8 @@ def built(tmp_path_factory):
         (src / p).write_bytes((ROOT / p).read_bytes())
     sdist = _build(backend, src, "build_sdist", tmp / "dist")
     with tarfile.open(sdist) as tar:
-        tar.extractall(tmp / "unpacked", filter="data")
+        # the filter argument came with Python 3.11.4
+        tar.extractall(tmp / "unpacked", **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
     (unpacked,) = (tmp / "unpacked").iterdir()
     wheel = _build(backend, unpacked, "build_wheel", tmp / "dist")
     return tracked, sdist, wheel
