@@ -249,6 +249,28 @@ def test_demo_serves_the_maps_it_is_given(tmp_path):
     assert r.exit_code == 2 and "nowhere.lace" in r.output
 
 
+def test_a_demo_starts_from_its_map_not_from_an_earlier_demo_s_snapshot(tmp_path):
+    # The daemon loads the newest snapshot of its state folder over any --map: a second `make run`
+    # served the map the first had learned (the sample log learned again on top of it), and
+    # `laced demo --map site.lace` after a default run served the bundled map's snapshot.
+    import shutil
+
+    from laced.resources import default_map
+    from laced.service import snapshot_path
+
+    small = tmp_path / "small.mcap"
+    write_track_log([lf.frame for lf in read_track_frames(sample_log())][2000:2200], small)
+    out = tmp_path / "demo"
+    (out / "state").mkdir(parents=True)
+    earlier = snapshot_path(out / "state", 7, now_ms=1_700_000_000_000)
+    shutil.copyfile(default_map(), earlier)
+    r = runner.invoke(app, ["demo", "--log", str(small), "--speed", "100", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    served = (out / "serve.log").read_text()
+    assert "loaded bundled default map" in served and "loaded snapshot" not in served
+    assert not earlier.exists()
+
+
 def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_map_is_missing(tmp_path, caplog):
     import pytest
 
@@ -347,6 +369,32 @@ def test_publish_paces_by_the_recorded_times_not_each_tracker_s_clock(tmp_path):
     finally:
         session.close()
     assert 39 * 0.05 / 4.0 <= elapsed < 2.5  # the recorded pace: 0.49 s (by stamps: over 5 s)
+
+
+def test_publish_hands_each_frame_over_before_an_answer_to_it_can_come(tmp_path):
+    # The demo matches each prediction to the frame it answers by what on_frame recorded; called
+    # after put(), an answer could come first, and the demo left about one prediction in eight of
+    # the bundled log unscored (and out of its latency), a different share in every run.
+    from laced.keys import Keys
+    from laced.replay import ReplayLog, publish
+    from laced.transport import client_settings, open_session
+    from tests.netutil import free_port
+
+    frames = [lf.frame for lf in read_track_frames(sample_log())][:20]
+    path = tmp_path / "small.mcap"
+    write_track_log(frames, path)
+    keys, handed, early = Keys(), set(), []
+    session = open_session(client_settings(listen=f"tcp/127.0.0.1:{free_port()}"))  # a peer, alone
+    try:
+        # A subscriber of the same session: Zenoh delivers to it within put(), before it returns.
+        sub = session.declare_subscriber(keys.tracks_all, lambda sample: early.append(
+            msgspec.json.decode(sample.payload.to_bytes(), type=TrackFrame).stamp_s not in handed))
+        assert publish(ReplayLog.read([path]), session, keys, speed=1000.0,
+                       on_frame=lambda f, t_put: handed.add(f.frame.stamp_s)) == 20
+        sub.undeclare()
+    finally:
+        session.close()
+    assert early == [False] * 20
 
 
 def test_the_recorder_error_is_cleared_once_recording_resumes(tmp_path):
