@@ -218,10 +218,12 @@ def test_demo_runs_the_daemon_on_a_log_and_leaves_a_replayable_recording(tmp_pat
     small = tmp_path / "small.mcap"
     write_track_log(frames, small)
     out = tmp_path / "demo"
-    r = runner.invoke(app, ["demo", "--log", str(small), "--speed", "100", "--out", str(out)])
+    # 40x: 140 frames/s on average, in bursts. At 100x a machine loaded by other work had the
+    # daemon's inbox overflow (frames dropped, as they should be), which this test does not test.
+    r = runner.invoke(app, ["demo", "--log", str(small), "--speed", "40", "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert "recorded " in r.output and "laced replay" in r.output and "0 dropped" in r.output
-    assert "small.mcap at 100x" in r.output and "sample log" not in r.output  # the log it was given
+    assert "small.mcap at 40x" in r.output and "sample log" not in r.output  # the log it was given
     (rec,) = sorted((out / "recordings").glob("*.mcap"))
     recorded = [lf.frame for lf in read_track_frames(rec)]
     assert recorded == frames  # every frame went over Zenoh, through the daemon and into the log
