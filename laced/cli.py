@@ -30,6 +30,22 @@ console = Console(soft_wrap=True)
 err_console = Console(stderr=True, soft_wrap=True)
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from laced import __version__
+
+        console.print(f"laced {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True,
+                                          help="Print laced's version and exit.")] = False,
+) -> None:
+    pass
+
+
 def user_errors(fn):
     """Turn laced's own errors into one line on stderr and exit code 2, never a traceback."""
 

@@ -144,3 +144,12 @@ def test_help_paragraphs_wrap_to_the_terminal_not_the_source():
     assert result.exit_code == 0
     lines = [line.strip() for line in result.output.splitlines()]
     assert any(line.startswith("Keys: {prefix}") and line.endswith("Stop with SIGTERM or Ctrl-C.") for line in lines)
+
+
+def test_version_is_the_package_version():
+    from laced import __version__
+
+    r = runner.invoke(app, ["--version"])
+    assert r.exit_code == 0 and r.output.strip() == f"laced {__version__}"
+    # The option sits on the group: commands and the bare group behave as before.
+    assert runner.invoke(app, ["info", "--help"]).exit_code == 0
