@@ -17,11 +17,13 @@ timeout), so a worker stuck in a frame or a query stops the pings and is restart
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import gc
 import logging
 import os
 import queue
 import re
+import socket
 import sys
 import tempfile
 import threading
@@ -52,6 +54,7 @@ from laced.shutdown import stop_on_signals
 log = logging.getLogger(__name__)
 
 SNAPSHOT_GLOB = "snapshot-*.lace"
+STATE_LOCK = "laced.lock"  # held by the daemon that uses the state folder
 SNAPSHOT_SOURCE = "snapshot "  # how map_source begins when the map came from the state dir
 _SNAPSHOT_STAMP = re.compile(r"^snapshot-(\d{15})-v\d+\.lace$")
 GIL_SWITCH_S = 0.0005
@@ -118,23 +121,43 @@ def snapshot_path(state: Path, version: int, now_ms: int | None = None) -> Path:
     return state / f"snapshot-{max([now_ms, *taken]):015d}-v{version:09d}.lace"
 
 
-def prepare_state_dir(path: str | Path) -> Path:
-    """Create the state folder and prove it writable, or fail the start with one clear line
-    (snapshots are how the learned map survives; finding out at the first snapshot, minutes
-    later, would be too late). Removes the half-written snapshot a killed daemon left."""
+def prepare_state_dir(path: str | Path) -> int:
+    """Create the state folder, prove it writable and take it for this daemon, or fail the start
+    with one clear line (snapshots are how the learned map survives; finding out at the first
+    snapshot, minutes later, would be too late). Removes the half-written snapshot a killed
+    daemon left. Returns the descriptor of the held lock (`lock_state_dir`): keep it open."""
     p = Path(path)
     try:
         p.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".laced-write-test-", dir=p)
         os.close(fd)
         os.unlink(probe)
+        lock = lock_state_dir(p)
         for stale in p.glob(".snapshot-*.tmp"):
             stale.unlink()
     except OSError as exc:
         raise LacedError(
             f"state directory {p} is not writable ({exc.strerror or exc}): the learned map could not be kept"
         ) from None
-    return p
+    return lock
+
+
+def lock_state_dir(state: Path) -> int:
+    """An exclusive lock on ``state``/STATE_LOCK for as long as the descriptor stays open (the
+    kernel lets go of it when the process dies, kill -9 too). Two daemons on one state folder
+    would delete each other's snapshots in the rotation (and the one being written, as stale)
+    and each restart from whichever map the other wrote last, so the second one does not start."""
+    fd = os.open(state / STATE_LOCK, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.read(fd, 200).decode(errors="replace").strip() or "another process"
+        os.close(fd)
+        raise LacedError(f"state directory {state} is in use by another laced serve ({holder}); "
+                         "give each daemon a state directory of its own") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+    return fd
 
 
 def _name_native_thread(name: str) -> None:
@@ -188,6 +211,7 @@ class Service:
         self._saved_version: int | None = None
         self.snapshot_errors = 0
         self._snapshot_thread: threading.Thread | None = None
+        self._state_lock: int | None = None  # descriptor holding the state folder (lock_state_dir)
         ping = self.notifier.watchdog_interval_s
         self._wake_s = WAKE_S if ping is None else min(WAKE_S, ping / 2)
         self.session = None
@@ -208,7 +232,7 @@ class Service:
         gives up as soon as ``alive()`` no longer holds (a signal came)."""
         cfg = self.config
         if cfg.snapshot.state_dir:
-            prepare_state_dir(cfg.snapshot.state_dir)
+            self._state_lock = prepare_state_dir(cfg.snapshot.state_dir)
         self.notifier.extend_timeout(STARTUP_EXTEND_S)
         self.notifier.status("loading the map")
         self.maps, self.map_source = load_serving_maps(cfg)
@@ -311,6 +335,9 @@ class Service:
                 pass
         if self.session is not None:
             self.session.close()
+        if self._state_lock is not None:
+            os.close(self._state_lock)  # after the final snapshot: the folder is free for the next daemon
+            self._state_lock = None
         log.info("stopped")
 
     # ------------------------------------------------------------------ zenoh callbacks

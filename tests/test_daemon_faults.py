@@ -4,6 +4,7 @@ router restarting, the recording folder full or unwritable, the state folder unw
 
 import queue
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -392,6 +393,34 @@ def test_a_second_daemon_on_the_same_endpoint_fails_with_one_line_and_leaves_no_
         assert d.status().instance == d.first_status.instance  # the first one serves on
     finally:
         d.close()
+
+
+def test_a_second_daemon_on_the_same_state_folder_fails_with_one_line_and_a_killed_one_leaves_it_free(tmp_path):
+    # Both would rotate (delete) each other's snapshots and each restart from the other's map.
+    d = Daemon(tmp_path, *LEARN, *SETTINGS, "--set", "snapshot.interval_s=0.2")
+    try:
+        serving_on(d, walker_frames(seed=5, n_persons=8, duration_s=15))
+        assert wait_until(lambda: d.status().snapshots_written >= 1)
+        r = subprocess.run(laced_command("serve", "--state-dir", str(d.state_dir), "--listen", f"tcp/127.0.0.1:{free_port()}"),
+                           capture_output=True, text=True, timeout=30)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip().splitlines()[-1] == (
+            f"laced: error: state directory {d.state_dir} is in use by another laced serve (pid {d.proc.pid} on "
+            f"{socket.gethostname()}); give each daemon a state directory of its own")
+        assert "Traceback" not in r.stderr
+        written = d.status().snapshots_written
+        serving_on(d, later(walker_frames(seed=6, n_persons=8, duration_s=15), 1.4e9))
+        assert wait_until(lambda: d.status().snapshots_written > written)  # the first one learns and snapshots on
+        d.proc.send_signal(signal.SIGKILL)
+        d.proc.wait(5)
+    finally:
+        d.close()
+    newest = sorted(d.state_dir.glob("snapshot-*.lace"))[-1]
+    d2 = Daemon(tmp_path, *LEARN, *SETTINGS)  # the kernel let go of the killed daemon's lock
+    try:
+        assert d2.first_status.map_source == f"snapshot {newest}"
+    finally:
+        d2.close()
 
 
 @pytest.mark.parametrize("signal_no", [signal.SIGTERM, signal.SIGINT])
