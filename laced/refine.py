@@ -5,7 +5,8 @@ applied with `LaceMap.partial_fit` once ``batch_observations`` have gathered (ea
 raises the map version). With growth on, the others are pooled on a grid of cells the size of
 the growth radius; when a cell holds ``growth_min_observations`` pooled observations a cluster
 is added at their mean (`LaceMap.add_clusters`, bounds widened by the radius) and the pooled
-observations now within reach are learned too. Everything is driven by the data alone, so
+observations now within reach are learned too. The pool is bounded (``max_pooled``); beyond it
+the observations of the sparsest cells go first. Everything is driven by the data alone, so
 replaying a log reproduces the same map versions.
 """
 
@@ -103,15 +104,32 @@ class OnlineRefiner:
         self._pool_new += len(obs)
         excess = len(self._pool) - self.settings.max_pooled
         if excess > 0:
-            self._pool = self._pool[excess:]
+            # The sparsest cells' observations go first (the oldest among equals): a pool that
+            # dropped its oldest spread thin over a large new area, a few per cell, and never
+            # filled a cell however long people walked there.
+            inverse, counts = self._cells()
+            keep = np.sort(np.argsort(counts[inverse], kind="stable")[excess:])
+            self._pool = self._pool[keep]
             self.pool_dropped += excess
+
+    def _cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """The growth cell of each pooled observation (an index, (N,)) and the pooled count of
+        each cell, cells in (x, y) order."""
+        cell = np.floor(self._pool.xy / self.settings.growth_radius_m).astype(np.int64)
+        lo = cell.min(axis=0)
+        span = cell.max(axis=0) - lo + 1
+        if span[0] < 2**62 // span[1]:
+            # One integer per cell in the same order: np.unique on rows costs ten times as much.
+            _, inverse, counts = np.unique((cell[:, 0] - lo[0]) * span[1] + (cell[:, 1] - lo[1]),
+                                           return_inverse=True, return_counts=True)
+        else:
+            _, inverse, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
+        return inverse.ravel(), counts
 
     def _grow(self) -> list[MapEvent]:
         self._pool_new = 0
         r = self.settings.growth_radius_m
-        cell = np.floor(self._pool.xy / r).astype(np.int64)
-        _, inverse, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
-        inverse = inverse.ravel()
+        inverse, counts = self._cells()
         full = np.flatnonzero(counts >= self.settings.growth_min_observations)
         if len(full) == 0:
             return []

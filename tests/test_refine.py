@@ -44,3 +44,22 @@ def test_growth_adds_clusters_where_the_map_has_never_been(corridor_map):
     speed_bin, direction_bin = np.unravel_index(np.argmax(lam), lam.shape)
     assert direction_bin in (0, 35) and 5 <= speed_bin <= 6
     assert refiner.learned + refiner.pooled == len(far)
+
+
+def test_a_large_new_area_walked_for_long_grows_though_the_pool_holds_a_few_per_cell(corridor_map):
+    # People all over a 40 x 40 m hall beyond the map: 400 growth cells, a pool of 500. Dropping
+    # the oldest kept about one observation per cell, and no cell ever reached 20.
+    model = copy.deepcopy(corridor_map)
+    k0 = model.n_clusters_
+    rng = np.random.default_rng(4)
+    n = 40_000
+    xy = rng.uniform(0, 40, (n, 2)) + [200.0, 200.0]
+    walked = Observations(3e9 + np.arange(n) / 10.0, xy, np.full(n, 1.2), rng.uniform(0, 2 * np.pi, n))
+    refiner = OnlineRefiner(model, RefineSettings(growth_min_observations=20, max_pooled=500))
+    for lo in range(0, n, 50):
+        refiner.add(walked[lo : lo + 50])
+    refiner.flush()
+    assert refiner.clusters_added >= 100 and refiner.pooled <= 500
+    new = model.cluster_centers_[k0:]
+    assert np.all((new >= 200.0) & (new <= 240.0))  # only where people walked
+    assert refiner.learned + refiner.pooled + refiner.pool_dropped == n
