@@ -99,7 +99,10 @@ def load_serving_maps(config: Config) -> tuple[dict[str, Any], str]:
     source = ", ".join(config.maps) if config.maps else f"bundled default map ({default_map().name})"
     state = config.snapshot.state_dir
     if state:
-        for path in sorted(Path(state).glob(SNAPSHOT_GLOB), reverse=True):
+        for path in Path(state).glob(SNAPSHOT_GLOB):
+            if not _SNAPSHOT_STAMP.match(path.name):
+                log.warning("ignoring %s: not a name laced gives its snapshots (snapshot-<unix ms>-v<version>.lace)", path)
+        for path in snapshot_files(Path(state)):
             try:
                 snap = mapfile.load(path)
             except MapFileError as exc:
@@ -111,13 +114,20 @@ def load_serving_maps(config: Config) -> tuple[dict[str, Any], str]:
     return maps, source
 
 
+def snapshot_files(state: Path) -> list[Path]:
+    """The snapshots in ``state``, newest first. Only the names laced gives them: a copy an
+    operator keeps there (snapshot-before-upgrade.lace) sorted after every stamp, so it was
+    loaded at every start over the newest, and held a place in the rotation for good."""
+    return sorted((p for p in state.glob(SNAPSHOT_GLOB) if _SNAPSHOT_STAMP.match(p.name)), reverse=True)
+
+
 def snapshot_path(state: Path, version: int, now_ms: int | None = None) -> Path:
     """Where the next snapshot goes: named by this host's unix ms, or one ms after the newest
     name already there when that is later (the clock was stepped back, or a corrupt snapshot
     bears a later name). The snapshot written last is so always the newest by name: the one
     loaded at start, and never the one the rotation deletes."""
     now_ms = time.time_ns() // 1_000_000 if now_ms is None else now_ms
-    taken = [int(m.group(1)) + 1 for p in state.glob(SNAPSHOT_GLOB) if (m := _SNAPSHOT_STAMP.match(p.name))]
+    taken = [int(_SNAPSHOT_STAMP.match(p.name).group(1)) + 1 for p in snapshot_files(state)]
     return state / f"snapshot-{max([now_ms, *taken]):015d}-v{version:09d}.lace"
 
 
@@ -591,7 +601,7 @@ class Service:
         self._saved_version = version
         self.last_snapshot = str(path)
         self.snapshots_written += 1
-        others = sorted((p for p in state.glob(SNAPSHOT_GLOB) if p != path), reverse=True)
+        others = [p for p in snapshot_files(state) if p != path]
         for old in others[self.config.snapshot.keep - 1 :]:
             old.unlink(missing_ok=True)
         if self.recorder is not None:

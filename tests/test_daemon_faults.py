@@ -176,6 +176,28 @@ def test_snapshots_named_later_than_the_clock_never_make_the_daemon_delete_its_n
         d2.close()
 
 
+def test_a_copy_kept_in_the_state_folder_under_another_name_is_left_alone(tmp_path):
+    # An operator's copy (named after what it is) sorted after every stamped name: loaded at
+    # every start over the newest snapshot, and the rotation kept it and deleted real ones.
+    state = tmp_path / "state"
+    newest = seed_snapshots(state, ("snapshot-001700000000000-v000000005.lace", 5), {})
+    copy = state / "snapshot-before-upgrade.lace"
+    copy.write_bytes(newest.read_bytes())
+    model = mapfile.load(copy)
+    model.version_ = 3
+    mapfile.save(model, copy)
+    d = Daemon(tmp_path, *LEARN, *SETTINGS, "--set", "snapshot.keep=1")
+    try:
+        assert d.first_status.map_source == f"snapshot {newest}" and d.first_status.map_version == 5
+        assert f"ignoring {copy}: not a name laced gives its snapshots" in d.log_text()
+        serving_on(d, walker_frames(seed=22, n_persons=8, duration_s=15))
+        assert d.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        d.close()
+    (written,) = [p for p in state.glob("snapshot-*.lace") if p != copy]  # snapshot.keep
+    assert written.name > newest.name and mapfile.load(copy).version_ == 3
+
+
 def test_tracker_and_router_restarts_are_ridden_out_without_a_restart_of_the_daemon(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     trackers: list[subprocess.Popen] = []
