@@ -17,6 +17,7 @@ timeout), so a worker stuck in a frame or a query stops the pings and is restart
 from __future__ import annotations
 
 import ctypes
+import errno
 import fcntl
 import gc
 import logging
@@ -590,13 +591,23 @@ class Service:
     def _write_snapshot(self, data: bytes, state: Path, version: int) -> None:
         _name_native_thread("laced-snapshot")
         path = snapshot_path(state, version)
-        try:
-            mapfile.write_atomic(data, path)
-        except OSError as exc:
-            self.snapshot_errors += 1
-            self.snapshot_error = f"{path}: {exc}"
-            log.error("snapshot failed (%d so far): %s", self.snapshot_errors, self.snapshot_error)
-            return
+        while True:
+            try:
+                mapfile.write_atomic(data, path)
+                break
+            except OSError as exc:
+                # A folder with room for fewer than snapshot.keep kept its old snapshots and
+                # failed every new one: the learning since was lost at the next start. The oldest
+                # make room instead; the newest on disk stays until the new one is written.
+                older = snapshot_files(state)[1:]
+                if exc.errno in (errno.ENOSPC, errno.EDQUOT) and older:
+                    log.warning("state folder full: deleting the oldest snapshot %s to make room", older[-1])
+                    older[-1].unlink(missing_ok=True)
+                    continue
+                self.snapshot_errors += 1
+                self.snapshot_error = f"{path}: {exc}"
+                log.error("snapshot failed (%d so far): %s", self.snapshot_errors, self.snapshot_error)
+                return
         self.snapshot_error = None
         self._saved_version = version
         self.last_snapshot = str(path)

@@ -3,6 +3,7 @@ kill -9 while learning and recording, corrupt and cut snapshots, the tracker and
 router restarting, the recording folder full or unwritable, the state folder unwritable."""
 
 import queue
+import re
 import signal
 import socket
 import subprocess
@@ -328,6 +329,29 @@ def test_recording_folder_full_stops_recording_with_a_counted_error_and_serving_
         assert "Traceback" not in d.log_text()
     finally:
         d.close()
+
+
+def test_a_state_folder_with_room_for_fewer_than_keep_snapshots_keeps_the_newest(tmp_path):
+    # Room for two snapshots and snapshot.keep 3: the two old ones stayed, every later snapshot
+    # (the final one too) failed for want of space, and the restart lost all learned since.
+    from laced.resources import default_map
+
+    state = tmp_path / "state"
+    size_k = 2 * len(mapfile.to_bytes(mapfile.load(default_map()))) // 1024 + 512
+    wrap = in_private_mount(f"mkdir -p {state} && mount -t tmpfs -o size={size_k}k tmpfs {state}")
+    d = Daemon(tmp_path, *LEARN, *SETTINGS, "--set", "snapshot.interval_s=0.3", wrapper=wrap)
+    try:
+        serving_on(d, walker_frames(seed=14, n_persons=15, duration_s=40))
+        assert wait_until(lambda: d.status().snapshots_written >= 3, 10)
+        status = d.status()
+        assert status.snapshot_errors == 0 and status.last_snapshot.endswith(f"-v{status.map_version:09d}.lace")
+        assert d.terminate(signal.SIGTERM)[0] == 0
+        log = d.log_text()
+    finally:
+        d.close()
+    assert "state folder full: deleting the oldest snapshot" in log and "snapshot failed" not in log
+    final = re.findall(r"snapshot (\S+-v(\d+)\.lace)$", log, re.MULTILINE)[-1]
+    assert int(final[1]) >= status.map_version  # the final snapshot was written too
 
 
 def test_recording_folder_read_only_from_the_start_leaves_serving_alone(tmp_path):
