@@ -90,6 +90,8 @@ class LearnSettings(Section):
     growth_radius_m: Annotated[float, _f("observations farther than this from every centre are pooled (m)", gt=0)] = 2.0
     growth_min_observations: Annotated[int, _f("pooled observations in one growth cell that add a cluster", ge=1)] = 50
     max_pooled: Annotated[int, _f("pooled observations kept (beyond, the sparsest cells' oldest are dropped and counted)", ge=1)] = 50_000
+    max_clusters: Annotated[int, _f(
+        "growth stops at this many clusters (each costs about 85 kB of memory and 15 kB of every snapshot)", ge=1)] = 5000
     half_life_s: Annotated[Union[Annotated[float, msgspec.Meta(gt=0)], None], _f(
         "forgetting half-life (s of data time); unset: the map's own")] = None
 

@@ -105,7 +105,8 @@ class Pipeline:
             m.half_life_s = lc.half_life_s
         return OnlineRefiner(
             m,
-            RefineSettings(lc.batch_observations, lc.growth, lc.growth_radius_m, lc.growth_min_observations, lc.max_pooled),
+            RefineSettings(lc.batch_observations, lc.growth, lc.growth_radius_m, lc.growth_min_observations, lc.max_pooled,
+                           lc.max_clusters),
         )
 
     @property

@@ -12,6 +12,7 @@ replaying a log reproduces the same map versions.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,8 @@ import numpy as np
 from laced.lace_map import LaceMap
 from laced.messages import GrowEvent, MapEvent, RefineEvent
 from laced.observations import Observations
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -28,6 +31,7 @@ class RefineSettings:
     growth_radius_m: float = 2.0
     growth_min_observations: int = 50
     max_pooled: int = 50_000
+    max_clusters: int = 5000
 
 
 class OnlineRefiner:
@@ -47,6 +51,10 @@ class OnlineRefiner:
         self.clusters_added = 0
         self.pool_dropped = 0
         self.outside = 0
+        self.at_max_clusters = settings.growth and lace_map.n_clusters_ >= settings.max_clusters
+        if self.at_max_clusters:
+            log.warning("the map has %d clusters, learn.max_clusters is %d: it will not grow",
+                        lace_map.n_clusters_, settings.max_clusters)
 
     @property
     def pooled(self) -> int:
@@ -59,7 +67,7 @@ class OnlineRefiner:
         near = self._reachable(obs)
         self._queue(obs[near])
         events: list[MapEvent] = []
-        if self.settings.growth:
+        if self.settings.growth and not self.at_max_clusters:
             self._pool_in(obs[~near])
             if self._pool_new >= self.settings.growth_min_observations:
                 events += self._grow()
@@ -131,6 +139,11 @@ class OnlineRefiner:
         r = self.settings.growth_radius_m
         inverse, counts = self._cells()
         full = np.flatnonzero(counts >= self.settings.growth_min_observations)
+        room = self.settings.max_clusters - self.map.n_clusters_
+        if len(full) > room:
+            # Memory and snapshots grow with every cluster, and a large walked area (or a tracker
+            # whose positions wander) would add them without end: the fullest cells first.
+            full = np.sort(full[np.argsort(-counts[full], kind="stable")[:room]])
         if len(full) == 0:
             return []
         sums = np.stack([np.bincount(inverse, weights=self._pool.xy[:, j], minlength=len(counts)) for j in (0, 1)], axis=1)
@@ -141,6 +154,12 @@ class OnlineRefiner:
         near = self._reachable(self._pool)
         self._queue(self._pool[near])
         self._pool = self._pool[~near]
+        if self.map.n_clusters_ >= self.settings.max_clusters:
+            log.warning("the map reached learn.max_clusters (%d) and grows no more: observations beyond "
+                        "reach are no longer pooled (%d dropped now)", self.settings.max_clusters, len(self._pool))
+            self.at_max_clusters = True
+            self.pool_dropped += len(self._pool)
+            self._pool = Observations.empty()
         return [
             GrowEvent(
                 stamp_s=stamp, map_version=int(self.map.version_),

@@ -63,3 +63,18 @@ def test_a_large_new_area_walked_for_long_grows_though_the_pool_holds_a_few_per_
     new = model.cluster_centers_[k0:]
     assert np.all((new >= 200.0) & (new <= 240.0))  # only where people walked
     assert refiner.learned + refiner.pooled + refiner.pool_dropped == n
+
+
+def test_growth_stops_at_max_clusters_with_the_fullest_cells_and_pools_no_more(corridor_map, caplog):
+    model = copy.deepcopy(corridor_map)
+    k0 = model.n_clusters_
+    rng = np.random.default_rng(4)
+    n = 40_000
+    xy = rng.uniform(0, 40, (n, 2)) + [200.0, 200.0]
+    walked = Observations(3e9 + np.arange(n) / 10.0, xy, np.full(n, 1.2), rng.uniform(0, 2 * np.pi, n))
+    refiner = OnlineRefiner(model, RefineSettings(growth_min_observations=20, max_pooled=500, max_clusters=k0 + 30))
+    for lo in range(0, n, 50):
+        refiner.add(walked[lo : lo + 50])
+    assert model.n_clusters_ == k0 + 30 == refiner.clusters_added + k0 and refiner.pooled == 0
+    assert "reached learn.max_clusters" in caplog.text
+    assert refiner.learned + refiner._n_pending + refiner.pool_dropped + refiner.outside == n
