@@ -46,15 +46,20 @@ def test_growth_adds_clusters_where_the_map_has_never_been(corridor_map):
     assert refiner.learned + refiner.pooled == len(far)
 
 
+def hall_walked(n: int = 40_000) -> Observations:
+    """People all over a 40 x 40 m hall far beyond the corridor map, 10 observations a second."""
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0, 40, (n, 2)) + [200.0, 200.0]
+    return Observations(3e9 + np.arange(n) / 10.0, xy, np.full(n, 1.2), rng.uniform(0, 2 * np.pi, n))
+
+
 def test_a_large_new_area_walked_for_long_grows_though_the_pool_holds_a_few_per_cell(corridor_map):
     # People all over a 40 x 40 m hall beyond the map: 400 growth cells, a pool of 500. Dropping
     # the oldest kept about one observation per cell, and no cell ever reached 20.
     model = copy.deepcopy(corridor_map)
     k0 = model.n_clusters_
-    rng = np.random.default_rng(4)
-    n = 40_000
-    xy = rng.uniform(0, 40, (n, 2)) + [200.0, 200.0]
-    walked = Observations(3e9 + np.arange(n) / 10.0, xy, np.full(n, 1.2), rng.uniform(0, 2 * np.pi, n))
+    walked = hall_walked()
+    n = len(walked)
     refiner = OnlineRefiner(model, RefineSettings(growth_min_observations=20, max_pooled=500))
     for lo in range(0, n, 50):
         refiner.add(walked[lo : lo + 50])
@@ -68,10 +73,8 @@ def test_a_large_new_area_walked_for_long_grows_though_the_pool_holds_a_few_per_
 def test_growth_stops_at_max_clusters_with_the_fullest_cells_and_pools_no_more(corridor_map, caplog):
     model = copy.deepcopy(corridor_map)
     k0 = model.n_clusters_
-    rng = np.random.default_rng(4)
-    n = 40_000
-    xy = rng.uniform(0, 40, (n, 2)) + [200.0, 200.0]
-    walked = Observations(3e9 + np.arange(n) / 10.0, xy, np.full(n, 1.2), rng.uniform(0, 2 * np.pi, n))
+    walked = hall_walked()
+    n = len(walked)
     refiner = OnlineRefiner(model, RefineSettings(growth_min_observations=20, max_pooled=500, max_clusters=k0 + 30))
     for lo in range(0, n, 50):
         refiner.add(walked[lo : lo + 50])
