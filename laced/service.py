@@ -158,16 +158,24 @@ def lock_state_dir(state: Path) -> int:
     kernel lets go of it when the process dies, kill -9 too). Two daemons on one state folder
     would delete each other's snapshots in the rotation (and the one being written, as stale)
     and each restart from whichever map the other wrote last, so the second one does not start."""
-    fd = os.open(state / STATE_LOCK, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+    path = state / STATE_LOCK
+    cloexec = getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd, writable = os.open(path, os.O_RDWR | os.O_CREAT | cloexec, 0o666), True
+    except PermissionError:
+        # Left by a daemon of another user (root trying the service's folder by hand): a lock
+        # needs no write access, only the note of who holds it does.
+        fd, writable = os.open(path, os.O_RDONLY | cloexec), False
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        holder = os.read(fd, 200).decode(errors="replace").strip() or "another process"
+        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
         os.close(fd)
         raise LacedError(f"state directory {state} is in use by another laced serve ({holder}); "
                          "give each daemon a state directory of its own") from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+    if writable:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
     return fd
 
 

@@ -2,6 +2,7 @@
 kill -9 while learning and recording, corrupt and cut snapshots, the tracker and the Zenoh
 router restarting, the recording folder full or unwritable, the state folder unwritable."""
 
+import os
 import queue
 import re
 import signal
@@ -467,6 +468,21 @@ def test_a_second_daemon_on_the_same_state_folder_fails_with_one_line_and_a_kill
         assert d2.first_status.map_source == f"snapshot {newest}"
     finally:
         d2.close()
+
+
+def test_a_lock_file_this_daemon_may_not_write_still_locks_the_state_folder(tmp_path):
+    # Left by another user's daemon (root trying the folder by hand); immutable: EPERM for root too.
+    from laced.errors import LacedError
+    from laced.service import STATE_LOCK, prepare_state_dir
+
+    (tmp_path / STATE_LOCK).write_text("pid 1 on elsewhere\n")
+    with immutable(tmp_path / STATE_LOCK):
+        fd = prepare_state_dir(tmp_path)
+        try:
+            with pytest.raises(LacedError, match=r"in use by another laced serve \(pid 1 on elsewhere\)"):
+                prepare_state_dir(tmp_path)
+        finally:
+            os.close(fd)
 
 
 @pytest.mark.parametrize("signal_no", [signal.SIGTERM, signal.SIGINT])
