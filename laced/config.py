@@ -154,6 +154,11 @@ class Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=Tr
             # sooner would split the online learning grid where `laced build` does not.
             raise ValueError(f"limits.track_timeout_s {self.limits.track_timeout_s:g} is shorter than "
                              f"predict.max_gap_s {self.predict.max_gap_s:g}; raise it or lower max_gap_s")
+        lc = self.learn
+        if lc.growth and lc.max_pooled < lc.growth_min_observations:
+            # The pool never holds more: no cell would ever fill, and the map never grow, silently.
+            raise ValueError(f"learn.max_pooled {lc.max_pooled} is below learn.growth_min_observations "
+                             f"{lc.growth_min_observations}: the map could never grow; raise max_pooled")
 
     @property
     def instance_name(self) -> str:

@@ -186,3 +186,9 @@ def test_a_track_timeout_shorter_than_the_track_gap_is_refused_naming_both():
     with pytest.raises(LacedError, match=r"limits.track_timeout_s 1 is shorter than predict.max_gap_s 1.5"):
         load_config(None, {"limits.track_timeout_s": 1.0})
     assert load_config(None, {"limits.track_timeout_s": 1.0, "predict.max_gap_s": 1.0}).limits.track_timeout_s == 1.0
+
+
+def test_a_pool_smaller_than_a_growth_cell_needs_fails_at_start():
+    with pytest.raises(LacedError, match=r"learn.max_pooled 40 is below learn.growth_min_observations 50"):
+        load_config(None, {"learn.max_pooled": 40})
+    assert load_config(None, {"learn.max_pooled": 40, "learn.growth": False}).learn.max_pooled == 40
