@@ -89,7 +89,9 @@ class LearnSettings(Section):
     growth: Annotated[bool, _f("add clusters where observations lie beyond the growth radius")] = True
     growth_radius_m: Annotated[float, _f("observations farther than this from every centre are pooled (m)", gt=0)] = 2.0
     growth_min_observations: Annotated[int, _f("pooled observations in one growth cell that add a cluster", ge=1)] = 50
-    max_pooled: Annotated[int, _f("pooled observations kept (oldest dropped and counted)", ge=1)] = 50_000
+    max_pooled: Annotated[int, _f("pooled observations kept (beyond, the sparsest cells' oldest are dropped and counted)", ge=1)] = 50_000
+    max_clusters: Annotated[int, _f(
+        "growth stops at this many clusters (each costs about 85 kB of memory and 15 kB of every snapshot)", ge=1)] = 5000
     half_life_s: Annotated[Union[Annotated[float, msgspec.Meta(gt=0)], None], _f(
         "forgetting half-life (s of data time); unset: the map's own")] = None
 
@@ -152,6 +154,11 @@ class Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=Tr
             # sooner would split the online learning grid where `laced build` does not.
             raise ValueError(f"limits.track_timeout_s {self.limits.track_timeout_s:g} is shorter than "
                              f"predict.max_gap_s {self.predict.max_gap_s:g}; raise it or lower max_gap_s")
+        lc = self.learn
+        if lc.growth and lc.max_pooled < lc.growth_min_observations:
+            # The pool never holds more: no cell would ever fill, and the map never grow, silently.
+            raise ValueError(f"learn.max_pooled {lc.max_pooled} is below learn.growth_min_observations "
+                             f"{lc.growth_min_observations}: the map could never grow; raise max_pooled")
 
     @property
     def instance_name(self) -> str:

@@ -5,12 +5,14 @@ applied with `LaceMap.partial_fit` once ``batch_observations`` have gathered (ea
 raises the map version). With growth on, the others are pooled on a grid of cells the size of
 the growth radius; when a cell holds ``growth_min_observations`` pooled observations a cluster
 is added at their mean (`LaceMap.add_clusters`, bounds widened by the radius) and the pooled
-observations now within reach are learned too. Everything is driven by the data alone, so
+observations now within reach are learned too. The pool is bounded (``max_pooled``); beyond it
+the observations of the sparsest cells go first. Everything is driven by the data alone, so
 replaying a log reproduces the same map versions.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +20,8 @@ import numpy as np
 from laced.lace_map import LaceMap
 from laced.messages import GrowEvent, MapEvent, RefineEvent
 from laced.observations import Observations
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -27,6 +31,7 @@ class RefineSettings:
     growth_radius_m: float = 2.0
     growth_min_observations: int = 50
     max_pooled: int = 50_000
+    max_clusters: int = 5000
 
 
 class OnlineRefiner:
@@ -46,6 +51,10 @@ class OnlineRefiner:
         self.clusters_added = 0
         self.pool_dropped = 0
         self.outside = 0
+        self.at_max_clusters = settings.growth and lace_map.n_clusters_ >= settings.max_clusters
+        if self.at_max_clusters:
+            log.warning("the map has %d clusters, learn.max_clusters is %d: it will not grow",
+                        lace_map.n_clusters_, settings.max_clusters)
 
     @property
     def pooled(self) -> int:
@@ -58,7 +67,7 @@ class OnlineRefiner:
         near = self._reachable(obs)
         self._queue(obs[near])
         events: list[MapEvent] = []
-        if self.settings.growth:
+        if self.settings.growth and not self.at_max_clusters:
             self._pool_in(obs[~near])
             if self._pool_new >= self.settings.growth_min_observations:
                 events += self._grow()
@@ -103,16 +112,38 @@ class OnlineRefiner:
         self._pool_new += len(obs)
         excess = len(self._pool) - self.settings.max_pooled
         if excess > 0:
-            self._pool = self._pool[excess:]
+            # The sparsest cells' observations go first (the oldest among equals): a pool that
+            # dropped its oldest spread thin over a large new area, a few per cell, and never
+            # filled a cell however long people walked there.
+            inverse, counts = self._cells()
+            keep = np.sort(np.argsort(counts[inverse], kind="stable")[excess:])
+            self._pool = self._pool[keep]
             self.pool_dropped += excess
+
+    def _cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """The growth cell of each pooled observation (an index, (N,)) and the pooled count of
+        each cell, cells in (x, y) order."""
+        cell = np.floor(self._pool.xy / self.settings.growth_radius_m).astype(np.int64)
+        lo = cell.min(axis=0)
+        span = cell.max(axis=0) - lo + 1
+        if span[0] < 2**62 // span[1]:
+            # One integer per cell in the same order: np.unique on rows costs ten times as much.
+            _, inverse, counts = np.unique((cell[:, 0] - lo[0]) * span[1] + (cell[:, 1] - lo[1]),
+                                           return_inverse=True, return_counts=True)
+        else:
+            _, inverse, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
+        return inverse.ravel(), counts
 
     def _grow(self) -> list[MapEvent]:
         self._pool_new = 0
         r = self.settings.growth_radius_m
-        cell = np.floor(self._pool.xy / r).astype(np.int64)
-        _, inverse, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
-        inverse = inverse.ravel()
+        inverse, counts = self._cells()
         full = np.flatnonzero(counts >= self.settings.growth_min_observations)
+        room = self.settings.max_clusters - self.map.n_clusters_
+        if len(full) > room:
+            # Memory and snapshots grow with every cluster, and a large walked area (or a tracker
+            # whose positions wander) would add them without end: the fullest cells first.
+            full = np.sort(full[np.argsort(-counts[full], kind="stable")[:room]])
         if len(full) == 0:
             return []
         sums = np.stack([np.bincount(inverse, weights=self._pool.xy[:, j], minlength=len(counts)) for j in (0, 1)], axis=1)
@@ -123,6 +154,12 @@ class OnlineRefiner:
         near = self._reachable(self._pool)
         self._queue(self._pool[near])
         self._pool = self._pool[~near]
+        if self.map.n_clusters_ >= self.settings.max_clusters:
+            log.warning("the map reached learn.max_clusters (%d) and grows no more: observations beyond "
+                        "reach are no longer pooled (%d dropped now)", self.settings.max_clusters, len(self._pool))
+            self.at_max_clusters = True
+            self.pool_dropped += len(self._pool)
+            self._pool = Observations.empty()
         return [
             GrowEvent(
                 stamp_s=stamp, map_version=int(self.map.version_),

@@ -17,11 +17,14 @@ timeout), so a worker stuck in a frame or a query stops the pings and is restart
 from __future__ import annotations
 
 import ctypes
+import errno
+import fcntl
 import gc
 import logging
 import os
 import queue
 import re
+import socket
 import sys
 import tempfile
 import threading
@@ -52,6 +55,7 @@ from laced.shutdown import stop_on_signals
 log = logging.getLogger(__name__)
 
 SNAPSHOT_GLOB = "snapshot-*.lace"
+STATE_LOCK = "laced.lock"  # held by the daemon that uses the state folder
 SNAPSHOT_SOURCE = "snapshot "  # how map_source begins when the map came from the state dir
 _SNAPSHOT_STAMP = re.compile(r"^snapshot-(\d{15})-v\d+\.lace$")
 GIL_SWITCH_S = 0.0005
@@ -96,7 +100,10 @@ def load_serving_maps(config: Config) -> tuple[dict[str, Any], str]:
     source = ", ".join(config.maps) if config.maps else f"bundled default map ({default_map().name})"
     state = config.snapshot.state_dir
     if state:
-        for path in sorted(Path(state).glob(SNAPSHOT_GLOB), reverse=True):
+        for path in Path(state).glob(SNAPSHOT_GLOB):
+            if not _SNAPSHOT_STAMP.match(path.name):
+                log.warning("ignoring %s: not a name laced gives its snapshots (snapshot-<unix ms>-v<version>.lace)", path)
+        for path in snapshot_files(Path(state)):
             try:
                 snap = mapfile.load(path)
             except MapFileError as exc:
@@ -108,33 +115,68 @@ def load_serving_maps(config: Config) -> tuple[dict[str, Any], str]:
     return maps, source
 
 
+def snapshot_files(state: Path) -> list[Path]:
+    """The snapshots in ``state``, newest first. Only the names laced gives them: a copy an
+    operator keeps there (snapshot-before-upgrade.lace) sorted after every stamp, so it was
+    loaded at every start over the newest, and held a place in the rotation for good."""
+    return sorted((p for p in state.glob(SNAPSHOT_GLOB) if _SNAPSHOT_STAMP.match(p.name)), reverse=True)
+
+
 def snapshot_path(state: Path, version: int, now_ms: int | None = None) -> Path:
     """Where the next snapshot goes: named by this host's unix ms, or one ms after the newest
     name already there when that is later (the clock was stepped back, or a corrupt snapshot
     bears a later name). The snapshot written last is so always the newest by name: the one
     loaded at start, and never the one the rotation deletes."""
     now_ms = time.time_ns() // 1_000_000 if now_ms is None else now_ms
-    taken = [int(m.group(1)) + 1 for p in state.glob(SNAPSHOT_GLOB) if (m := _SNAPSHOT_STAMP.match(p.name))]
+    taken = [int(_SNAPSHOT_STAMP.match(p.name).group(1)) + 1 for p in snapshot_files(state)]
     return state / f"snapshot-{max([now_ms, *taken]):015d}-v{version:09d}.lace"
 
 
-def prepare_state_dir(path: str | Path) -> Path:
-    """Create the state folder and prove it writable, or fail the start with one clear line
-    (snapshots are how the learned map survives; finding out at the first snapshot, minutes
-    later, would be too late). Removes the half-written snapshot a killed daemon left."""
+def prepare_state_dir(path: str | Path) -> int:
+    """Create the state folder, prove it writable and take it for this daemon, or fail the start
+    with one clear line (snapshots are how the learned map survives; finding out at the first
+    snapshot, minutes later, would be too late). Removes the half-written snapshot a killed
+    daemon left. Returns the descriptor of the held lock (`lock_state_dir`): keep it open."""
     p = Path(path)
     try:
         p.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".laced-write-test-", dir=p)
         os.close(fd)
         os.unlink(probe)
+        lock = lock_state_dir(p)
         for stale in p.glob(".snapshot-*.tmp"):
             stale.unlink()
     except OSError as exc:
         raise LacedError(
             f"state directory {p} is not writable ({exc.strerror or exc}): the learned map could not be kept"
         ) from None
-    return p
+    return lock
+
+
+def lock_state_dir(state: Path) -> int:
+    """An exclusive lock on ``state``/STATE_LOCK for as long as the descriptor stays open (the
+    kernel lets go of it when the process dies, kill -9 too). Two daemons on one state folder
+    would delete each other's snapshots in the rotation (and the one being written, as stale)
+    and each restart from whichever map the other wrote last, so the second one does not start."""
+    path = state / STATE_LOCK
+    cloexec = getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd, writable = os.open(path, os.O_RDWR | os.O_CREAT | cloexec, 0o666), True
+    except PermissionError:
+        # Left by a daemon of another user (root trying the service's folder by hand): a lock
+        # needs no write access, only the note of who holds it does.
+        fd, writable = os.open(path, os.O_RDONLY | cloexec), False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+        os.close(fd)
+        raise LacedError(f"state directory {state} is in use by another laced serve ({holder}); "
+                         "give each daemon a state directory of its own") from None
+    if writable:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+    return fd
 
 
 def _name_native_thread(name: str) -> None:
@@ -188,6 +230,7 @@ class Service:
         self._saved_version: int | None = None
         self.snapshot_errors = 0
         self._snapshot_thread: threading.Thread | None = None
+        self._state_lock: int | None = None  # descriptor holding the state folder (lock_state_dir)
         ping = self.notifier.watchdog_interval_s
         self._wake_s = WAKE_S if ping is None else min(WAKE_S, ping / 2)
         self.session = None
@@ -208,7 +251,7 @@ class Service:
         gives up as soon as ``alive()`` no longer holds (a signal came)."""
         cfg = self.config
         if cfg.snapshot.state_dir:
-            prepare_state_dir(cfg.snapshot.state_dir)
+            self._state_lock = prepare_state_dir(cfg.snapshot.state_dir)
         self.notifier.extend_timeout(STARTUP_EXTEND_S)
         self.notifier.status("loading the map")
         self.maps, self.map_source = load_serving_maps(cfg)
@@ -311,6 +354,9 @@ class Service:
                 pass
         if self.session is not None:
             self.session.close()
+        if self._state_lock is not None:
+            os.close(self._state_lock)  # after the final snapshot: the folder is free for the next daemon
+            self._state_lock = None
         log.info("stopped")
 
     # ------------------------------------------------------------------ zenoh callbacks
@@ -557,18 +603,28 @@ class Service:
     def _write_snapshot(self, data: bytes, state: Path, version: int) -> None:
         _name_native_thread("laced-snapshot")
         path = snapshot_path(state, version)
-        try:
-            mapfile.write_atomic(data, path)
-        except OSError as exc:
-            self.snapshot_errors += 1
-            self.snapshot_error = f"{path}: {exc}"
-            log.error("snapshot failed (%d so far): %s", self.snapshot_errors, self.snapshot_error)
-            return
+        while True:
+            try:
+                mapfile.write_atomic(data, path)
+                break
+            except OSError as exc:
+                # A folder with room for fewer than snapshot.keep kept its old snapshots and
+                # failed every new one: the learning since was lost at the next start. The oldest
+                # make room instead; the newest on disk stays until the new one is written.
+                older = snapshot_files(state)[1:]
+                if exc.errno in (errno.ENOSPC, errno.EDQUOT) and older:
+                    log.warning("state folder full: deleting the oldest snapshot %s to make room", older[-1])
+                    older[-1].unlink(missing_ok=True)
+                    continue
+                self.snapshot_errors += 1
+                self.snapshot_error = f"{path}: {exc}"
+                log.error("snapshot failed (%d so far): %s", self.snapshot_errors, self.snapshot_error)
+                return
         self.snapshot_error = None
         self._saved_version = version
         self.last_snapshot = str(path)
         self.snapshots_written += 1
-        others = sorted((p for p in state.glob(SNAPSHOT_GLOB) if p != path), reverse=True)
+        others = [p for p in snapshot_files(state) if p != path]
         for old in others[self.config.snapshot.keep - 1 :]:
             old.unlink(missing_ok=True)
         if self.recorder is not None:

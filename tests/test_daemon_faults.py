@@ -2,8 +2,11 @@
 kill -9 while learning and recording, corrupt and cut snapshots, the tracker and the Zenoh
 router restarting, the recording folder full or unwritable, the state folder unwritable."""
 
+import os
 import queue
+import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -175,6 +178,28 @@ def test_snapshots_named_later_than_the_clock_never_make_the_daemon_delete_its_n
         d2.close()
 
 
+def test_a_copy_kept_in_the_state_folder_under_another_name_is_left_alone(tmp_path):
+    # An operator's copy (named after what it is) sorted after every stamped name: loaded at
+    # every start over the newest snapshot, and the rotation kept it and deleted real ones.
+    state = tmp_path / "state"
+    newest = seed_snapshots(state, ("snapshot-001700000000000-v000000005.lace", 5), {})
+    copy = state / "snapshot-before-upgrade.lace"
+    copy.write_bytes(newest.read_bytes())
+    model = mapfile.load(copy)
+    model.version_ = 3
+    mapfile.save(model, copy)
+    d = Daemon(tmp_path, *LEARN, *SETTINGS, "--set", "snapshot.keep=1")
+    try:
+        assert d.first_status.map_source == f"snapshot {newest}" and d.first_status.map_version == 5
+        assert f"ignoring {copy}: not a name laced gives its snapshots" in d.log_text()
+        serving_on(d, walker_frames(seed=22, n_persons=8, duration_s=15))
+        assert d.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        d.close()
+    (written,) = [p for p in state.glob("snapshot-*.lace") if p != copy]  # snapshot.keep
+    assert written.name > newest.name and mapfile.load(copy).version_ == 3
+
+
 def test_tracker_and_router_restarts_are_ridden_out_without_a_restart_of_the_daemon(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     trackers: list[subprocess.Popen] = []
@@ -307,6 +332,29 @@ def test_recording_folder_full_stops_recording_with_a_counted_error_and_serving_
         d.close()
 
 
+def test_a_state_folder_with_room_for_fewer_than_keep_snapshots_keeps_the_newest(tmp_path):
+    # Room for two snapshots and snapshot.keep 3: the two old ones stayed, every later snapshot
+    # (the final one too) failed for want of space, and the restart lost all learned since.
+    from laced.resources import default_map
+
+    state = tmp_path / "state"
+    size_k = 2 * len(mapfile.to_bytes(mapfile.load(default_map()))) // 1024 + 512
+    wrap = in_private_mount(f"mkdir -p {state} && mount -t tmpfs -o size={size_k}k tmpfs {state}")
+    d = Daemon(tmp_path, *LEARN, *SETTINGS, "--set", "snapshot.interval_s=0.3", wrapper=wrap)
+    try:
+        serving_on(d, walker_frames(seed=14, n_persons=15, duration_s=40))
+        assert wait_until(lambda: d.status().snapshots_written >= 3, 10)
+        status = d.status()
+        assert status.snapshot_errors == 0 and status.last_snapshot.endswith(f"-v{status.map_version:09d}.lace")
+        assert d.terminate(signal.SIGTERM)[0] == 0
+        log = d.log_text()
+    finally:
+        d.close()
+    assert "state folder full: deleting the oldest snapshot" in log and "snapshot failed" not in log
+    final = re.findall(r"snapshot (\S+-v(\d+)\.lace)$", log, re.MULTILINE)[-1]
+    assert int(final[1]) >= status.map_version  # the final snapshot was written too
+
+
 def test_recording_folder_read_only_from_the_start_leaves_serving_alone(tmp_path):
     rec = tmp_path / "rec"
     wrap = in_private_mount(f"mkdir -p {rec} && mount --bind {rec} {rec} && mount -o remount,bind,ro {rec}")
@@ -392,6 +440,49 @@ def test_a_second_daemon_on_the_same_endpoint_fails_with_one_line_and_leaves_no_
         assert d.status().instance == d.first_status.instance  # the first one serves on
     finally:
         d.close()
+
+
+def test_a_second_daemon_on_the_same_state_folder_fails_with_one_line_and_a_killed_one_leaves_it_free(tmp_path):
+    # Both would rotate (delete) each other's snapshots and each restart from the other's map.
+    d = Daemon(tmp_path, *LEARN, *SETTINGS, "--set", "snapshot.interval_s=0.2")
+    try:
+        serving_on(d, walker_frames(seed=5, n_persons=8, duration_s=15))
+        assert wait_until(lambda: d.status().snapshots_written >= 1)
+        r = subprocess.run(laced_command("serve", "--state-dir", str(d.state_dir), "--listen", f"tcp/127.0.0.1:{free_port()}"),
+                           capture_output=True, text=True, timeout=30)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip().splitlines()[-1] == (
+            f"laced: error: state directory {d.state_dir} is in use by another laced serve (pid {d.proc.pid} on "
+            f"{socket.gethostname()}); give each daemon a state directory of its own")
+        assert "Traceback" not in r.stderr
+        written = d.status().snapshots_written
+        serving_on(d, later(walker_frames(seed=6, n_persons=8, duration_s=15), 1.4e9))
+        assert wait_until(lambda: d.status().snapshots_written > written)  # the first one learns and snapshots on
+        d.proc.send_signal(signal.SIGKILL)
+        d.proc.wait(5)
+    finally:
+        d.close()
+    newest = sorted(d.state_dir.glob("snapshot-*.lace"))[-1]
+    d2 = Daemon(tmp_path, *LEARN, *SETTINGS)  # the kernel let go of the killed daemon's lock
+    try:
+        assert d2.first_status.map_source == f"snapshot {newest}"
+    finally:
+        d2.close()
+
+
+def test_a_lock_file_this_daemon_may_not_write_still_locks_the_state_folder(tmp_path):
+    # Left by another user's daemon (root trying the folder by hand); immutable: EPERM for root too.
+    from laced.errors import LacedError
+    from laced.service import STATE_LOCK, prepare_state_dir
+
+    (tmp_path / STATE_LOCK).write_text("pid 1 on elsewhere\n")
+    with immutable(tmp_path / STATE_LOCK):
+        fd = prepare_state_dir(tmp_path)
+        try:
+            with pytest.raises(LacedError, match=r"in use by another laced serve \(pid 1 on elsewhere\)"):
+                prepare_state_dir(tmp_path)
+        finally:
+            os.close(fd)
 
 
 @pytest.mark.parametrize("signal_no", [signal.SIGTERM, signal.SIGINT])
