@@ -85,7 +85,7 @@ class CliffMap(BaseEstimator):
 
     def file_params(self) -> dict[str, Any]:
         """The parameters as JSON values, as a map file keeps them."""
-        return {
+        return mapfile.json_params({
             "grid_spacing_m": self.grid_spacing_m,
             "radius_m": self.radius_m,
             "dt_s": self.dt_s,
@@ -100,7 +100,7 @@ class CliffMap(BaseEstimator):
             "tol": self.tol,
             "reg_direction_deg": self.reg_direction_deg,
             "reg_speed_m_s": self.reg_speed_m_s,
-        }
+        })
 
     def _validate_params(self) -> None:
         positive = ("grid_spacing_m", "radius_m", "dt_s", "bandwidth_direction_deg", "bandwidth_speed_m_s",
@@ -254,7 +254,7 @@ class CliffMap(BaseEstimator):
             "components_per_location": {"mean": float(counts.mean()) if len(counts) else 0.0,
                                         "max": int(counts.max()) if len(counts) else 0},
             "bounds_m": list(self.bounds_),
-            "grid_spacing_m": self.grid_spacing_m,
+            "grid_spacing_m": float(self.grid_spacing_m),
             "observations": int(self.n_seen_),
             "time_span_s": [self.t_min_, self.t_max_],
             "has_running_sums": False,

@@ -79,7 +79,7 @@ class LaceMap(BaseEstimator):
     def file_params(self) -> dict[str, Any]:
         """The parameters a map file keeps, as JSON values: all but ``centers`` (the learned
         centres are stored) and ``chunk_size`` (memory, not the model)."""
-        return {
+        return mapfile.json_params({
             "n_clusters": self.n_clusters,
             "dt_s": self.dt_s,
             "bounds": None if self.bounds is None else list(map(float, self.bounds)),
@@ -90,7 +90,7 @@ class LaceMap(BaseEstimator):
             "sigma_speed_m_s": self.sigma_speed_m_s,
             "half_life_s": self.half_life_s,
             "random_state": self.random_state,
-        }
+        })
 
     @property
     def grid(self) -> VelocityGrid:

@@ -55,6 +55,12 @@ def as_sources(sources: str | Path | Iterable[str | Path]) -> tuple[str, ...]:
     return tuple(str(s) for s in sources)
 
 
+def json_params(params: dict[str, Any]) -> dict[str, Any]:
+    """A map's parameters as a file keeps them: numpy scalars (from np.arange, np.linspace) as
+    the Python numbers JSON writes, everything else as it is."""
+    return {k: v.item() if isinstance(v, np.generic) else v for k, v in params.items()}
+
+
 def provenance(model: Any) -> dict[str, Any]:
     """The header's provenance of a fitted map: its sources, observation count and data time
     span (``sources_``, ``n_seen_``, ``t_min_``, ``t_max_``), and when and by which laced it was saved."""

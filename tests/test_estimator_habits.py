@@ -189,3 +189,23 @@ def test_one_source_given_as_a_string_is_one_source(make, tmp_path):
 def test_partial_fit_adds_one_source_given_as_a_string():
     m = LaceMap(4).fit(random_observations(n=400), sources="a.csv")
     assert m.partial_fit(random_observations(n=50, seed=1), sources="b.csv").sources_ == ("a.csv", "b.csv")
+
+
+@pytest.mark.parametrize(
+    "model",
+    [LaceMap(np.int64(4), dt_s=np.float64(1.0), sigma_speed_m_s=np.float32(0.3), random_state=np.int64(2)),
+     CliffMap(grid_spacing_m=np.float32(2.0), min_observations=np.int64(5))],
+    ids=["lace", "cliff"],
+)
+def test_a_map_fitted_with_numpy_scalar_parameters_saves_and_loads(model, tmp_path):
+    # Parameters out of np.arange or np.linspace fitted but failed to save: "Object of type
+    # int64 is not JSON serializable", after the whole fit.
+    import json
+
+    from laced import mapfile
+
+    model.fit(random_observations(n=400))
+    loaded = mapfile.load(mapfile.save(model, tmp_path / "m.map"))
+    assert loaded.file_params() == model.file_params()
+    json.dumps(model.summary())
+
