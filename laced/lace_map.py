@@ -36,7 +36,7 @@ class LaceMap(BaseEstimator):
       sigma_direction_deg, sigma_speed_m_s: widths of the measurement model.
       half_life_s: optional forgetting, in seconds of data time: before each partial_fit the old
         sums are scaled by 0.5 ** (elapsed / half_life_s). None keeps everything.
-      random_state: seed of K-means.
+      random_state: seed of K-means, an integer (None: a different clustering each fit).
       chunk_size: observations per vectorised filter step (memory: chunk_size * states * 8 B * ~6,
         kept between calls).
 
@@ -111,6 +111,10 @@ class LaceMap(BaseEstimator):
         # A chunk size below 1 fed no observation through the filter: a uniform map, silently.
         if not isinstance(self.chunk_size, (int, np.integer)) or self.chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive integer, got {self.chunk_size!r}")
+        # An integer or None, as a map file records it (a Generator failed inside scikit-learn,
+        # a RandomState fitted and then could not be saved).
+        if self.random_state is not None and not isinstance(self.random_state, (int, np.integer)):
+            raise ValueError(f"random_state must be an integer seed or None, got {self.random_state!r}")
         self.grid  # noqa: B018 - validates the grid
 
     # ------------------------------------------------------------------ fitting

@@ -209,3 +209,9 @@ def test_a_map_fitted_with_numpy_scalar_parameters_saves_and_loads(model, tmp_pa
     assert loaded.file_params() == model.file_params()
     json.dumps(model.summary())
 
+
+@pytest.mark.parametrize("seed", [np.random.default_rng(0), np.random.RandomState(0), 1.5, "0"])
+def test_a_lace_map_seed_that_is_no_integer_is_refused_by_name(seed):
+    # A Generator failed inside scikit-learn; a RandomState fitted, then could not be saved.
+    with pytest.raises(ValueError, match="random_state"):
+        LaceMap(4, random_state=seed).fit(random_observations(n=200))
