@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from laced.cliff_map import CliffMap
-from laced.datasets import load_tracks
+from laced.datasets import as_paths, load_tracks
 from laced.errors import DataError
 from laced.geometry import Bounds
 from laced.lace_map import LaceMap
@@ -37,7 +37,8 @@ class BuildOptions:
     half_life_s: float | None = None
 
 
-def observations_from_files(paths: Sequence[str | Path], dt_s: float, max_gap_s: float) -> Observations:
+def observations_from_files(paths: str | Path | Sequence[str | Path], dt_s: float, max_gap_s: float) -> Observations:
+    paths = as_paths(paths)
     tracks = load_tracks(paths)
     obs = Observations.from_segments(resample(tracks, dt_s, max_gap_s))
     if len(obs) == 0:
@@ -73,8 +74,9 @@ def _observations(paths: Sequence[str | Path], opts, stage: Stage) -> Observatio
     return obs
 
 
-def build_lace_map(paths: Sequence[str | Path], opts: BuildOptions = BuildOptions(), stage: Stage | None = None) -> LaceMap:
+def build_lace_map(paths: str | Path | Sequence[str | Path], opts: BuildOptions = BuildOptions(), stage: Stage | None = None) -> LaceMap:
     """Build a LaCE map from track files (the `laced build` command)."""
+    paths = as_paths(paths)
     stage = stage or (lambda _: None)
     obs = _observations(paths, opts, stage)
     if len(obs) < FEW_PER_CLUSTER * opts.clusters:
@@ -108,9 +110,10 @@ class CliffBuildOptions:
 
 
 def build_cliff_map(
-    paths: Sequence[str | Path], opts: CliffBuildOptions = CliffBuildOptions(), stage: Stage | None = None
+    paths: str | Path | Sequence[str | Path], opts: CliffBuildOptions = CliffBuildOptions(), stage: Stage | None = None
 ) -> CliffMap:
     """Build a CLiFF-map from track files (`laced build --kind cliff`)."""
+    paths = as_paths(paths)
     stage = stage or (lambda _: None)
     obs = _observations(paths, opts, stage)
     stage(f"mean shift and EM on {len(obs):,} observations")

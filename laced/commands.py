@@ -11,7 +11,7 @@ from laced import mapfile
 import numpy as np
 
 from laced.build import observations_from_files
-from laced.datasets import load_tracks
+from laced.datasets import as_paths, load_tracks
 from laced.errors import LacedError, NoWindowsError
 from laced.evaluation import EvalConfig, EvalResult, Progress, evaluate, prepare_windows
 from laced.geometry import Bounds
@@ -37,7 +37,7 @@ def load_maps(paths: Sequence[str | Path], cliff_paths: Sequence[str | Path] = (
 
 
 def evaluate_tracks(
-    track_paths: Sequence[str | Path],
+    track_paths: str | Path | Sequence[str | Path],
     maps: dict[str, Any],
     methods: list[str],
     cfg: EvalConfig,
@@ -47,6 +47,7 @@ def evaluate_tracks(
     progress: Progress | None = None,
 ) -> EvalResult:
     """The `laced eval` command: resample at the map's dt, cut windows, score every method."""
+    track_paths = as_paths(track_paths)
     predictors = make_predictors(methods, maps, options)
     windows = _windows(track_paths, maps, cfg, bounds, max_gap_s)
     result = evaluate(predictors, windows, cfg, progress)
@@ -64,6 +65,7 @@ def evaluate_tracks(
 def _windows(track_paths, maps, cfg: EvalConfig, bounds: Bounds | None, max_gap_s: float) -> Windows:
     """The evaluation windows of the protocol, on the maps' time step."""
     dt_s = common_dt(maps)
+    track_paths = as_paths(track_paths)
     tracks = load_tracks(track_paths)
     seg = resample(tracks, dt_s, max_gap_s)
     windows = prepare_windows(seg, cfg, bounds)
@@ -97,7 +99,7 @@ def cluster_observations(model: Any, track_paths: Sequence[str | Path], index: i
 
 
 def example_predictions(
-    track_paths: Sequence[str | Path],
+    track_paths: str | Path | Sequence[str | Path],
     maps: dict[str, Any],
     methods: list[str],
     cfg: EvalConfig,

@@ -49,10 +49,11 @@ def format_of(path: Path) -> str:
     raise DataError(f"{path}: unknown track file type (known: {known})")
 
 
-def load_tracks(paths: Iterable[str | Path], fmt: str | None = None) -> Tracks:
-    """Read and concatenate track files; the format comes from each file's suffix unless given."""
+def load_tracks(paths: str | Path | Iterable[str | Path], fmt: str | None = None) -> Tracks:
+    """Read and concatenate track files (one path given alone is one file); the format comes
+    from each file's suffix unless given."""
     parts = []
-    for p in paths:
+    for p in as_paths(paths):
         path = Path(p)
         if not path.is_file():
             raise DataError(f"{path}: no such file")
@@ -61,6 +62,12 @@ def load_tracks(paths: Iterable[str | Path], fmt: str | None = None) -> Tracks:
             raise DataError(f"unknown track format {name!r} (known: {', '.join(sorted(READERS))})")
         parts.append(READERS[name](path))
     return Tracks.concatenate(separate_reused_ids(parts))
+
+
+def as_paths(paths: str | Path | Iterable[str | Path]) -> list[str | Path]:
+    """Track file paths as a list: one path given alone is one file (a string is iterable: its
+    characters were taken for file names, "/", "t", "m", ...)."""
+    return [paths] if isinstance(paths, (str, Path)) else list(paths)
 
 
 def separate_reused_ids(parts: list[Tracks]) -> list[Tracks]:

@@ -80,3 +80,20 @@ def test_a_person_id_reused_by_another_file_at_the_same_time_is_another_person(t
     assert "1 person id(s) (1) are used in an earlier file" in caplog.text
     obs = Observations.from_segments(resample(tracks, 1.0, 1.5))
     assert len(obs) == 19 + 9 and obs.speed.max() < 1.01  # a and c: one track of 20 points
+
+
+def test_one_path_given_alone_is_one_file(tmp_path):
+    # A string is iterable: load_tracks("a.csv") looked for files named "/", "t", "m", ...
+    p = write(tmp_path, "a.csv", "1.0,7,0.5,1.5\n2.0,7,1.5,1.5\n")
+    for given in (p, str(p)):
+        tr = load_tracks(given)
+        assert tr.sources == (str(p),) and len(tr) == 2
+
+
+def test_a_map_built_from_one_path_given_alone_records_that_file(tmp_path):
+    from laced.build import BuildOptions, build_lace_map
+
+    rows = [f"{t}.0,{pid},{0.5 * t + pid},{0.3 * t + 2 * pid}\n" for pid in range(3) for t in range(20)]
+    p = write(tmp_path, "a.csv", "".join(rows))
+    m = build_lace_map(str(p), BuildOptions(clusters=2))
+    assert m.sources_ == (str(p),)  # was one source per character of the path
