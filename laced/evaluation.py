@@ -47,6 +47,18 @@ class EvalConfig:
         return max(self.n_samples, self.select_samples or 0)
 
     def __post_init__(self) -> None:
+        # Integers as Python ints (numpy's do not write to the JSON): 2.5 steps or a bare seed
+        # failed deep inside window cutting or evaluate.
+        for name in ("obs_steps", "horizon_steps", "n_samples", "batch_size", "select_samples"):
+            value = getattr(self, name)
+            if value is not None or name != "select_samples":
+                if not _is_integer(value):
+                    raise ValueError(f"{name} must be an integer, got {value!r}")
+                object.__setattr__(self, name, int(value))
+        seeds = self.seeds
+        if _is_integer(seeds) or isinstance(seeds, str) or not all(_is_integer(v) for v in np.atleast_1d(seeds)):
+            raise ValueError(f"seeds must be a sequence of integer seeds such as (0, 1, 2), got {seeds!r}")
+        object.__setattr__(self, "seeds", tuple(int(v) for v in seeds))
         if self.select not in SELECT_MODES:
             raise ValueError(f"unknown selection {self.select!r}; choose one of {', '.join(SELECT_MODES)}")
         if self.protocol not in PROTOCOLS:
@@ -60,6 +72,10 @@ class EvalConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.seeds:
             raise ValueError("seeds must hold at least one seed, got none")
+
+
+def _is_integer(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 @dataclass

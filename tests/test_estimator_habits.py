@@ -215,3 +215,28 @@ def test_a_lace_map_seed_that_is_no_integer_is_refused_by_name(seed):
     # A Generator failed inside scikit-learn; a RandomState fitted, then could not be saved.
     with pytest.raises(ValueError, match="random_state"):
         LaceMap(4, random_state=seed).fit(random_observations(n=200))
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("horizon_steps", 2.5), ("obs_steps", 2.0), ("n_samples", 2.5), ("batch_size", 10.5), ("select_samples", 2.5),
+     ("seeds", 3), ("seeds", (0.5,)), ("seeds", None)],
+)
+def test_eval_config_refuses_what_is_not_an_integer_by_name(field, value):
+    # Each failed deep inside cut_windows or evaluate (an IndexError, "object of type 'int' has
+    # no len()") or was truncated (select_samples 2.5 drew 2).
+    from laced.evaluation import EvalConfig
+
+    with pytest.raises(ValueError, match=field):
+        EvalConfig(**{field: value})
+
+
+def test_eval_config_takes_numpy_integers_and_seed_lists_as_plain_ints():
+    import json
+    from dataclasses import asdict
+
+    from laced.evaluation import EvalConfig
+
+    cfg = EvalConfig(horizon_steps=np.int64(5), seeds=np.arange(2))
+    assert cfg.seeds == (0, 1) and type(cfg.horizon_steps) is int
+    json.dumps(asdict(cfg))  # the --json file holds the config
