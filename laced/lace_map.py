@@ -125,9 +125,9 @@ class LaceMap(BaseEstimator):
         self.bounds_ = Bounds.from_values(self.bounds) if self.bounds is not None else _extent(X)
         X = X[self.bounds_.contains(X.xy)]
         if self.centers is not None:
-            centers = np.asarray(self.centers, dtype=float)
-            if centers.ndim != 2 or centers.shape[1] != 2 or len(centers) < 1:
-                raise ValueError(f"centers must be (K, 2), got shape {centers.shape}")
+            centers = _points(self.centers, "centers")
+            if len(centers) < 1:
+                raise ValueError("centers must be (K, 2) with K >= 1, got none")
         else:
             if len(X) < self.n_clusters:
                 raise ValueError(
@@ -176,7 +176,7 @@ class LaceMap(BaseEstimator):
         self._require_fitted()
         if not self.has_running_sums_:
             raise NotFittedError("an imported map without running sums cannot grow")
-        centers = np.asarray(centers, dtype=float).reshape(-1, 2)
+        centers = _points(centers, "centers")
         n_new = len(centers)
         if n_new == 0:
             return self
@@ -339,7 +339,7 @@ class LaceMap(BaseEstimator):
     def assign(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest cluster of each position (N, 2): labels int64 (N,), distances (N,) in metres."""
         self._require_fitted()
-        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        xy = _points(xy, "positions")
         # A grid lookup answers most points several times faster than the tree (the same
         # answer up to ties between equidistant centres); points beyond its reach ask the tree.
         if getattr(self, "_lookup", None) is None:
@@ -498,6 +498,20 @@ def kl_divergence(raw: np.ndarray, lam: np.ndarray, epsilon: float = KL_EPSILON)
     p = r.ravel()[idx]
     terms = p * np.log(p / (q.ravel()[idx] + epsilon))
     return np.bincount(idx // r.shape[1], weights=terms, minlength=len(r))
+
+
+def _points(xy, what: str) -> np.ndarray:
+    """Points (N, 2) in metres as float64, one point (2,) as (1, 2); anything else is an error
+    naming ``what`` (reshape(-1, 2) read an (N, 3) array as pairs of the wrong numbers), and so
+    are NaN and infinities (they failed inside the k-d tree)."""
+    a = np.asarray(xy, dtype=float)
+    if a.shape == (2,):
+        a = a[None]
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"{what} must be (N, 2) x, y in metres, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{what} must be finite, got NaN or infinite values in {int((~np.isfinite(a).all(axis=1)).sum())} of {len(a)}")
+    return a
 
 
 def _normalise(a: np.ndarray) -> np.ndarray:

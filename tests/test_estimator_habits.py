@@ -240,3 +240,16 @@ def test_eval_config_takes_numpy_integers_and_seed_lists_as_plain_ints():
     cfg = EvalConfig(horizon_steps=np.int64(5), seeds=np.arange(2))
     assert cfg.seeds == (0, 1) and type(cfg.horizon_steps) is int
     json.dumps(asdict(cfg))  # the --json file holds the config
+
+
+def test_lace_map_positions_of_another_shape_or_not_finite_are_refused_by_name():
+    m = LaceMap(4, random_state=0).fit(random_observations(n=300))
+    # An (N, 3) array was read as pairs of the wrong numbers; NaN failed inside the k-d tree.
+    with pytest.raises(ValueError, match=r"positions must be \(N, 2\).*\(2, 3\)"):
+        m.assign(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="positions must be finite"):
+        m.assign([[np.nan, 1.0]])
+    with pytest.raises(ValueError, match="centers must be finite"):
+        LaceMap(centers=[[np.nan, 1.0], [2.0, 2.0]]).fit(random_observations(n=300))
+    labels, dist = m.assign([1.0, 2.0])  # one point
+    assert labels.shape == dist.shape == (1,)
