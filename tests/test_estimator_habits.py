@@ -253,3 +253,15 @@ def test_lace_map_positions_of_another_shape_or_not_finite_are_refused_by_name()
         LaceMap(centers=[[np.nan, 1.0], [2.0, 2.0]]).fit(random_observations(n=300))
     labels, dist = m.assign([1.0, 2.0])  # one point
     assert labels.shape == dist.shape == (1,)
+
+
+@pytest.mark.parametrize("dt", [None, "1", 0.0, float("nan")])
+def test_a_history_time_step_that_is_no_positive_number_is_refused_by_name(dt):
+    # None and "1" failed in the comparison with a TypeError naming no field.
+    with pytest.raises(ValueError, match="dt_s must be a positive number of seconds"):
+        History(HISTORY.xy, dt)
+
+
+def test_a_history_of_what_is_not_numbers_is_refused_by_name():
+    with pytest.raises(ValueError, match="history xy must hold numbers"):
+        History([[["a", "b"], [1, 2]]], 1.0)

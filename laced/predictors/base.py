@@ -28,11 +28,15 @@ class History:
 
     def __post_init__(self) -> None:
         # float64 arrays pass as they are (the daemon's); lists, ints and float32 become float64.
-        object.__setattr__(self, "xy", np.asarray(self.xy, dtype=float))
+        try:
+            object.__setattr__(self, "xy", np.asarray(self.xy, dtype=float))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"history xy must hold numbers (metres): {exc}") from None
         if self.xy.ndim != 3 or self.xy.shape[1] < 2 or self.xy.shape[2] != 2:
             raise ValueError(f"history xy must be (P, O + 1 >= 2, 2), got {self.xy.shape}")
-        if not self.dt_s > 0:
-            raise ValueError(f"dt_s must be positive, got {self.dt_s}")
+        # None or "1" failed in the comparison, a TypeError that named no field.
+        if not (isinstance(self.dt_s, (int, float, np.integer, np.floating)) and self.dt_s > 0):
+            raise ValueError(f"dt_s must be a positive number of seconds, got {self.dt_s!r}")
         if self.xy.shape[0] and not np.isfinite(self.xy[:, -2:]).all():
             raise ValueError("history needs finite last two positions for every person")
 
