@@ -41,6 +41,19 @@ class Tracks:
                 f"tracks need t (N,), person (N,), xy (N, 2); got {self.t.shape}, "
                 f"{self.person.shape}, {self.xy.shape}"
             )
+        # What the file readers check, for tracks a library user makes: strings failed deep in
+        # resample, NaN positions spread through the interpolation into the map, NaN times
+        # dropped the whole track without a word, fractional ids were kept as float ids.
+        for name in ("t", "xy", "person"):
+            if getattr(self, name).dtype.kind not in "iuf":
+                raise ValueError(f"tracks' {name} must hold numbers, got dtype {getattr(self, name).dtype}")
+        bad = ~(np.isfinite(self.t) & np.isfinite(self.xy).all(axis=1))
+        if bad.any():
+            raise ValueError(f"{int(bad.sum())} track samples have NaN or infinite t or xy (the first at row {int(bad.argmax())})")
+        if self.person.dtype.kind == "f":
+            if not (np.isfinite(self.person).all() and (self.person == np.round(self.person)).all()):
+                raise ValueError("tracks' person ids must be integers")
+            object.__setattr__(self, "person", self.person.astype(np.int64))
 
     def __len__(self) -> int:
         return len(self.t)

@@ -81,3 +81,21 @@ def test_turn_rate_of_a_walker_on_a_circle():
     np.testing.assert_allclose(observed_turn_rate(circle[:, ::-1], dt), -omega, rtol=1e-9)
     # steps slower than the floor carry no direction: no turn
     assert observed_turn_rate(circle * 0.01, dt)[0] == 0.0
+
+
+@pytest.mark.parametrize(
+    "t, person, xy, message",
+    [
+        ([0.0, 1.0, 2.0], [1, 1, 1], [[0, 0], [np.nan, 1], [2, 2]], "NaN or infinite t or xy"),  # spread by resample
+        ([0.0, np.nan, 2.0], [1, 1, 1], [[0, 0], [1, 1], [2, 2]], "NaN or infinite t or xy"),  # track dropped silently
+        (["0", "1"], [1, 1], [[0, 0], [1, 1]], "t must hold numbers"),  # failed inside np.diff
+        ([0.0, 1.0], [1.5, 1.5], [[0, 0], [1, 1]], "person ids must be integers"),  # kept as a float id
+    ],
+)
+def test_tracks_refuse_what_the_file_readers_refuse(t, person, xy, message):
+    with pytest.raises(ValueError, match=message):
+        Tracks(t, person, xy)
+
+
+def test_tracks_take_integral_float_ids_as_integers():
+    assert Tracks([0.0, 1.0], [3.0, 3.0], [[0, 0], [1, 1]]).person.dtype == np.int64
