@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from laced.metrics import ade_fde, displacement, topk_ade_fde
 from laced.windows import cut_windows, paper_track_filter
@@ -64,3 +65,19 @@ def test_paper_filter_drops_pausing_tracks():
     pauser[8:14] = pauser[8]
     seg = _segments([20, 20], np.vstack([walker, pauser]))
     assert list(paper_track_filter(seg)) == [True, False]
+
+
+def test_metrics_refuse_arrays_of_another_shape_by_name():
+    from laced.metrics import ade_fde, displacement, topk_ade_fde
+
+    # 2 windows of predictions against 3 of truth failed in numpy's broadcasting; (W, 1, 2)
+    # truth was broadcast against every horizon of (W, T, 2) predictions without a word.
+    with pytest.raises(ValueError, match=r"pred must be .* got \(2, 3, 2\) and \(3, 3, 2\)"):
+        displacement(np.zeros((2, 3, 2)), np.zeros((3, 3, 2)))
+    with pytest.raises(ValueError, match="pred must be"):
+        displacement(np.zeros((2, 3, 2)), np.zeros((2, 1, 2)))
+    with pytest.raises(ValueError, match=r"errors must be \(W, T\)"):
+        ade_fde(np.ones(3))
+    with pytest.raises(ValueError, match=r"errors must be \(W, S, T\)"):
+        topk_ade_fde(np.ones((2, 4)))
+    np.testing.assert_allclose(displacement([[[0, 0], [1, 1]]], [[[0, 0], [1, 2]]]), [[0.0, 1.0]])  # lists
