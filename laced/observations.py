@@ -80,7 +80,7 @@ class Observations:
 
 def check_observations(X: Observations) -> Observations:
     """X as a map's fit and partial_fit take it, or an error naming what is wrong: fields of
-    matching lengths (xy (N, 2)), finite numbers. Arrays pass as they are; lists become float64."""
+    matching lengths (xy (N, 2)), finite numbers, speeds >= 0. Arrays pass as they are; lists become float64."""
     if not isinstance(X, Observations):
         raise TypeError(f"expected Observations, got {type(X).__name__}")
     fields = {name: np.asarray(getattr(X, name)) for name in ("t", "xy", "speed", "direction")}
@@ -96,6 +96,11 @@ def check_observations(X: Observations) -> Observations:
     finite = np.isfinite(X.xy).all(axis=1) & np.isfinite(X.speed) & np.isfinite(X.direction) & np.isfinite(X.t)
     if not finite.all():
         raise ValueError(f"{int((~finite).sum())} observations have NaN or infinite values")
+    # A speed is a magnitude: a signed one (a velocity component given as the speed) was taken
+    # for standing still by the maps' histograms, silently.
+    if (X.speed < 0).any():
+        raise ValueError(f"{int((X.speed < 0).sum())} observations have a negative speed; speed is the magnitude "
+                         "in m/s (direction, in radians, gives the heading)")
     return X
 
 

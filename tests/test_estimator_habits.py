@@ -265,3 +265,14 @@ def test_a_history_time_step_that_is_no_positive_number_is_refused_by_name(dt):
 def test_a_history_of_what_is_not_numbers_is_refused_by_name():
     with pytest.raises(ValueError, match="history xy must hold numbers"):
         History([[["a", "b"], [1, 2]]], 1.0)
+
+
+@pytest.mark.parametrize("model", [LaceMap(4), CliffMap()], ids=["lace", "cliff"])
+def test_fit_refuses_negative_speeds(model):
+    # A velocity component given as the speed: the LaCE histograms took every negative speed
+    # for standing still, without a word.
+    from laced.observations import Observations
+
+    X = random_observations(n=300)
+    with pytest.raises(ValueError, match="negative speed"):
+        model.fit(Observations(X.t, X.xy, X.speed - 1.0, X.direction))
