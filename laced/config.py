@@ -77,7 +77,8 @@ class PredictSettings(Section):
         "samples drawn for the single output (its 'output' field); 0: the published samples only, "
         "which keeps latency low (laced eval draws 20, about 1 % better ADE)", ge=0, le=200)] = 0
     seed: Annotated[int, _f("seed of the sampler; frame n uses the generator seeded (seed, n)", ge=0)] = 0
-    radius_m: Annotated[float, _f("map reach r_s: farther from every centre is off the map (m)", gt=0)] = 1.0
+    # Bounded above: an infinite reach never finished building the nearest-centre grid.
+    radius_m: Annotated[float, _f("map reach r_s: farther from every centre is off the map (m)", gt=0, le=1000)] = 1.0
     max_gap_s: Annotated[float, _f("a person's track restarts after a gap longer than this (s)", gt=0)] = 1.5
     encoding: Annotated[Literal["auto", "json", "msgpack"], _f(
         "prediction encoding; auto answers in the encoding of the track frame")] = "auto"

@@ -22,8 +22,9 @@ class NearestCentre:
 
     def __init__(self, centres: np.ndarray, radius_m: float, cell_m: float | None = None) -> None:
         centres = np.ascontiguousarray(centres, dtype=float).reshape(-1, 2)
-        if not radius_m > 0:
-            raise ValueError(f"radius_m must be positive, got {radius_m}")
+        # An infinite reach made an infinite grid: the build never ended.
+        if not 0 < radius_m < float("inf"):
+            raise ValueError(f"radius_m must be positive and finite, got {radius_m}")
         self.centres = centres
         # A sentinel centre at infinity fills the candidate lists of cells out of reach.
         self._cx = np.append(centres[:, 0], np.inf)

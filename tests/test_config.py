@@ -41,6 +41,8 @@ def test_printed_toml_reads_back_to_the_same_config():
         # every frame would otherwise fail, allocating the roll-out
         ({"predict.horizon_s": 1e9}, "<= 600.0 - at `$.predict.horizon_s`"),
         ({"limits.restart_after_s": 0}, "$.limits.restart_after_s"),
+        # an infinite reach never finished building the nearest-centre grid of the first frame
+        ({"predict.radius_m": float("inf")}, "<= 1000.0 - at `$.predict.radius_m`"),
     ],
 )
 def test_bad_settings_name_the_field(overrides, message):

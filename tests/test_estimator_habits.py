@@ -162,6 +162,8 @@ def test_a_history_at_another_time_step_than_the_map_is_refused(lace_predictor):
         ("cvm", {"sigma_obs_steps": 0.0}, "sigma_obs_steps"),
         ("cliff", {"sigma_obs_steps": 0.0}, "sigma_obs_steps"),
         ("cliff", {"beta": -1.0}, "beta"),
+        ("lace", {"radius_m": float("inf")}, "radius_m"),  # never finished building its lookup grid
+        ("cliff", {"radius_m": float("inf")}, "radius_m"),  # failed inside numpy's reshape
     ],
 )
 def test_predictor_parameters_that_gave_silent_nonsense_are_refused_by_name(kind, params, name):

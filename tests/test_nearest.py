@@ -33,3 +33,9 @@ def test_reach_is_decided_exactly_as_the_distance_would_be(r):
     xy = np.column_stack([d * np.cos(angle), d * np.sin(angle)])
     nearest, hit = NearestCentre(np.zeros((1, 2)), r).query(xy)
     np.testing.assert_array_equal(hit, np.sqrt(xy[:, 0] ** 2 + xy[:, 1] ** 2) <= r)
+
+
+def test_an_infinite_reach_is_refused_by_name():
+    # The grid over centres plus the reach was infinite: the build never ended.
+    with pytest.raises(ValueError, match="radius_m must be positive and finite"):
+        NearestCentre(np.zeros((3, 2)) + np.arange(3)[:, None], float("inf"))

@@ -65,8 +65,8 @@ class CliffPredictor:
     def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator | int | None) -> Prediction:
         check_request(history, horizon_steps, n_samples)
         rng = np.random.default_rng(rng)  # a Generator passes unchanged; a seed or None makes one
-        if not self.radius_m > 0:
-            raise ValueError(f"radius_m must be positive, got {self.radius_m}")
+        if not 0 < self.radius_m < float("inf"):  # inf failed inside numpy's reshape
+            raise ValueError(f"radius_m must be positive and finite (m), got {self.radius_m}")
         if not 0 <= self.beta < float("inf"):  # as LaCE's beta_scale: < 0 swings headings wildly
             raise ValueError(f"beta must be finite and >= 0, got {self.beta!r}")
         check_shared_params(self.sigma_obs_steps, self.off_map_log_prob)

@@ -96,8 +96,9 @@ class LacePredictor:
 
     def _validate(self) -> None:
         self.lace_map._require_fitted()
-        if not self.radius_m > 0:
-            raise ValueError(f"radius_m must be positive, got {self.radius_m}")
+        # inf never finished building the nearest-centre grid (laced eval --radius inf hung).
+        if not 0 < self.radius_m < float("inf"):
+            raise ValueError(f"radius_m must be positive and finite (m), got {self.radius_m}")
         if self.speed_estimate not in SPEED_ESTIMATES:
             raise ValueError(f"unknown speed_estimate {self.speed_estimate!r}; choose one of {', '.join(SPEED_ESTIMATES)}")
         if not self.stand_speed_m_s >= 0:
