@@ -278,3 +278,15 @@ def test_fit_refuses_negative_speeds(model):
     X = random_observations(n=300)
     with pytest.raises(ValueError, match="negative speed"):
         model.fit(Observations(X.t, X.xy, X.speed - 1.0, X.direction))
+
+
+@pytest.mark.parametrize("kind", ["lace", "cliff"])
+@pytest.mark.parametrize("given", ["site.lace", None, "other kind"])
+def test_a_predictor_given_something_else_than_its_map_says_so(kind, given):
+    # A path, None or the other kind of map failed on a missing attribute deep inside
+    # ("'str' object has no attribute '_require_fitted'", "'CliffMap' object has no attribute 'usable_'").
+    if given == "other kind":
+        given = CliffMap() if kind == "lace" else LaceMap(4)
+    predictor = LacePredictor(given) if kind == "lace" else CliffPredictor(given)
+    with pytest.raises(TypeError, match=f"{kind}_map must be a {'LaceMap' if kind == 'lace' else 'CliffMap'}"):
+        predictor.predict(HISTORY, 3, 2, np.random.default_rng(0))

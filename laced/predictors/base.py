@@ -113,6 +113,14 @@ def check_shared_params(sigma_obs_steps: float, off_map_log_prob: float = 0.0) -
         raise ValueError(f"off_map_log_prob must be finite, got {off_map_log_prob!r}")
 
 
+def check_map(model: object, kind: type, name: str) -> None:
+    """A map-based predictor's map is a fitted map of its kind: a path, None or the other kind
+    failed on a missing attribute deep inside ('str' object has no attribute ...)."""
+    if not isinstance(model, kind):
+        raise TypeError(f"{name} must be a {kind.__name__} (mapfile.load of a map file), got {type(model).__name__}")
+    model._require_fitted()
+
+
 def check_time_step(history: History, map_dt_s: float) -> None:
     """A map-based method steps at the map's time step: its pull per step was learned at that
     step (a history at another one would go through silently, pulled too often or too rarely)."""

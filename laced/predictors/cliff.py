@@ -9,7 +9,9 @@ from scipy.spatial import cKDTree
 from laced import swgmm
 from laced.cliff_map import CliffMap
 from laced.geometry import TWO_PI, wrap_angle
-from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request, check_shared_params, check_time_step, roll_out
+from laced.predictors.base import (
+    OFF_MAP_LOG_PROB, History, Prediction, check_map, check_request, check_shared_params, check_time_step, roll_out,
+)
 
 
 class CliffPredictor:
@@ -70,7 +72,7 @@ class CliffPredictor:
         if not 0 <= self.beta < float("inf"):  # as LaCE's beta_scale: < 0 swings headings wildly
             raise ValueError(f"beta must be finite and >= 0, got {self.beta!r}")
         check_shared_params(self.sigma_obs_steps, self.off_map_log_prob)
-        self.cliff_map._require_fitted()
+        check_map(self.cliff_map, CliffMap, "cliff_map")
         check_time_step(history, self.cliff_map.dt_s)
         t = self._tables()
 

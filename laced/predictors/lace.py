@@ -8,7 +8,9 @@ import numpy as np
 from laced.geometry import wrap_angle
 from laced.lace_map import LaceMap
 from laced.observations import SPEED_ESTIMATES, PastVelocities
-from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request, check_shared_params, check_time_step
+from laced.predictors.base import (
+    OFF_MAP_LOG_PROB, History, Prediction, check_map, check_request, check_shared_params, check_time_step,
+)
 
 # laced's defaults beyond the paper, chosen on a validation split of the map hours (README,
 # "Beyond the paper"), and the paper's own settings (Section III-D) for the same parameters.
@@ -95,7 +97,7 @@ class LacePredictor:
         self._tables_version = None
 
     def _validate(self) -> None:
-        self.lace_map._require_fitted()
+        check_map(self.lace_map, LaceMap, "lace_map")
         # inf never finished building the nearest-centre grid (laced eval --radius inf hung).
         if not 0 < self.radius_m < float("inf"):
             raise ValueError(f"radius_m must be positive and finite (m), got {self.radius_m}")
