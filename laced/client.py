@@ -169,8 +169,9 @@ class PredictionStream(Subscription):
 
     def __init__(self, client: "Client", key: str, queue_size: int, timeout_s: float | None) -> None:
         super().__init__(client, key)
-        if queue_size < 1:
-            raise ValueError(f"queue_size must be at least 1, got {queue_size}")
+        # 2.5 never equalled the queue's length: the queue grew without bound behind a slow consumer.
+        if not isinstance(queue_size, (int, np.integer)) or queue_size < 1:
+            raise ValueError(f"queue_size must be an integer of at least 1, got {queue_size!r}")
         self.timeout_s = timeout_s
         self.dropped = 0
         self._closed = False

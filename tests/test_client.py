@@ -353,3 +353,11 @@ def test_closing_while_another_thread_publishes():
         t.join(5)
         assert c.session.is_closed()
         assert len(ended) == 1 and isinstance(ended[0], LacedError) and str(ended[0]) == "the client is closed", ended
+
+
+def test_a_prediction_queue_size_that_is_no_integer_is_refused():
+    # 2.5 never equalled the queue's length: the queue of a consumer falling behind grew without bound.
+    with Client(listen=f"tcp/127.0.0.1:{free_port()}") as c:
+        with pytest.raises(ValueError, match=r"queue_size must be an integer of at least 1, got 2.5"):
+            c.predictions(queue_size=2.5)
+        assert c.predictions(queue_size=np.int64(3))._size == 3
