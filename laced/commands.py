@@ -22,9 +22,12 @@ from laced.tracks import gap_hint, resample
 from laced.windows import Windows, cut_windows, paper_track_filter
 
 
-def load_maps(paths: Sequence[str | Path], cliff_paths: Sequence[str | Path] = ()) -> dict[str, Any]:
+def load_maps(
+    paths: str | Path | Sequence[str | Path], cliff_paths: str | Path | Sequence[str | Path] = ()
+) -> dict[str, Any]:
     """Load map files and index them by kind; two maps of one kind is an error. ``cliff_paths``
-    (the `--cliff-map` spelling) must hold CLiFF maps."""
+    (the `--cliff-map` spelling) must hold CLiFF maps. One path given alone is one file."""
+    paths, cliff_paths = as_paths(paths), as_paths(cliff_paths)
     maps: dict[str, Any] = {}
     for p in [*paths, *cliff_paths]:
         m = mapfile.load(p)

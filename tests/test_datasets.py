@@ -97,3 +97,15 @@ def test_a_map_built_from_one_path_given_alone_records_that_file(tmp_path):
     p = write(tmp_path, "a.csv", "".join(rows))
     m = build_lace_map(str(p), BuildOptions(clusters=2))
     assert m.sources_ == (str(p),)  # was one source per character of the path
+
+
+def test_maps_and_tracks_given_alone_to_the_library_commands_are_one_file():
+    from laced.commands import evaluate_tracks, load_maps
+    from laced.evaluation import EvalConfig
+    from laced.resources import default_map, sample_tracks
+
+    # load_maps("site.lace") looked for a map file named "s" (its first character).
+    maps = load_maps(str(default_map()))
+    assert list(maps) == ["lace"]
+    result = evaluate_tracks(str(sample_tracks("test")), maps, ["cvm"], EvalConfig(horizon_steps=3, seeds=(0,)))
+    assert result.extra_config["tracks"] == [str(sample_tracks("test"))]
