@@ -419,6 +419,7 @@ class Client:
     # ------------------------------------------------------------------ queries
     def _query(self, selector: str, timeout_s: float) -> zenoh.Sample:
         self._check_open()
+        _check_timeout(timeout_s)
         errors = []
         for reply in self.session.get(selector, timeout=timeout_s, encoding=transport.MSGPACK if self.msgpack else transport.JSON):
             if reply.ok is not None:
@@ -452,6 +453,7 @@ class Client:
     def daemons(self, timeout_s: float = QUERY_TIMEOUT_S) -> list[str]:
         """Instance names of the daemons alive on this site now."""
         self._check_open()
+        _check_timeout(timeout_s)
         head = self.keys.alive_all[:-1]
         return sorted(str(r.ok.key_expr)[len(head):] for r in self.session.liveliness().get(self.keys.alive_all, timeout=timeout_s) if r.ok)
 
@@ -564,6 +566,13 @@ def _per_person(values: Any, what: str, columns: str, n: int) -> np.ndarray:
     if a.ndim != 2 or a.shape[1] != 2:
         raise LacedError(f"{what} must be n x 2 ({columns} of each id), got shape {a.shape}")
     return a
+
+
+def _check_timeout(timeout_s: float) -> None:
+    """A query's timeout, seconds >= 0: zenoh took None for its own default (and the error after
+    it failed to format), and refused a negative or NaN one as a bare 'negative timeout'."""
+    if not (isinstance(timeout_s, (int, float, np.integer, np.floating)) and 0 <= timeout_s < math.inf):
+        raise ValueError(f"timeout_s must be a finite number of seconds >= 0, got {timeout_s!r}")
 
 
 def _finite_stamp(stamp_s: float) -> float:
