@@ -160,7 +160,8 @@ class CliffMap(BaseEstimator):
         self.t_min_ = float(X.t[within].min()) if len(within) else float("nan")
         self.t_max_ = float(X.t[within].max()) if len(within) else float("nan")
         self.sources_ = mapfile.as_sources(sources)
-        self.version_ = 0
+        # A refit goes on counting: a predictor keeps its tables while the version stays.
+        self.version_ = getattr(self, "version_", -1) + 1
         return self
 
     def _fit_mixtures(self, ptr, theta, rho) -> tuple[swgmm.Mixture, int]:

@@ -137,7 +137,9 @@ class LaceMap(BaseEstimator):
             centers = _kmeans(X.xy, self.n_clusters, self.random_state)
         self._init_state(centers)
         self.sources_ = mapfile.as_sources(sources)
-        self.version_ = 0
+        # A refit goes on counting: a predictor keeps its tables while the version stays, and
+        # a refit that restarted at 0 came back to the same version with another map.
+        self.version_ = getattr(self, "version_", 0)
         self._accumulate(X)
         return self
 

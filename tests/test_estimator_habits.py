@@ -290,3 +290,22 @@ def test_a_predictor_given_something_else_than_its_map_says_so(kind, given):
     predictor = LacePredictor(given) if kind == "lace" else CliffPredictor(given)
     with pytest.raises(TypeError, match=f"{kind}_map must be a {'LaceMap' if kind == 'lace' else 'CliffMap'}"):
         predictor.predict(HISTORY, 3, 2, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("kind", ["lace", "cliff"])
+def test_a_predictor_follows_its_map_when_the_map_is_fitted_again(kind):
+    # fit restarted the map's version, so a predictor made before a refit kept the tables of the
+    # first fit: it went on predicting the old map's flow (as a notebook cell run again does).
+    from laced.observations import Observations
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 10, (3000, 2))
+    east = Observations(np.arange(3000.0), xy, np.ones(3000), np.zeros(3000))
+    north = Observations(np.arange(3000.0), xy, np.ones(3000), np.full(3000, np.pi / 2))
+    model = LaceMap(20) if kind == "lace" else CliffMap()
+    make = LacePredictor if kind == "lace" else CliffPredictor
+    h = History([[[2.0, 5.0], [2.5, 5.5], [3.0, 6.0], [3.5, 6.5]]], 1.0)
+    predictor = make(model.fit(east))
+    predictor.predict(h, 10, 5, 0)
+    model.fit(north)
+    np.testing.assert_array_equal(predictor.predict(h, 10, 5, 0).positions, make(model).predict(h, 10, 5, 0).positions)
