@@ -122,10 +122,10 @@ def resample(tracks: Tracks, dt_s: float = 1.0, max_gap_s: float = 1.5, min_poin
     apart; each piece gets its own grid starting at its first sample, so the first point is
     exact. Pieces with fewer than ``min_points`` grid points are dropped.
     """
-    if not dt_s > 0:
-        raise ValueError(f"dt_s must be positive, got {dt_s}")
-    if not max_gap_s > 0:
-        raise ValueError(f"max_gap_s must be positive, got {max_gap_s}")
+    # None or "1" failed in the comparison, a TypeError naming neither.
+    for name, value in (("dt_s", dt_s), ("max_gap_s", max_gap_s)):
+        if not (isinstance(value, (int, float, np.integer, np.floating)) and value > 0):
+            raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
     if len(tracks) == 0:
         return _empty_segments(dt_s, tracks.sources)
     order = np.lexsort((tracks.t, tracks.person))

@@ -48,8 +48,10 @@ def cut_windows(seg: Segments, obs_steps: int, horizon_steps: int, bounds: Bound
     window starting after it ends, and so on. The chain is followed for all segments at once, one
     window per segment per iteration.
     """
-    if obs_steps < 1 or horizon_steps < 1:
-        raise ValueError(f"need obs_steps >= 1 and horizon_steps >= 1, got {obs_steps}, {horizon_steps}")
+    # 3.0 steps failed as an IndexError deep in the window gather.
+    integers = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (obs_steps, horizon_steps))
+    if not integers or obs_steps < 1 or horizon_steps < 1:
+        raise ValueError(f"need integers obs_steps >= 1 and horizon_steps >= 1, got {obs_steps!r}, {horizon_steps!r}")
     length = obs_steps + 1 + horizon_steps
     n = len(seg.t)
     seg_of = seg.segment_index()

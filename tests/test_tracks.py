@@ -99,3 +99,14 @@ def test_tracks_refuse_what_the_file_readers_refuse(t, person, xy, message):
 
 def test_tracks_take_integral_float_ids_as_integers():
     assert Tracks([0.0, 1.0], [3.0, 3.0], [[0, 0], [1, 1]]).person.dtype == np.int64
+
+
+def test_resample_and_cut_windows_refuse_what_is_no_number_of_seconds_or_steps_by_name():
+    from laced.windows import cut_windows
+
+    tracks = Tracks([0.0, 1.0, 2.0], [7, 7, 7], [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    for kwargs, name in (({"dt_s": None}, "dt_s"), ({"dt_s": "1"}, "dt_s"), ({"max_gap_s": None}, "max_gap_s")):
+        with pytest.raises(ValueError, match=f"{name} must be a positive number of seconds"):  # was a TypeError
+            resample(tracks, **kwargs)
+    with pytest.raises(ValueError, match="need integers obs_steps"):  # was an IndexError
+        cut_windows(resample(tracks), 1.0, 1)
