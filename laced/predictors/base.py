@@ -103,10 +103,22 @@ def check_request(history: History, horizon_steps: int, n_samples: int) -> None:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
+def check_numbers(owner: object, *names: str) -> None:
+    """Each named parameter of ``owner`` is a number: None (meant as "off", as some others take
+    it) or a string failed in the range checks with a TypeError naming no parameter."""
+    for name in names:
+        value = getattr(owner, name)
+        if not isinstance(value, (int, float, np.integer, np.floating)) or isinstance(value, bool):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+
+
 def check_shared_params(sigma_obs_steps: float, off_map_log_prob: float = 0.0) -> None:
     """The parameters the predictors share, by name: a kernel width of 0 weighted every past
     velocity 0 (everyone predicted standing), NaN made NaN positions, and a non-finite
     off-map score makes the scores that rank the samples non-finite."""
+    for name, value in (("sigma_obs_steps", sigma_obs_steps), ("off_map_log_prob", off_map_log_prob)):
+        if not isinstance(value, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{name} must be a number, got {value!r}")
     if not 0 < sigma_obs_steps < float("inf"):
         raise ValueError(f"sigma_obs_steps must be positive and finite, got {sigma_obs_steps!r}")
     if not -float("inf") < off_map_log_prob < float("inf"):

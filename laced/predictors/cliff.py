@@ -10,7 +10,7 @@ from laced import swgmm
 from laced.cliff_map import CliffMap
 from laced.geometry import TWO_PI, wrap_angle
 from laced.predictors.base import (
-    OFF_MAP_LOG_PROB, History, Prediction, check_map, check_request, check_shared_params, check_time_step, roll_out,
+    OFF_MAP_LOG_PROB, History, Prediction, check_map, check_numbers, check_request, check_shared_params, check_time_step, roll_out,
 )
 
 
@@ -67,6 +67,7 @@ class CliffPredictor:
     def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator | int | None) -> Prediction:
         check_request(history, horizon_steps, n_samples)
         rng = np.random.default_rng(rng)  # a Generator passes unchanged; a seed or None makes one
+        check_numbers(self, "radius_m", "beta")
         if not 0 < self.radius_m < float("inf"):  # inf failed inside numpy's reshape
             raise ValueError(f"radius_m must be positive and finite (m), got {self.radius_m}")
         if not 0 <= self.beta < float("inf"):  # as LaCE's beta_scale: < 0 swings headings wildly

@@ -9,7 +9,7 @@ from laced.geometry import wrap_angle
 from laced.lace_map import LaceMap
 from laced.observations import SPEED_ESTIMATES, PastVelocities
 from laced.predictors.base import (
-    OFF_MAP_LOG_PROB, History, Prediction, check_map, check_request, check_shared_params, check_time_step,
+    OFF_MAP_LOG_PROB, History, Prediction, check_map, check_numbers, check_request, check_shared_params, check_time_step,
 )
 
 # laced's defaults beyond the paper, chosen on a validation split of the map hours (README,
@@ -98,13 +98,14 @@ class LacePredictor:
 
     def _validate(self) -> None:
         check_map(self.lace_map, LaceMap, "lace_map")
+        check_numbers(self, "radius_m", "stand_speed_m_s", "beta_scale", "beta_base")
         # inf never finished building the nearest-centre grid (laced eval --radius inf hung).
         if not 0 < self.radius_m < float("inf"):
             raise ValueError(f"radius_m must be positive and finite (m), got {self.radius_m}")
         if self.speed_estimate not in SPEED_ESTIMATES:
             raise ValueError(f"unknown speed_estimate {self.speed_estimate!r}; choose one of {', '.join(SPEED_ESTIMATES)}")
         if not self.stand_speed_m_s >= 0:
-            raise ValueError(f"stand_speed_m_s must be >= 0, got {self.stand_speed_m_s}")
+            raise ValueError(f"stand_speed_m_s must be >= 0 (0: off), got {self.stand_speed_m_s}")
         # beta < 0 turns exp(-beta Delta^2) into a growing factor: headings swing wildly, silently.
         if not 0 <= self.beta_scale < float("inf"):
             raise ValueError(f"beta_scale must be finite and >= 0, got {self.beta_scale}")
@@ -114,8 +115,8 @@ class LacePredictor:
         check_shared_params(self.sigma_obs_steps, self.off_map_log_prob)
         for name in ("speed_relax_s", "turn_half_life_s"):
             value = getattr(self, name)
-            if value is not None and not value > 0:
-                raise ValueError(f"{name} must be positive or None, got {value}")
+            if value is not None and not (isinstance(value, (int, float, np.integer, np.floating)) and value > 0):
+                raise ValueError(f"{name} must be positive or None, got {value!r}")
 
     def _tables(self):
         """Sampling tables of the map, kept in step with it: online refinement changes a few
