@@ -42,7 +42,13 @@ class Bounds(NamedTuple):
 
     @classmethod
     def from_values(cls, values) -> "Bounds":
-        b = cls(*(float(v) for v in values))
+        try:
+            values = [float(v) for v in values]
+        except (TypeError, ValueError):
+            raise ValueError(f"bounds need four numbers XMIN, XMAX, YMIN, YMAX (m), got {values!r}") from None
+        if len(values) != 4:  # else a TypeError from the tuple's constructor
+            raise ValueError(f"bounds need four numbers XMIN, XMAX, YMIN, YMAX (m), got {len(values)}: {values}")
+        b = cls(*values)
         if not all(np.isfinite(b)):
             raise ValueError(f"bounds must be finite, got {tuple(b)}")
         if b.xmin >= b.xmax or b.ymin >= b.ymax:

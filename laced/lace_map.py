@@ -99,6 +99,14 @@ class LaceMap(BaseEstimator):
     def _validate_params(self) -> None:
         if self.centers is None and (not isinstance(self.n_clusters, (int, np.integer)) or self.n_clusters < 1):
             raise ValueError(f"n_clusters must be a positive integer, got {self.n_clusters!r}")
+        # None or a string failed in the checks below with a TypeError naming no parameter.
+        for name in ("dt_s", "sigma_direction_deg", "sigma_speed_m_s", "speed_bin_m_s", "half_life_s"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float, np.integer, np.floating)) and not (name == "half_life_s" and value is None):
+                raise ValueError(f"{name} must be a number, got {value!r}")
+        for name in ("n_speed_bins", "n_direction_bins"):
+            if not isinstance(getattr(self, name), (int, np.integer)):
+                raise ValueError(f"{name} must be an integer, got {getattr(self, name)!r}")
         if not self.sigma_direction_deg > 0 or not self.sigma_speed_m_s > 0:
             raise ValueError(
                 f"sigmas must be positive, got sigma_direction_deg={self.sigma_direction_deg}, "

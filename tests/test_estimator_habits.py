@@ -335,3 +335,20 @@ def test_predictor_parameters_that_are_no_numbers_are_refused_by_name(kind, para
         predictor = CvmPredictor(**params)
     with pytest.raises(ValueError, match=name):
         predictor.predict(HISTORY, 3, 2, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize(
+    "params, message",
+    [
+        ({"dt_s": "1"}, "dt_s must be a number"),
+        ({"sigma_speed_m_s": None}, "sigma_speed_m_s must be a number"),
+        ({"half_life_s": "5"}, "half_life_s must be a number"),
+        ({"n_speed_bins": 25.0}, "n_speed_bins must be an integer"),
+        ({"bounds": (0.0, 10.0, 0.0)}, r"bounds need four numbers XMIN, XMAX, YMIN, YMAX \(m\), got 3"),
+    ],
+)
+def test_lace_map_parameters_of_the_wrong_type_are_refused_by_name(params, message):
+    # Each failed with a TypeError naming no parameter ("'>' not supported ...", "'float' object
+    # cannot be interpreted as an integer", "Bounds.__new__() missing 1 required positional argument").
+    with pytest.raises(ValueError, match=message):
+        LaceMap(4, **params).fit(random_observations(n=300))
