@@ -29,6 +29,13 @@ Progress = Callable[[int, int], None]
 
 @dataclass(frozen=True)
 class EvalConfig:
+    """How windows are cut and scored. Lengths are in steps of the windows' time step (the
+    maps' dt_s): at 0.4 s, horizon_steps=50 is 20 s. obs_steps: observed velocities before the
+    current point; n_samples: k of top-k; seeds: one run of each sampling method per seed;
+    select: how the single output is chosen (laced.selection), from select_samples samples,
+    select_temperature in nats; protocol: "full" or "paper" (module docstring); batch_size:
+    windows predicted at a time (memory)."""
+
     obs_steps: int = 3
     horizon_steps: int = 20
     n_samples: int = 5
