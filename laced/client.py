@@ -361,6 +361,7 @@ class Client:
         lost. Any subscriber counts, a daemon's or another consumer's (`laced watch` subscribes
         to the tracks too): `wait_for_daemon` first to know a daemon is there. LacedError after
         ``timeout_s``."""
+        _check_timeout(timeout_s)
         deadline = time.monotonic() + timeout_s
         while True:
             with self._publishing:
@@ -461,6 +462,7 @@ class Client:
         """Wait until a daemon's liveliness token ``{prefix}/{site}/alive/{instance}`` is
         there; its instance name. LacedError after ``timeout_s``."""
         self._check_open()
+        _check_timeout(timeout_s)
         appeared: queue.Queue[str] = queue.Queue()
 
         def on_token(sample: zenoh.Sample) -> None:
@@ -569,8 +571,9 @@ def _per_person(values: Any, what: str, columns: str, n: int) -> np.ndarray:
 
 
 def _check_timeout(timeout_s: float) -> None:
-    """A query's timeout, seconds >= 0: zenoh took None for its own default (and the error after
-    it failed to format), and refused a negative or NaN one as a bare 'negative timeout'."""
+    """A wait's timeout, seconds >= 0: zenoh took None for its own default (and the error after
+    it failed to format), and refused a negative or NaN one as a bare 'negative timeout'; the
+    waits failed on None adding it to the clock."""
     if not (isinstance(timeout_s, (int, float, np.integer, np.floating)) and 0 <= timeout_s < math.inf):
         raise ValueError(f"timeout_s must be a finite number of seconds >= 0, got {timeout_s!r}")
 

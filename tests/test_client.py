@@ -366,8 +366,8 @@ def test_a_prediction_queue_size_that_is_no_integer_is_refused():
 @pytest.mark.parametrize("timeout", [-1.0, float("nan"), None])
 def test_a_query_timeout_that_is_no_number_of_seconds_is_refused_by_name(timeout):
     # zenoh refused -1 and NaN as a bare "negative timeout"; None waited zenoh's default and
-    # then failed formatting the message (a TypeError).
+    # then failed formatting the message (a TypeError); the waits failed adding None to the clock.
     with Client(listen=f"tcp/127.0.0.1:{free_port()}") as c:
-        for query in (c.status, c.map_summary, c.fetch_map, c.daemons):
+        for query in (c.status, c.map_summary, c.fetch_map, c.daemons, c.wait_for_daemon, c.wait_for_subscriber):
             with pytest.raises(ValueError, match="timeout_s must be a finite number of seconds"):
                 query(timeout_s=timeout)
