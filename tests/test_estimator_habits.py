@@ -164,6 +164,13 @@ def test_a_history_at_another_time_step_than_the_map_is_refused(lace_predictor):
         ("cliff", {"beta": -1.0}, "beta"),
         ("lace", {"radius_m": float("inf")}, "radius_m"),  # never finished building its lookup grid
         ("cliff", {"radius_m": float("inf")}, "radius_m"),  # failed inside numpy's reshape
+        # Not numbers: each failed in a comparison with a TypeError naming no parameter.
+        ("lace", {"stand_speed_m_s": None}, "stand_speed_m_s"),  # None is "off" for speed_relax_s
+        ("lace", {"radius_m": "1"}, "radius_m"),
+        ("lace", {"sigma_obs_steps": None}, "sigma_obs_steps"),
+        ("lace", {"turn_half_life_s": "0.6"}, "turn_half_life_s"),
+        ("cliff", {"beta": None}, "beta"),
+        ("cvm", {"sigma_obs_steps": "1.5"}, "sigma_obs_steps"),
     ],
 )
 def test_predictor_parameters_that_gave_silent_nonsense_are_refused_by_name(kind, params, name):
@@ -309,32 +316,6 @@ def test_a_predictor_follows_its_map_when_the_map_is_fitted_again(kind):
     predictor.predict(h, 10, 5, 0)
     model.fit(north)
     np.testing.assert_array_equal(predictor.predict(h, 10, 5, 0).positions, make(model).predict(h, 10, 5, 0).positions)
-
-
-@pytest.mark.parametrize(
-    "kind, params, name",
-    [
-        ("lace", {"stand_speed_m_s": None}, "stand_speed_m_s"),  # None is "off" for speed_relax_s
-        ("lace", {"radius_m": "1"}, "radius_m"),
-        ("lace", {"sigma_obs_steps": None}, "sigma_obs_steps"),
-        ("lace", {"turn_half_life_s": "0.6"}, "turn_half_life_s"),
-        ("cliff", {"beta": None}, "beta"),
-        ("cvm", {"sigma_obs_steps": "1.5"}, "sigma_obs_steps"),
-    ],
-)
-def test_predictor_parameters_that_are_no_numbers_are_refused_by_name(kind, params, name):
-    # Each failed in a comparison with a TypeError naming no parameter.
-    from laced.predictors import CvmPredictor
-
-    X = random_observations(n=300)
-    if kind == "lace":
-        predictor = LacePredictor(LaceMap(4).fit(X), **params)
-    elif kind == "cliff":
-        predictor = CliffPredictor(CliffMap().fit(X), **params)
-    else:
-        predictor = CvmPredictor(**params)
-    with pytest.raises(ValueError, match=name):
-        predictor.predict(HISTORY, 3, 2, np.random.default_rng(0))
 
 
 @pytest.mark.parametrize(
