@@ -25,6 +25,13 @@ log = logging.getLogger(__name__)
 FEW_PER_CLUSTER = 20
 
 
+def _as_bounds(opts) -> None:
+    """Bounds given as a tuple (xmin, xmax, ymin, ymax), as the maps take them, become a Bounds
+    (the build failed on a tuple's missing .require_some)."""
+    if opts.bounds is not None and not isinstance(opts.bounds, Bounds):
+        object.__setattr__(opts, "bounds", Bounds.from_values(opts.bounds))
+
+
 @dataclass(frozen=True)
 class BuildOptions:
     clusters: int = 500
@@ -35,6 +42,9 @@ class BuildOptions:
     sigma_direction_deg: float = 15.0
     sigma_speed_m_s: float = 0.3
     half_life_s: float | None = None
+
+    def __post_init__(self) -> None:
+        _as_bounds(self)
 
 
 def observations_from_files(paths: str | Path | Sequence[str | Path], dt_s: float, max_gap_s: float) -> Observations:
@@ -107,6 +117,9 @@ class CliffBuildOptions:
     bandwidth_direction_deg: float = 20.0
     bandwidth_speed_m_s: float = 0.3
     min_speed_m_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        _as_bounds(self)
 
 
 def build_cliff_map(

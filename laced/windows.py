@@ -42,7 +42,7 @@ class Windows:
 
 def cut_windows(seg: Segments, obs_steps: int, horizon_steps: int, bounds: Bounds | None = None) -> Windows:
     """Cut each segment into non-overlapping windows of obs + 1 + horizon points whose current
-    point (index obs) lies inside ``bounds``.
+    point (index obs) lies inside ``bounds`` (a Bounds or (xmin, xmax, ymin, ymax) in metres).
 
     Greedy along each track: the first window whose current point is inside, then the first such
     window starting after it ends, and so on. The chain is followed for all segments at once, one
@@ -52,6 +52,8 @@ def cut_windows(seg: Segments, obs_steps: int, horizon_steps: int, bounds: Bound
     integers = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (obs_steps, horizon_steps))
     if not integers or obs_steps < 1 or horizon_steps < 1:
         raise ValueError(f"need integers obs_steps >= 1 and horizon_steps >= 1, got {obs_steps!r}, {horizon_steps!r}")
+    if bounds is not None and not isinstance(bounds, Bounds):
+        bounds = Bounds.from_values(bounds)  # a tuple, as the maps take it, had no .contains
     length = obs_steps + 1 + horizon_steps
     n = len(seg.t)
     seg_of = seg.segment_index()

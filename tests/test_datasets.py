@@ -109,3 +109,19 @@ def test_maps_and_tracks_given_alone_to_the_library_commands_are_one_file():
     assert list(maps) == ["lace"]
     result = evaluate_tracks(str(sample_tracks("test")), maps, ["cvm"], EvalConfig(horizon_steps=3, seeds=(0,)))
     assert result.extra_config["tracks"] == [str(sample_tracks("test"))]
+
+
+def test_bounds_given_as_a_tuple_as_the_maps_take_them_work_for_windows_and_builds(tmp_path):
+    # Both failed on the tuple: "'tuple' object has no attribute 'contains'" / "'require_some'".
+    from laced.build import BuildOptions, CliffBuildOptions, build_lace_map
+    from laced.geometry import Bounds
+    from laced.tracks import resample
+    from laced.windows import cut_windows
+
+    rows = [f"{t}.0,{pid},{0.5 * t + pid},{0.3 * t + 2 * pid}\n" for pid in range(3) for t in range(20)]
+    p = write(tmp_path, "a.csv", "".join(rows))
+    seg = resample(load_tracks(p))
+    box = (0.0, 6.0, 0.0, 6.0)
+    np.testing.assert_array_equal(cut_windows(seg, 2, 3, box).history, cut_windows(seg, 2, 3, Bounds(*box)).history)
+    assert build_lace_map(p, BuildOptions(clusters=2, bounds=box)).bounds_ == Bounds(*box)
+    assert CliffBuildOptions(bounds=box).bounds == Bounds(*box)
