@@ -23,6 +23,7 @@ import numpy as np
 from laced import mapfile
 from laced.client import forward_elapsed, paced
 from laced.config import Config, with_overrides
+from laced.datasets import as_paths
 from laced.errors import DataError
 from laced.evaluation import EvalConfig, EvalResult, evaluate, method_result, score_prediction
 from laced.intake import IDLE_CHECK_S, take_token
@@ -85,7 +86,8 @@ class ReplayLog:
     contents: LogContents
 
     @classmethod
-    def read(cls, paths: Sequence[str | Path]) -> "ReplayLog":
+    def read(cls, paths: str | Path | Sequence[str | Path]) -> "ReplayLog":
+        paths = as_paths(paths)  # one log given alone is one file, not one per character
         resolved = [Path(p).resolve() for p in paths]
         for i, r in enumerate(resolved):
             # The same file twice would feed (and score, and learn from) every frame twice.

@@ -276,3 +276,10 @@ def test_replay_takes_a_new_source_the_daemon_took_at_max_sources_between_two_id
     published = _published(logged, Config())
     assert len(published) == 63 * 62 + 2  # every frame from its source's second on
     assert published == _published(logged, with_overrides(Config(), {"limits.max_sources": 100}))
+
+
+def test_a_replay_log_given_alone_is_one_file():
+    # ReplayLog.read("log.mcap") read one "file" per character of the path.
+    log_ = ReplayLog.read(str(sample_log()))
+    assert log_.paths == [sample_log()]
+    assert len(log_.frames) == len(ReplayLog.read([sample_log()]).frames) > 0
