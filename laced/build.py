@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from laced.cliff_map import CliffMap
-from laced.datasets import load_tracks
+from laced.datasets import as_paths, load_tracks
 from laced.errors import DataError
 from laced.geometry import Bounds
 from laced.lace_map import LaceMap
@@ -25,6 +25,13 @@ log = logging.getLogger(__name__)
 FEW_PER_CLUSTER = 20
 
 
+def _as_bounds(opts) -> None:
+    """Bounds given as a tuple (xmin, xmax, ymin, ymax), as the maps take them, become a Bounds
+    (the build failed on a tuple's missing .require_some)."""
+    if opts.bounds is not None and not isinstance(opts.bounds, Bounds):
+        object.__setattr__(opts, "bounds", Bounds.from_values(opts.bounds))
+
+
 @dataclass(frozen=True)
 class BuildOptions:
     clusters: int = 500
@@ -36,8 +43,12 @@ class BuildOptions:
     sigma_speed_m_s: float = 0.3
     half_life_s: float | None = None
 
+    def __post_init__(self) -> None:
+        _as_bounds(self)
 
-def observations_from_files(paths: Sequence[str | Path], dt_s: float, max_gap_s: float) -> Observations:
+
+def observations_from_files(paths: str | Path | Sequence[str | Path], dt_s: float, max_gap_s: float) -> Observations:
+    paths = as_paths(paths)
     tracks = load_tracks(paths)
     obs = Observations.from_segments(resample(tracks, dt_s, max_gap_s))
     if len(obs) == 0:
@@ -73,8 +84,9 @@ def _observations(paths: Sequence[str | Path], opts, stage: Stage) -> Observatio
     return obs
 
 
-def build_lace_map(paths: Sequence[str | Path], opts: BuildOptions = BuildOptions(), stage: Stage | None = None) -> LaceMap:
+def build_lace_map(paths: str | Path | Sequence[str | Path], opts: BuildOptions = BuildOptions(), stage: Stage | None = None) -> LaceMap:
     """Build a LaCE map from track files (the `laced build` command)."""
+    paths = as_paths(paths)
     stage = stage or (lambda _: None)
     obs = _observations(paths, opts, stage)
     if len(obs) < FEW_PER_CLUSTER * opts.clusters:
@@ -106,11 +118,15 @@ class CliffBuildOptions:
     bandwidth_speed_m_s: float = 0.3
     min_speed_m_s: float = 0.1
 
+    def __post_init__(self) -> None:
+        _as_bounds(self)
+
 
 def build_cliff_map(
-    paths: Sequence[str | Path], opts: CliffBuildOptions = CliffBuildOptions(), stage: Stage | None = None
+    paths: str | Path | Sequence[str | Path], opts: CliffBuildOptions = CliffBuildOptions(), stage: Stage | None = None
 ) -> CliffMap:
     """Build a CLiFF-map from track files (`laced build --kind cliff`)."""
+    paths = as_paths(paths)
     stage = stage or (lambda _: None)
     obs = _observations(paths, opts, stage)
     stage(f"mean shift and EM on {len(obs):,} observations")

@@ -173,8 +173,9 @@ class PredictionStream(Subscription):
 
     def __init__(self, client: "Client", key: str, queue_size: int, timeout_s: float | None) -> None:
         super().__init__(client, key)
-        if queue_size < 1:
-            raise ValueError(f"queue_size must be at least 1, got {queue_size}")
+        # 2.5 never equalled the queue's length: the queue grew without bound behind a slow consumer.
+        if not isinstance(queue_size, (int, np.integer)) or queue_size < 1:
+            raise ValueError(f"queue_size must be an integer of at least 1, got {queue_size!r}")
         self.timeout_s = timeout_s
         self.dropped = 0
         self._closed = False
@@ -364,6 +365,7 @@ class Client:
         lost. Any subscriber counts, a daemon's or another consumer's (`laced watch` subscribes
         to the tracks too): `wait_for_daemon` first to know a daemon is there. LacedError after
         ``timeout_s``."""
+        _check_timeout(timeout_s)
         deadline = time.monotonic() + timeout_s
         while True:
             with self._publishing:
@@ -422,6 +424,7 @@ class Client:
     # ------------------------------------------------------------------ queries
     def _query(self, selector: str, timeout_s: float) -> zenoh.Sample:
         self._check_open()
+        _check_timeout(timeout_s)
         errors = []
         for reply in self.session.get(selector, timeout=timeout_s, encoding=transport.MSGPACK if self.msgpack else transport.JSON):
             if reply.ok is not None:
@@ -455,6 +458,7 @@ class Client:
     def daemons(self, timeout_s: float = QUERY_TIMEOUT_S) -> list[str]:
         """Instance names of the daemons alive on this site now."""
         self._check_open()
+        _check_timeout(timeout_s)
         head = self.keys.alive_all[:-1]
         return sorted(str(r.ok.key_expr)[len(head):] for r in self.session.liveliness().get(self.keys.alive_all, timeout=timeout_s) if r.ok)
 
@@ -462,6 +466,7 @@ class Client:
         """Wait until a daemon's liveliness token ``{prefix}/{site}/alive/{instance}`` is
         there; its instance name. LacedError after ``timeout_s``."""
         self._check_open()
+        _check_timeout(timeout_s)
         appeared: queue.Queue[str] = queue.Queue()
 
         def on_token(sample: zenoh.Sample) -> None:
@@ -569,6 +574,14 @@ def _per_person(values: Any, what: str, columns: str, n: int) -> np.ndarray:
     if a.ndim != 2 or a.shape[1] != 2:
         raise LacedError(f"{what} must be n x 2 ({columns} of each id), got shape {a.shape}")
     return a
+
+
+def _check_timeout(timeout_s: float) -> None:
+    """A wait's timeout, seconds >= 0: zenoh took None for its own default (and the error after
+    it failed to format), and refused a negative or NaN one as a bare 'negative timeout'; the
+    waits failed on None adding it to the clock."""
+    if not (isinstance(timeout_s, (int, float, np.integer, np.floating)) and 0 <= timeout_s < math.inf):
+        raise ValueError(f"timeout_s must be a finite number of seconds >= 0, got {timeout_s!r}")
 
 
 def _finite_stamp(stamp_s: float) -> float:

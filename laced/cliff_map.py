@@ -85,7 +85,7 @@ class CliffMap(BaseEstimator):
 
     def file_params(self) -> dict[str, Any]:
         """The parameters as JSON values, as a map file keeps them."""
-        return {
+        return mapfile.json_params({
             "grid_spacing_m": self.grid_spacing_m,
             "radius_m": self.radius_m,
             "dt_s": self.dt_s,
@@ -100,7 +100,7 @@ class CliffMap(BaseEstimator):
             "tol": self.tol,
             "reg_direction_deg": self.reg_direction_deg,
             "reg_speed_m_s": self.reg_speed_m_s,
-        }
+        })
 
     def _validate_params(self) -> None:
         positive = ("grid_spacing_m", "radius_m", "dt_s", "bandwidth_direction_deg", "bandwidth_speed_m_s",
@@ -160,7 +160,8 @@ class CliffMap(BaseEstimator):
         self.t_min_ = float(X.t[within].min()) if len(within) else float("nan")
         self.t_max_ = float(X.t[within].max()) if len(within) else float("nan")
         self.sources_ = mapfile.as_sources(sources)
-        self.version_ = 0
+        # A refit goes on counting: a predictor keeps its tables while the version stays.
+        self.version_ = getattr(self, "version_", -1) + 1
         return self
 
     def _fit_mixtures(self, ptr, theta, rho) -> tuple[swgmm.Mixture, int]:
@@ -254,7 +255,7 @@ class CliffMap(BaseEstimator):
             "components_per_location": {"mean": float(counts.mean()) if len(counts) else 0.0,
                                         "max": int(counts.max()) if len(counts) else 0},
             "bounds_m": list(self.bounds_),
-            "grid_spacing_m": self.grid_spacing_m,
+            "grid_spacing_m": float(self.grid_spacing_m),
             "observations": int(self.n_seen_),
             "time_span_s": [self.t_min_, self.t_max_],
             "has_running_sums": False,

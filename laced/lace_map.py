@@ -36,7 +36,7 @@ class LaceMap(BaseEstimator):
       sigma_direction_deg, sigma_speed_m_s: widths of the measurement model.
       half_life_s: optional forgetting, in seconds of data time: before each partial_fit the old
         sums are scaled by 0.5 ** (elapsed / half_life_s). None keeps everything.
-      random_state: seed of K-means.
+      random_state: seed of K-means, an integer (None: a different clustering each fit).
       chunk_size: observations per vectorised filter step (memory: chunk_size * states * 8 B * ~6,
         kept between calls).
 
@@ -79,7 +79,7 @@ class LaceMap(BaseEstimator):
     def file_params(self) -> dict[str, Any]:
         """The parameters a map file keeps, as JSON values: all but ``centers`` (the learned
         centres are stored) and ``chunk_size`` (memory, not the model)."""
-        return {
+        return mapfile.json_params({
             "n_clusters": self.n_clusters,
             "dt_s": self.dt_s,
             "bounds": None if self.bounds is None else list(map(float, self.bounds)),
@@ -90,7 +90,7 @@ class LaceMap(BaseEstimator):
             "sigma_speed_m_s": self.sigma_speed_m_s,
             "half_life_s": self.half_life_s,
             "random_state": self.random_state,
-        }
+        })
 
     @property
     def grid(self) -> VelocityGrid:
@@ -99,6 +99,14 @@ class LaceMap(BaseEstimator):
     def _validate_params(self) -> None:
         if self.centers is None and (not isinstance(self.n_clusters, (int, np.integer)) or self.n_clusters < 1):
             raise ValueError(f"n_clusters must be a positive integer, got {self.n_clusters!r}")
+        # None or a string failed in the checks below with a TypeError naming no parameter.
+        for name in ("dt_s", "sigma_direction_deg", "sigma_speed_m_s", "speed_bin_m_s", "half_life_s"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float, np.integer, np.floating)) and not (name == "half_life_s" and value is None):
+                raise ValueError(f"{name} must be a number, got {value!r}")
+        for name in ("n_speed_bins", "n_direction_bins"):
+            if not isinstance(getattr(self, name), (int, np.integer)):
+                raise ValueError(f"{name} must be an integer, got {getattr(self, name)!r}")
         if not self.sigma_direction_deg > 0 or not self.sigma_speed_m_s > 0:
             raise ValueError(
                 f"sigmas must be positive, got sigma_direction_deg={self.sigma_direction_deg}, "
@@ -111,6 +119,10 @@ class LaceMap(BaseEstimator):
         # A chunk size below 1 fed no observation through the filter: a uniform map, silently.
         if not isinstance(self.chunk_size, (int, np.integer)) or self.chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive integer, got {self.chunk_size!r}")
+        # An integer or None, as a map file records it (a Generator failed inside scikit-learn,
+        # a RandomState fitted and then could not be saved).
+        if self.random_state is not None and not isinstance(self.random_state, (int, np.integer)):
+            raise ValueError(f"random_state must be an integer seed or None, got {self.random_state!r}")
         self.grid  # noqa: B018 - validates the grid
 
     # ------------------------------------------------------------------ fitting
@@ -121,9 +133,9 @@ class LaceMap(BaseEstimator):
         self.bounds_ = Bounds.from_values(self.bounds) if self.bounds is not None else _extent(X)
         X = X[self.bounds_.contains(X.xy)]
         if self.centers is not None:
-            centers = np.asarray(self.centers, dtype=float)
-            if centers.ndim != 2 or centers.shape[1] != 2 or len(centers) < 1:
-                raise ValueError(f"centers must be (K, 2), got shape {centers.shape}")
+            centers = _points(self.centers, "centers")
+            if len(centers) < 1:
+                raise ValueError("centers must be (K, 2) with K >= 1, got none")
         else:
             if len(X) < self.n_clusters:
                 raise ValueError(
@@ -133,7 +145,9 @@ class LaceMap(BaseEstimator):
             centers = _kmeans(X.xy, self.n_clusters, self.random_state)
         self._init_state(centers)
         self.sources_ = mapfile.as_sources(sources)
-        self.version_ = 0
+        # A refit goes on counting: a predictor keeps its tables while the version stays, and
+        # a refit that restarted at 0 came back to the same version with another map.
+        self.version_ = getattr(self, "version_", 0)
         self._accumulate(X)
         return self
 
@@ -172,7 +186,7 @@ class LaceMap(BaseEstimator):
         self._require_fitted()
         if not self.has_running_sums_:
             raise NotFittedError("an imported map without running sums cannot grow")
-        centers = np.asarray(centers, dtype=float).reshape(-1, 2)
+        centers = _points(centers, "centers")
         n_new = len(centers)
         if n_new == 0:
             return self
@@ -335,7 +349,7 @@ class LaceMap(BaseEstimator):
     def assign(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest cluster of each position (N, 2): labels int64 (N,), distances (N,) in metres."""
         self._require_fitted()
-        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        xy = _points(xy, "positions")
         # A grid lookup answers most points several times faster than the tree (the same
         # answer up to ties between equidistant centres); points beyond its reach ask the tree.
         if getattr(self, "_lookup", None) is None:
@@ -494,6 +508,20 @@ def kl_divergence(raw: np.ndarray, lam: np.ndarray, epsilon: float = KL_EPSILON)
     p = r.ravel()[idx]
     terms = p * np.log(p / (q.ravel()[idx] + epsilon))
     return np.bincount(idx // r.shape[1], weights=terms, minlength=len(r))
+
+
+def _points(xy, what: str) -> np.ndarray:
+    """Points (N, 2) in metres as float64, one point (2,) as (1, 2); anything else is an error
+    naming ``what`` (reshape(-1, 2) read an (N, 3) array as pairs of the wrong numbers), and so
+    are NaN and infinities (they failed inside the k-d tree)."""
+    a = np.asarray(xy, dtype=float)
+    if a.shape == (2,):
+        a = a[None]
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"{what} must be (N, 2) x, y in metres, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{what} must be finite, got NaN or infinite values in {int((~np.isfinite(a).all(axis=1)).sum())} of {len(a)}")
+    return a
 
 
 def _normalise(a: np.ndarray) -> np.ndarray:

@@ -41,6 +41,19 @@ class Tracks:
                 f"tracks need t (N,), person (N,), xy (N, 2); got {self.t.shape}, "
                 f"{self.person.shape}, {self.xy.shape}"
             )
+        # What the file readers check, for tracks a library user makes: strings failed deep in
+        # resample, NaN positions spread through the interpolation into the map, NaN times
+        # dropped the whole track without a word, fractional ids were kept as float ids.
+        for name in ("t", "xy", "person"):
+            if getattr(self, name).dtype.kind not in "iuf":
+                raise ValueError(f"tracks' {name} must hold numbers, got dtype {getattr(self, name).dtype}")
+        bad = ~(np.isfinite(self.t) & np.isfinite(self.xy).all(axis=1))
+        if bad.any():
+            raise ValueError(f"{int(bad.sum())} track samples have NaN or infinite t or xy (the first at row {int(bad.argmax())})")
+        if self.person.dtype.kind == "f":
+            if not (np.isfinite(self.person).all() and (self.person == np.round(self.person)).all()):
+                raise ValueError("tracks' person ids must be integers")
+            object.__setattr__(self, "person", self.person.astype(np.int64))
 
     def __len__(self) -> int:
         return len(self.t)
@@ -109,10 +122,10 @@ def resample(tracks: Tracks, dt_s: float = 1.0, max_gap_s: float = 1.5, min_poin
     apart; each piece gets its own grid starting at its first sample, so the first point is
     exact. Pieces with fewer than ``min_points`` grid points are dropped.
     """
-    if not dt_s > 0:
-        raise ValueError(f"dt_s must be positive, got {dt_s}")
-    if not max_gap_s > 0:
-        raise ValueError(f"max_gap_s must be positive, got {max_gap_s}")
+    # None or "1" failed in the comparison, a TypeError naming neither.
+    for name, value in (("dt_s", dt_s), ("max_gap_s", max_gap_s)):
+        if not (isinstance(value, (int, float, np.integer, np.floating)) and value > 0):
+            raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
     if len(tracks) == 0:
         return _empty_segments(dt_s, tracks.sources)
     order = np.lexsort((tracks.t, tracks.person))

@@ -80,3 +80,48 @@ def test_a_person_id_reused_by_another_file_at_the_same_time_is_another_person(t
     assert "1 person id(s) (1) are used in an earlier file" in caplog.text
     obs = Observations.from_segments(resample(tracks, 1.0, 1.5))
     assert len(obs) == 19 + 9 and obs.speed.max() < 1.01  # a and c: one track of 20 points
+
+
+def test_one_path_given_alone_is_one_file(tmp_path):
+    # A string is iterable: load_tracks("a.csv") looked for files named "/", "t", "m", ...
+    p = write(tmp_path, "a.csv", "1.0,7,0.5,1.5\n2.0,7,1.5,1.5\n")
+    for given in (p, str(p)):
+        tr = load_tracks(given)
+        assert tr.sources == (str(p),) and len(tr) == 2
+
+
+def test_a_map_built_from_one_path_given_alone_records_that_file(tmp_path):
+    from laced.build import BuildOptions, build_lace_map
+
+    rows = [f"{t}.0,{pid},{0.5 * t + pid},{0.3 * t + 2 * pid}\n" for pid in range(3) for t in range(20)]
+    p = write(tmp_path, "a.csv", "".join(rows))
+    m = build_lace_map(str(p), BuildOptions(clusters=2))
+    assert m.sources_ == (str(p),)  # was one source per character of the path
+
+
+def test_maps_and_tracks_given_alone_to_the_library_commands_are_one_file():
+    from laced.commands import evaluate_tracks, load_maps
+    from laced.evaluation import EvalConfig
+    from laced.resources import default_map, sample_tracks
+
+    # load_maps("site.lace") looked for a map file named "s" (its first character).
+    maps = load_maps(str(default_map()))
+    assert list(maps) == ["lace"]
+    result = evaluate_tracks(str(sample_tracks("test")), maps, ["cvm"], EvalConfig(horizon_steps=3, seeds=(0,)))
+    assert result.extra_config["tracks"] == [str(sample_tracks("test"))]
+
+
+def test_bounds_given_as_a_tuple_as_the_maps_take_them_work_for_windows_and_builds(tmp_path):
+    # Both failed on the tuple: "'tuple' object has no attribute 'contains'" / "'require_some'".
+    from laced.build import BuildOptions, CliffBuildOptions, build_lace_map
+    from laced.geometry import Bounds
+    from laced.tracks import resample
+    from laced.windows import cut_windows
+
+    rows = [f"{t}.0,{pid},{0.5 * t + pid},{0.3 * t + 2 * pid}\n" for pid in range(3) for t in range(20)]
+    p = write(tmp_path, "a.csv", "".join(rows))
+    seg = resample(load_tracks(p))
+    box = (0.0, 6.0, 0.0, 6.0)
+    np.testing.assert_array_equal(cut_windows(seg, 2, 3, box).history, cut_windows(seg, 2, 3, Bounds(*box)).history)
+    assert build_lace_map(p, BuildOptions(clusters=2, bounds=box)).bounds_ == Bounds(*box)
+    assert CliffBuildOptions(bounds=box).bounds == Bounds(*box)

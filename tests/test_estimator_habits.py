@@ -162,6 +162,15 @@ def test_a_history_at_another_time_step_than_the_map_is_refused(lace_predictor):
         ("cvm", {"sigma_obs_steps": 0.0}, "sigma_obs_steps"),
         ("cliff", {"sigma_obs_steps": 0.0}, "sigma_obs_steps"),
         ("cliff", {"beta": -1.0}, "beta"),
+        ("lace", {"radius_m": float("inf")}, "radius_m"),  # never finished building its lookup grid
+        ("cliff", {"radius_m": float("inf")}, "radius_m"),  # failed inside numpy's reshape
+        # Not numbers: each failed in a comparison with a TypeError naming no parameter.
+        ("lace", {"stand_speed_m_s": None}, "stand_speed_m_s"),  # None is "off" for speed_relax_s
+        ("lace", {"radius_m": "1"}, "radius_m"),
+        ("lace", {"sigma_obs_steps": None}, "sigma_obs_steps"),
+        ("lace", {"turn_half_life_s": "0.6"}, "turn_half_life_s"),
+        ("cliff", {"beta": None}, "beta"),
+        ("cvm", {"sigma_obs_steps": "1.5"}, "sigma_obs_steps"),
     ],
 )
 def test_predictor_parameters_that_gave_silent_nonsense_are_refused_by_name(kind, params, name):
@@ -189,3 +198,138 @@ def test_one_source_given_as_a_string_is_one_source(make, tmp_path):
 def test_partial_fit_adds_one_source_given_as_a_string():
     m = LaceMap(4).fit(random_observations(n=400), sources="a.csv")
     assert m.partial_fit(random_observations(n=50, seed=1), sources="b.csv").sources_ == ("a.csv", "b.csv")
+
+
+@pytest.mark.parametrize(
+    "model",
+    [LaceMap(np.int64(4), dt_s=np.float64(1.0), sigma_speed_m_s=np.float32(0.3), random_state=np.int64(2)),
+     CliffMap(grid_spacing_m=np.float32(2.0), min_observations=np.int64(5))],
+    ids=["lace", "cliff"],
+)
+def test_a_map_fitted_with_numpy_scalar_parameters_saves_and_loads(model, tmp_path):
+    # Parameters out of np.arange or np.linspace fitted but failed to save: "Object of type
+    # int64 is not JSON serializable", after the whole fit.
+    import json
+
+    from laced import mapfile
+
+    model.fit(random_observations(n=400))
+    loaded = mapfile.load(mapfile.save(model, tmp_path / "m.map"))
+    assert loaded.file_params() == model.file_params()
+    json.dumps(model.summary())
+
+
+@pytest.mark.parametrize("seed", [np.random.default_rng(0), np.random.RandomState(0), 1.5, "0"])
+def test_a_lace_map_seed_that_is_no_integer_is_refused_by_name(seed):
+    # A Generator failed inside scikit-learn; a RandomState fitted, then could not be saved.
+    with pytest.raises(ValueError, match="random_state"):
+        LaceMap(4, random_state=seed).fit(random_observations(n=200))
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("horizon_steps", 2.5), ("obs_steps", 2.0), ("n_samples", 2.5), ("batch_size", 10.5), ("select_samples", 2.5),
+     ("seeds", 3), ("seeds", (0.5,)), ("seeds", None)],
+)
+def test_eval_config_refuses_what_is_not_an_integer_by_name(field, value):
+    # Each failed deep inside cut_windows or evaluate (an IndexError, "object of type 'int' has
+    # no len()") or was truncated (select_samples 2.5 drew 2).
+    from laced.evaluation import EvalConfig
+
+    with pytest.raises(ValueError, match=field):
+        EvalConfig(**{field: value})
+
+
+def test_eval_config_takes_numpy_integers_and_seed_lists_as_plain_ints():
+    import json
+    from dataclasses import asdict
+
+    from laced.evaluation import EvalConfig
+
+    cfg = EvalConfig(horizon_steps=np.int64(5), seeds=np.arange(2))
+    assert cfg.seeds == (0, 1) and type(cfg.horizon_steps) is int
+    json.dumps(asdict(cfg))  # the --json file holds the config
+
+
+def test_lace_map_positions_of_another_shape_or_not_finite_are_refused_by_name():
+    m = LaceMap(4, random_state=0).fit(random_observations(n=300))
+    # An (N, 3) array was read as pairs of the wrong numbers; NaN failed inside the k-d tree.
+    with pytest.raises(ValueError, match=r"positions must be \(N, 2\).*\(2, 3\)"):
+        m.assign(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="positions must be finite"):
+        m.assign([[np.nan, 1.0]])
+    with pytest.raises(ValueError, match="centers must be finite"):
+        LaceMap(centers=[[np.nan, 1.0], [2.0, 2.0]]).fit(random_observations(n=300))
+    labels, dist = m.assign([1.0, 2.0])  # one point
+    assert labels.shape == dist.shape == (1,)
+
+
+@pytest.mark.parametrize("dt", [None, "1", 0.0, float("nan")])
+def test_a_history_time_step_that_is_no_positive_number_is_refused_by_name(dt):
+    # None and "1" failed in the comparison with a TypeError naming no field.
+    with pytest.raises(ValueError, match="dt_s must be a positive number of seconds"):
+        History(HISTORY.xy, dt)
+
+
+def test_a_history_of_what_is_not_numbers_is_refused_by_name():
+    with pytest.raises(ValueError, match="history xy must hold numbers"):
+        History([[["a", "b"], [1, 2]]], 1.0)
+
+
+@pytest.mark.parametrize("model", [LaceMap(4), CliffMap()], ids=["lace", "cliff"])
+def test_fit_refuses_negative_speeds(model):
+    # A velocity component given as the speed: the LaCE histograms took every negative speed
+    # for standing still, without a word.
+    from laced.observations import Observations
+
+    X = random_observations(n=300)
+    with pytest.raises(ValueError, match="negative speed"):
+        model.fit(Observations(X.t, X.xy, X.speed - 1.0, X.direction))
+
+
+@pytest.mark.parametrize("kind", ["lace", "cliff"])
+@pytest.mark.parametrize("given", ["site.lace", None, "other kind"])
+def test_a_predictor_given_something_else_than_its_map_says_so(kind, given):
+    # A path, None or the other kind of map failed on a missing attribute deep inside
+    # ("'str' object has no attribute '_require_fitted'", "'CliffMap' object has no attribute 'usable_'").
+    if given == "other kind":
+        given = CliffMap() if kind == "lace" else LaceMap(4)
+    predictor = LacePredictor(given) if kind == "lace" else CliffPredictor(given)
+    with pytest.raises(TypeError, match=f"{kind}_map must be a {'LaceMap' if kind == 'lace' else 'CliffMap'}"):
+        predictor.predict(HISTORY, 3, 2, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("kind", ["lace", "cliff"])
+def test_a_predictor_follows_its_map_when_the_map_is_fitted_again(kind):
+    # fit restarted the map's version, so a predictor made before a refit kept the tables of the
+    # first fit: it went on predicting the old map's flow (as a notebook cell run again does).
+    from laced.observations import Observations
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 10, (3000, 2))
+    east = Observations(np.arange(3000.0), xy, np.ones(3000), np.zeros(3000))
+    north = Observations(np.arange(3000.0), xy, np.ones(3000), np.full(3000, np.pi / 2))
+    model = LaceMap(20) if kind == "lace" else CliffMap()
+    make = LacePredictor if kind == "lace" else CliffPredictor
+    h = History([[[2.0, 5.0], [2.5, 5.5], [3.0, 6.0], [3.5, 6.5]]], 1.0)
+    predictor = make(model.fit(east))
+    predictor.predict(h, 10, 5, 0)
+    model.fit(north)
+    np.testing.assert_array_equal(predictor.predict(h, 10, 5, 0).positions, make(model).predict(h, 10, 5, 0).positions)
+
+
+@pytest.mark.parametrize(
+    "params, message",
+    [
+        ({"dt_s": "1"}, "dt_s must be a number"),
+        ({"sigma_speed_m_s": None}, "sigma_speed_m_s must be a number"),
+        ({"half_life_s": "5"}, "half_life_s must be a number"),
+        ({"n_speed_bins": 25.0}, "n_speed_bins must be an integer"),
+        ({"bounds": (0.0, 10.0, 0.0)}, r"bounds need four numbers XMIN, XMAX, YMIN, YMAX \(m\), got 3"),
+    ],
+)
+def test_lace_map_parameters_of_the_wrong_type_are_refused_by_name(params, message):
+    # Each failed with a TypeError naming no parameter ("'>' not supported ...", "'float' object
+    # cannot be interpreted as an integer", "Bounds.__new__() missing 1 required positional argument").
+    with pytest.raises(ValueError, match=message):
+        LaceMap(4, **params).fit(random_observations(n=300))

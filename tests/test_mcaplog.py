@@ -298,3 +298,10 @@ def test_a_log_that_gave_no_prediction_says_why_not_that_its_predictions_went_un
         write_track_log(frames, tmp_path / f"{name}.mcap")
         r = runner.invoke(app, ["replay", str(tmp_path / f"{name}.mcap")])
         assert r.exit_code == 2 and message in " ".join(r.output.split()), (name, r.output)
+
+
+def test_a_replay_log_given_alone_is_one_file():
+    # ReplayLog.read("log.mcap") read one "file" per character of the path.
+    log_ = ReplayLog.read(str(sample_log()))
+    assert log_.paths == [sample_log()]
+    assert len(log_.frames) == len(ReplayLog.read([sample_log()]).frames) > 0

@@ -28,11 +28,15 @@ class History:
 
     def __post_init__(self) -> None:
         # float64 arrays pass as they are (the daemon's); lists, ints and float32 become float64.
-        object.__setattr__(self, "xy", np.asarray(self.xy, dtype=float))
+        try:
+            object.__setattr__(self, "xy", np.asarray(self.xy, dtype=float))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"history xy must hold numbers (metres): {exc}") from None
         if self.xy.ndim != 3 or self.xy.shape[1] < 2 or self.xy.shape[2] != 2:
             raise ValueError(f"history xy must be (P, O + 1 >= 2, 2), got {self.xy.shape}")
-        if not self.dt_s > 0:
-            raise ValueError(f"dt_s must be positive, got {self.dt_s}")
+        # None or "1" failed in the comparison, a TypeError that named no field.
+        if not (isinstance(self.dt_s, (int, float, np.integer, np.floating)) and self.dt_s > 0):
+            raise ValueError(f"dt_s must be a positive number of seconds, got {self.dt_s!r}")
         if self.xy.shape[0] and not np.isfinite(self.xy[:, -2:]).all():
             raise ValueError("history needs finite last two positions for every person")
 
@@ -99,14 +103,34 @@ def check_request(history: History, horizon_steps: int, n_samples: int) -> None:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
+def check_numbers(owner: object, *names: str) -> None:
+    """Each named parameter of ``owner`` is a number: None (meant as "off", as some others take
+    it) or a string failed in the range checks with a TypeError naming no parameter."""
+    for name in names:
+        value = getattr(owner, name)
+        if not isinstance(value, (int, float, np.integer, np.floating)) or isinstance(value, bool):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+
+
 def check_shared_params(sigma_obs_steps: float, off_map_log_prob: float = 0.0) -> None:
     """The parameters the predictors share, by name: a kernel width of 0 weighted every past
     velocity 0 (everyone predicted standing), NaN made NaN positions, and a non-finite
     off-map score makes the scores that rank the samples non-finite."""
+    for name, value in (("sigma_obs_steps", sigma_obs_steps), ("off_map_log_prob", off_map_log_prob)):
+        if not isinstance(value, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{name} must be a number, got {value!r}")
     if not 0 < sigma_obs_steps < float("inf"):
         raise ValueError(f"sigma_obs_steps must be positive and finite, got {sigma_obs_steps!r}")
     if not -float("inf") < off_map_log_prob < float("inf"):
         raise ValueError(f"off_map_log_prob must be finite, got {off_map_log_prob!r}")
+
+
+def check_map(model: object, kind: type, name: str) -> None:
+    """A map-based predictor's map is a fitted map of its kind: a path, None or the other kind
+    failed on a missing attribute deep inside ('str' object has no attribute ...)."""
+    if not isinstance(model, kind):
+        raise TypeError(f"{name} must be a {kind.__name__} (mapfile.load of a map file), got {type(model).__name__}")
+    model._require_fitted()
 
 
 def check_time_step(history: History, map_dt_s: float) -> None:

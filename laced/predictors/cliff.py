@@ -9,7 +9,9 @@ from scipy.spatial import cKDTree
 from laced import swgmm
 from laced.cliff_map import CliffMap
 from laced.geometry import TWO_PI, wrap_angle
-from laced.predictors.base import OFF_MAP_LOG_PROB, History, Prediction, check_request, check_shared_params, check_time_step, roll_out
+from laced.predictors.base import (
+    OFF_MAP_LOG_PROB, History, Prediction, check_map, check_numbers, check_request, check_shared_params, check_time_step, roll_out,
+)
 
 
 class CliffPredictor:
@@ -65,12 +67,13 @@ class CliffPredictor:
     def predict(self, history: History, horizon_steps: int, n_samples: int, rng: np.random.Generator | int | None) -> Prediction:
         check_request(history, horizon_steps, n_samples)
         rng = np.random.default_rng(rng)  # a Generator passes unchanged; a seed or None makes one
-        if not self.radius_m > 0:
-            raise ValueError(f"radius_m must be positive, got {self.radius_m}")
+        check_numbers(self, "radius_m", "beta")
+        if not 0 < self.radius_m < float("inf"):  # inf failed inside numpy's reshape
+            raise ValueError(f"radius_m must be positive and finite (m), got {self.radius_m}")
         if not 0 <= self.beta < float("inf"):  # as LaCE's beta_scale: < 0 swings headings wildly
             raise ValueError(f"beta must be finite and >= 0, got {self.beta!r}")
         check_shared_params(self.sigma_obs_steps, self.off_map_log_prob)
-        self.cliff_map._require_fitted()
+        check_map(self.cliff_map, CliffMap, "cliff_map")
         check_time_step(history, self.cliff_map.dt_s)
         t = self._tables()
 
