@@ -15,7 +15,7 @@ from laced import laminar, mapfile
 from laced.errors import NotFittedError
 from laced.geometry import Bounds
 from laced.histogram import VelocityGrid
-from laced.nearest import NearestCentre
+from laced.nearest import NearestCentre, centre_spacing
 from laced.observations import Observations, check_observations
 
 # Added to Gamma_L in KL(Gamma_R || Gamma_L); Gamma_L is positive everywhere in exact arithmetic,
@@ -354,7 +354,9 @@ class LaceMap(BaseEstimator):
         # answer up to ties between equidistant centres); points beyond its reach ask the tree.
         if getattr(self, "_lookup", None) is None:
             b = self.bounds_
-            spacing = np.sqrt((b.xmax - b.xmin) * (b.ymax - b.ymin) / len(self.cluster_centers_))
+            # The lookup's reach: the centres' spacing (farther points ask the tree), robust to a
+            # few centres far from the rest, whose box would make it tens of metres.
+            spacing = centre_spacing(self.cluster_centers_, (b.xmax - b.xmin) * (b.ymax - b.ymin), self.tree)
             self._lookup = NearestCentre(self.cluster_centers_, spacing)
         labels, hit = self._lookup.query(xy)
         miss = np.flatnonzero(~hit)

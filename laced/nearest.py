@@ -5,6 +5,11 @@ prediction. Here a regular grid over the centres (plus the reach) stores, per ce
 centre that can be the nearest one to some point of that cell; a query gathers those few
 candidates and takes the closest. Cells with too many candidates fall back to the tree, so the
 answer is exactly the tree's (up to ties between equidistant centres).
+
+Where the centres fill only part of their bounding box (a second hall far from the first, an
+outpost the map grew into), a grid over the whole box at the centres' own fineness would be
+too large: the box is then cut into square blocks of cells, and only the blocks within
+reach of a centre get cells; the others share one block of empty cells.
 """
 
 from __future__ import annotations
@@ -15,6 +20,12 @@ from scipy.spatial import cKDTree
 # Candidates stored per grid cell; the rare cells needing more are answered by the k-d tree.
 CANDIDATES = 8
 MAX_CELLS = 1_000_000
+# The cell size follows the centres' spacing: the box's area per centre, or, where some centres
+# lie far from the rest, twice their median distance to the nearest other one (k-means centres
+# sit 0.7 times the area spacing apart: the bundled map 0.83 m against 1.18 m, so maps without
+# such outliers keep the area spacing).
+NEIGHBOUR_SPACING = 2.0
+BLOCK_SHIFT = 4  # blocks of at least 16 x 16 cells (more where the box is wide)
 
 
 class NearestCentre:
@@ -38,15 +49,68 @@ class NearestCentre:
         hi = centres.max(axis=0) + radius_m
         extent = hi - lo
         # An eighth of the mean centre spacing leaves most cells with one or two candidates.
-        spacing = np.sqrt(extent[0] * extent[1] / len(centres))
+        spacing = centre_spacing(centres, extent[0] * extent[1], self._tree)
         cell = cell_m or max(spacing / 8.0, 1e-3)
-        cell = max(cell, float(np.sqrt(extent[0] * extent[1] / MAX_CELLS)))
-        # One spare cell on every side: points exactly at the reach are still on the grid.
-        lo = lo - cell
-        shape = np.maximum(np.ceil(extent / cell).astype(np.int64), 1) + 2
-        gx = lo[0] + (np.arange(shape[0]) + 0.5) * cell
-        gy = lo[1] + (np.arange(shape[1]) + 0.5) * cell
-        grid = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
+        self._blocks = None
+        if cell_m is None and np.prod(np.ceil(extent / cell) + 2) > MAX_CELLS:
+            cell, lo, shape, cells = self._block_layout(lo, extent, cell)
+        else:
+            cell = max(cell, float(np.sqrt(extent[0] * extent[1] / MAX_CELLS)))
+            # One spare cell on every side: points exactly at the reach are still on the grid.
+            lo = lo - cell
+            shape = np.maximum(np.ceil(extent / cell).astype(np.int64), 1) + 2
+            gx = lo[0] + (np.arange(shape[0]) + 0.5) * cell
+            gy = lo[1] + (np.arange(shape[1]) + 0.5) * cell
+            cells = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
+        self._fill(cells, cell)
+        self._lo = lo
+        self._lo_rows = lo[None, :]
+        self._inv_cell = 1.0 / cell
+        self._top = shape - 1
+        self._strides = np.array([shape[1], 1], dtype=np.int64)  # (ix, iy) -> flat cell index
+
+    def _block_layout(self, lo: np.ndarray, extent: np.ndarray, cell: float):
+        """Cells only in the blocks within reach of a centre (see the module docstring), for a
+        box from ``lo`` of ``extent``: the cell side (coarser than asked when the kept cells or
+        the block table would pass MAX_CELLS), the grid origin, its shape in cells (whole
+        blocks) and the centres of the cells kept. ``_blocks`` maps a block (row-major) to the
+        first row of its cells; blocks out of reach all map to row 0, cells out of reach."""
+        r, shift = self.radius_m, BLOCK_SHIFT
+        while True:
+            origin = lo - cell  # one spare cell on every side, as the full grid has
+            side = cell * (1 << shift)
+            nb = np.maximum(np.ceil((extent + 2 * cell) / side).astype(np.int64), 1)
+            if np.prod(nb) > MAX_CELLS:  # the block table (int32) is bounded too: larger blocks
+                shift += 1
+                continue
+            # The blocks that the square around each centre's reach overlaps (a cell that reaches
+            # into the disk lies in one): a few per centre.
+            first = np.floor((self.centres - r - origin) / side).astype(np.int64)
+            last = np.floor((self.centres + r - origin) / side).astype(np.int64)
+            off = np.arange(int((last - first).max()) + 1)
+            bx = (first[:, 0, None] + off)[:, :, None]
+            by = (first[:, 1, None] + off)[:, None, :]
+            ok = (bx <= last[:, 0, None, None]) & (by <= last[:, 1, None, None])
+            keys = np.unique((bx * nb[1] + by)[ok])
+            if (len(keys) + 1) << (2 * shift) <= MAX_CELLS:
+                break
+            cell *= 2.0
+        block = 1 << shift
+        self._shift, self._mask = shift, block - 1
+        self._blocks = np.zeros(int(np.prod(nb)), dtype=np.int32)
+        self._blocks[keys] = (np.arange(1, len(keys) + 1) * block * block).astype(np.int32)
+        self._block_strides = np.array([nb[1], 1], dtype=np.int64)
+        self._local_strides = np.array([block, 1], dtype=np.int64)
+        # Row 0: a block of cells far below the grid, out of reach of every centre; then each
+        # kept block's cells, in (local x, local y) order as a query numbers them.
+        local = np.column_stack([np.arange(block * block) // block, np.arange(block * block) % block])
+        corner = np.column_stack([keys // nb[1], keys % nb[1]]) * block
+        ij = np.vstack([local - 2 * int(nb.max()) * block, (corner[:, None, :] + local).reshape(-1, 2)])
+        return cell, origin, nb * block, origin + (ij + 0.5) * cell
+
+    def _fill(self, grid: np.ndarray, cell: float) -> None:
+        """The candidate tables of the cells centred at ``grid`` (M, 2), side ``cell``."""
+        centres, radius_m = self.centres, self.radius_m
         k = min(CANDIDATES + 1, len(centres))
         dist, idx = self._tree.query(grid, k=k)
         dist, idx = dist.reshape(len(grid), k), idx.reshape(len(grid), k)
@@ -74,11 +138,6 @@ class NearestCentre:
         self._n = len(centres)
         self._fallback = fallback
         self._any_fallback = bool(fallback.any())
-        self._lo = lo
-        self._lo_rows = lo[None, :]
-        self._inv_cell = 1.0 / cell
-        self._top = shape - 1
-        self._strides = np.array([shape[1], 1], dtype=np.int64)  # (ix, iy) -> flat cell index
 
     def query(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Index of the nearest centre (N,) and whether it is within reach (N,) bool, for xy (N, 2).
@@ -98,7 +157,10 @@ class NearestCentre:
             self._lo_rows = np.tile(self._lo, (max(n, 2 * len(self._lo_rows)), 1))
         g = ((xy - self._lo_rows[:n]) * self._inv_cell).astype(np.int64)
         np.minimum(np.maximum(g, 0, out=g), self._top, out=g)  # np.clip is slower here
-        flat = g @ self._strides
+        if self._blocks is None:
+            flat = g @ self._strides
+        else:
+            flat = self._blocks.take((g >> self._shift) @ self._block_strides) + (g & self._mask) @ self._local_strides
         # Most cells decide alone; the others compare the squared distances of their candidates.
         nearest = self._first.take(flat)
         check = (nearest < 0).nonzero()[0]
@@ -126,6 +188,18 @@ class NearestCentre:
             nearest[check] = near
             hit[check] = d2 <= self._reach2
         return nearest, hit
+
+
+def centre_spacing(centres: np.ndarray, area_m2: float, tree: cKDTree) -> float:
+    """The spacing of ``centres`` (K >= 1, 2) over ``area_m2``: the area per centre, or, where
+    some lie far from the rest, NEIGHBOUR_SPACING times their median distance to the nearest
+    other one (0 when most are repeated: the area's spacing then)."""
+    spacing = float(np.sqrt(area_m2 / len(centres)))
+    if len(centres) > 1:
+        neighbour = float(np.median(tree.query(centres, k=2)[0][:, 1]))
+        if neighbour > 0:
+            spacing = min(spacing, NEIGHBOUR_SPACING * neighbour)
+    return spacing
 
 
 def _largest_square_within(r: float) -> float:
