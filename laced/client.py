@@ -36,6 +36,7 @@ import numpy as np
 import zenoh
 
 from laced import mapfile, transport
+from laced.checks import is_number
 from laced.errors import LacedError
 from laced.keys import DEFAULT_PREFIX, DEFAULT_SITE, Keys, validate_chunk
 from laced.messages import MapSummary, PersonPrediction, PredictionFrame, Status, TrackFrame
@@ -580,7 +581,7 @@ def _check_timeout(timeout_s: float) -> None:
     """A wait's timeout, seconds >= 0: zenoh took None for its own default (and the error after
     it failed to format), and refused a negative or NaN one as a bare 'negative timeout'; the
     waits failed on None adding it to the clock."""
-    if not (isinstance(timeout_s, (int, float, np.integer, np.floating)) and 0 <= timeout_s < math.inf):
+    if not (is_number(timeout_s) and 0 <= timeout_s < math.inf):
         raise ValueError(f"timeout_s must be a finite number of seconds >= 0, got {timeout_s!r}")
 
 

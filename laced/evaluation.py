@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from laced.checks import is_integer
 from laced.geometry import Bounds
 from laced.metrics import ade_fde, displacement, topk_ade_fde
 from laced.predictors.base import History, Prediction, Predictor
@@ -59,11 +60,11 @@ class EvalConfig:
         for name in ("obs_steps", "horizon_steps", "n_samples", "batch_size", "select_samples"):
             value = getattr(self, name)
             if value is not None or name != "select_samples":
-                if not _is_integer(value):
+                if not is_integer(value):
                     raise ValueError(f"{name} must be an integer, got {value!r}")
                 object.__setattr__(self, name, int(value))
         seeds = self.seeds
-        if _is_integer(seeds) or isinstance(seeds, str) or not all(_is_integer(v) for v in np.atleast_1d(seeds)):
+        if is_integer(seeds) or isinstance(seeds, str) or not all(is_integer(v) for v in np.atleast_1d(seeds)):
             raise ValueError(f"seeds must be a sequence of integer seeds such as (0, 1, 2), got {seeds!r}")
         object.__setattr__(self, "seeds", tuple(int(v) for v in seeds))
         if self.select not in SELECT_MODES:
@@ -79,10 +80,6 @@ class EvalConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.seeds:
             raise ValueError("seeds must hold at least one seed, got none")
-
-
-def _is_integer(value: Any) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 @dataclass

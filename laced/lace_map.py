@@ -12,6 +12,7 @@ from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans, kmeans_plusplus
 
 from laced import laminar, mapfile
+from laced.checks import is_number
 from laced.errors import NotFittedError
 from laced.geometry import Bounds
 from laced.histogram import VelocityGrid
@@ -102,7 +103,7 @@ class LaceMap(BaseEstimator):
         # None or a string failed in the checks below with a TypeError naming no parameter.
         for name in ("dt_s", "sigma_direction_deg", "sigma_speed_m_s", "speed_bin_m_s", "half_life_s"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float, np.integer, np.floating)) and not (name == "half_life_s" and value is None):
+            if not is_number(value) and not (name == "half_life_s" and value is None):
                 raise ValueError(f"{name} must be a number, got {value!r}")
         for name in ("n_speed_bins", "n_direction_bins"):
             if not isinstance(getattr(self, name), (int, np.integer)):

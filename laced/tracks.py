@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from laced.checks import is_number
 from laced.errors import DataError
 
 
@@ -124,7 +125,7 @@ def resample(tracks: Tracks, dt_s: float = 1.0, max_gap_s: float = 1.5, min_poin
     """
     # None or "1" failed in the comparison, a TypeError naming neither.
     for name, value in (("dt_s", dt_s), ("max_gap_s", max_gap_s)):
-        if not (isinstance(value, (int, float, np.integer, np.floating)) and value > 0):
+        if not (is_number(value) and value > 0):
             raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
     if len(tracks) == 0:
         return _empty_segments(dt_s, tracks.sources)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from laced.checks import is_integer
 from laced.geometry import Bounds
 from laced.tracks import Segments
 
@@ -49,7 +50,7 @@ def cut_windows(seg: Segments, obs_steps: int, horizon_steps: int, bounds: Bound
     window per segment per iteration.
     """
     # 3.0 steps failed as an IndexError deep in the window gather.
-    integers = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (obs_steps, horizon_steps))
+    integers = is_integer(obs_steps) and is_integer(horizon_steps)
     if not integers or obs_steps < 1 or horizon_steps < 1:
         raise ValueError(f"need integers obs_steps >= 1 and horizon_steps >= 1, got {obs_steps!r}, {horizon_steps!r}")
     if bounds is not None and not isinstance(bounds, Bounds):

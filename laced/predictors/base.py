@@ -9,6 +9,8 @@ from typing import Protocol
 
 import numpy as np
 
+from laced.checks import is_number
+
 # Log-probability of a step taken off the map (no cluster within reach): a CVM step with a fixed
 # penalty, so trajectories never stop and every method covers every window to the full horizon.
 OFF_MAP_LOG_PROB = float(np.log(1e-5))
@@ -35,7 +37,7 @@ class History:
         if self.xy.ndim != 3 or self.xy.shape[1] < 2 or self.xy.shape[2] != 2:
             raise ValueError(f"history xy must be (P, O + 1 >= 2, 2), got {self.xy.shape}")
         # None or "1" failed in the comparison, a TypeError that named no field.
-        if not (isinstance(self.dt_s, (int, float, np.integer, np.floating)) and self.dt_s > 0):
+        if not (is_number(self.dt_s) and self.dt_s > 0):
             raise ValueError(f"dt_s must be a positive number of seconds, got {self.dt_s!r}")
         if self.xy.shape[0] and not np.isfinite(self.xy[:, -2:]).all():
             raise ValueError("history needs finite last two positions for every person")
@@ -108,7 +110,7 @@ def check_numbers(owner: object, *names: str) -> None:
     it) or a string failed in the range checks with a TypeError naming no parameter."""
     for name in names:
         value = getattr(owner, name)
-        if not isinstance(value, (int, float, np.integer, np.floating)) or isinstance(value, bool):
+        if not is_number(value) or isinstance(value, bool):
             raise ValueError(f"{name} must be a number, got {value!r}")
 
 
@@ -117,7 +119,7 @@ def check_shared_params(sigma_obs_steps: float, off_map_log_prob: float = 0.0) -
     velocity 0 (everyone predicted standing), NaN made NaN positions, and a non-finite
     off-map score makes the scores that rank the samples non-finite."""
     for name, value in (("sigma_obs_steps", sigma_obs_steps), ("off_map_log_prob", off_map_log_prob)):
-        if not isinstance(value, (int, float, np.integer, np.floating)):
+        if not is_number(value):
             raise ValueError(f"{name} must be a number, got {value!r}")
     if not 0 < sigma_obs_steps < float("inf"):
         raise ValueError(f"sigma_obs_steps must be positive and finite, got {sigma_obs_steps!r}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from laced.checks import is_number
 from laced.geometry import wrap_angle
 from laced.lace_map import LaceMap
 from laced.observations import SPEED_ESTIMATES, PastVelocities
@@ -115,7 +116,7 @@ class LacePredictor:
         check_shared_params(self.sigma_obs_steps, self.off_map_log_prob)
         for name in ("speed_relax_s", "turn_half_life_s"):
             value = getattr(self, name)
-            if value is not None and not (isinstance(value, (int, float, np.integer, np.floating)) and value > 0):
+            if value is not None and not (is_number(value) and value > 0):
                 raise ValueError(f"{name} must be positive or None, got {value!r}")
 
     def _tables(self):
