@@ -703,9 +703,9 @@ def plot_map(
 ) -> None:
     """Most likely flow direction per cluster / location as coloured arrows."""
     from laced import plots
-    from laced.resources import default_cliff_map, default_map
+    from laced.resources import default_maps
 
-    paths = map_files or [default_map(), default_cliff_map()]
+    paths = map_files or default_maps()
     _wrote(plots.flow_map([(p.name, mapfile.load(p)) for p in paths], output, _bounds(bounds)))
 
 
@@ -797,9 +797,9 @@ def plot_examples(
     from laced.commands import example_predictions, load_maps
     from laced.evaluation import EvalConfig
     from laced.methods import parse_methods, preset as method_preset
-    from laced.resources import default_cliff_map, default_map
+    from laced.resources import default_maps
 
-    maps = load_maps(map_files or [default_map(), default_cliff_map()])
+    maps = load_maps(map_files or default_maps())
     # Not always cvm,cliff,lace: a site with a LaCE map only was told 'cliff' needs a CLiFF map.
     names = parse_methods(methods or ",".join(["cvm"] + [k for k in ("cliff", "lace") if k in maps]))
     cfg = EvalConfig(obs_steps=obs, horizon_steps=horizon, n_samples=samples)

@@ -169,6 +169,12 @@ def config_for(log_: ReplayLog, base: Config | None = None, overrides: dict[str,
     return with_overrides(base, overrides or {})
 
 
+def logged_elapsed_ns(frames: Sequence[LoggedFrame]) -> np.ndarray:
+    """Nanoseconds from the first frame to each, by the log times (the recording host's wall
+    clock): a step back of that clock counts as no time passing."""
+    return forward_elapsed(np.array([f.log_time_ns for f in frames], dtype=np.int64))
+
+
 def run_pipeline(frames: Sequence[LoggedFrame], pipeline: Pipeline, on_events: Callable[[list[MapEvent]], None] | None = None) -> Iterator[FrameOutput]:
     """Every logged frame through the pipeline, in log order, as the daemon's worker does. Like
     the daemon, it forgets the sources silent for ``limits.source_idle_s``, by the times the
@@ -176,9 +182,8 @@ def run_pipeline(frames: Sequence[LoggedFrame], pipeline: Pipeline, on_events: C
     idle_ns, check_ns = int(pipeline.config.limits.source_idle_s * 1e9), int(IDLE_CHECK_S * 1e9)
     last_seen: dict[str, int] = {}
     next_check = -math.inf
-    # The daemon's idleness runs on a monotonic clock; log times are the recording host's wall
-    # clock, so a step back of it counts as no time passing.
-    elapsed = forward_elapsed(np.array([f.log_time_ns for f in frames], dtype=np.int64)).tolist()
+    # The daemon's idleness runs on a monotonic clock: the log times' forward elapsed time.
+    elapsed = logged_elapsed_ns(frames).tolist()
     for f, restarted, now in zip(frames, source_restarts(frames), elapsed):
         if now >= next_check:
             for source in [s for s, seen in last_seen.items() if now - seen > idle_ns]:
@@ -305,7 +310,7 @@ def over_rate_limit(frames: Sequence[LoggedFrame], speed: float, max_frames_per_
     """Per source, how many of its frames sent at the log's pace times ``speed`` a daemon's
     token bucket (`laced.intake`: ``max_frames_per_s`` a second, bursts of one second's worth)
     would reject as rate_limit; only the sources with any."""
-    elapsed = forward_elapsed(np.array([f.log_time_ns for f in frames], dtype=np.int64)) / 1e9 / speed
+    elapsed = logged_elapsed_ns(frames) / 1e9 / speed
     tokens: dict[str, tuple[float, float]] = {}  # source: (tokens, refilled at)
     over: dict[str, int] = {}
     for f, now in zip(frames, elapsed.tolist()):
@@ -321,7 +326,7 @@ def behind_after_restarts(frames: Sequence[LoggedFrame], speed: float, restart_a
     as out_of_order (`laced.intake.Timeline`): where a tracker restarted in the log its stamps go
     back, and a daemon takes it as restarted only once it has stayed behind for
     ``restart_after_s``; only the sources with any."""
-    elapsed = forward_elapsed(np.array([f.log_time_ns for f in frames], dtype=np.int64)) / 1e9 / speed
+    elapsed = logged_elapsed_ns(frames) / 1e9 / speed
     timelines: dict[str, Timeline] = {}
     behind: dict[str, int] = {}
     for f, now in zip(frames, elapsed.tolist()):

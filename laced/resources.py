@@ -29,6 +29,11 @@ def default_cliff_map() -> Path:
     return data_path("default.cliff")
 
 
+def default_maps() -> list[Path]:
+    """The default maps, LaCE and CLiFF, what the commands that take any kind of map use."""
+    return [default_map(), default_cliff_map()]
+
+
 def sample_log() -> Path:
     """Bundled TrackFrame MCAP log: the first hour of the sample's test split at 5 Hz
     (tools/csv_to_mcap.py laced/data/atc-sample_test.csv.gz --rate 5 --duration 3600)."""
