@@ -112,11 +112,16 @@ class NearestCentre:
         """The candidate tables of the cells centred at ``grid`` (M, 2), side ``cell``."""
         centres, radius_m = self.centres, self.radius_m
         k = min(CANDIDATES + 1, len(centres))
-        dist, idx = self._tree.query(grid, k=k)
-        dist, idx = dist.reshape(len(grid), k), idx.reshape(len(grid), k)
         # Every point of a cell is within half a diagonal of its centre, so a centre can only
         # be nearest to one of them if it is within d_1 + a diagonal of the cell centre.
         half_diag = cell * np.sqrt(0.5)
+        # A cell whose nearest centre is farther than the reach plus half a diagonal is out of
+        # reach, so only centres within the reach plus three half diagonals can be candidates of
+        # a cell in reach: the tree skips the rest (inf), which makes a grid mostly out of reach
+        # (a grown map's box) several times faster to fill. The margin covers rounding.
+        bound = (radius_m + 3.0 * half_diag) * (1 + 1e-9) + 1e-9
+        dist, idx = self._tree.query(grid, k=k, distance_upper_bound=bound)
+        dist, idx = dist.reshape(len(grid), k), idx.reshape(len(grid), k)
         possible = dist <= dist[:, :1] + 2.0 * half_diag
         # Impossible candidates repeat the nearest one, so they never win the argmin.
         table = np.where(possible[:, :CANDIDATES], idx[:, :CANDIDATES], idx[:, :1])
