@@ -81,26 +81,31 @@ class TrackBuffers:
         self.max_persons = int(max_persons)
         self.ring = int(ring)
         c, r = self.max_persons, self.ring
-        self._slot: dict[tuple[int, str], int] = {}
-        self._key = [None] * c
+        self._slots: dict[int, dict[str, int]] = {}  # per source: person id -> slot
+        self._key: list[tuple[int, str] | None] = [None] * c
         self._free = list(range(c - 1, -1, -1))
         self._active = np.zeros(c, dtype=bool)
         self._source = np.full(c, -1, dtype=np.int64)
         self._last_t = np.zeros(c)
         self._last_xy = np.zeros((c, 2))
-        self._ring_t = np.zeros((c, r))
+        # Ring times, and after them one +inf that ends every window _history reads (see there).
+        self._ring_t_flat = np.full(c * r + 1, -np.inf)
+        self._ring_t_flat[-1] = np.inf
+        self._ring_t = self._ring_t_flat[:-1].reshape(c, r)
         self._ring_xy = np.zeros((c, r, 2))
         self._ring_n = np.zeros(c, dtype=np.int64)
         self._ring_head = np.zeros(c, dtype=np.int64)
         self._grid_t0 = np.zeros(c)
         self._grid_next = np.zeros(c, dtype=np.int64)
         self._grid_prev = np.zeros((c, 2))
+        self._window = np.arange(-r, 0)  # ring places of the newest entries, relative to the head
+        self._back = self.dt_s * np.arange(self.obs_steps, -1, -1, dtype=float)  # now - this: the query times
         # Per source, no active person of it was last seen before this (a lower bound).
         self._oldest: dict[int, float] = {}
 
     @property
     def n_tracked(self) -> int:
-        return len(self._slot)
+        return sum(map(len, self._slots.values()))
 
     def update(self, source: int, stamp_s: float, ids: list[str], xy: np.ndarray) -> Ingested:
         """Add one frame of ``source`` (an integer id) at ``stamp_s``: ids (N,), xy float64 (N, 2)."""
@@ -111,35 +116,30 @@ class TrackBuffers:
         if twice:
             rejected["duplicate_person"] += twice
             first["duplicate_person"] = next(i for i, pid in enumerate(ids) if pid not in last_of)
-        rows, slots, fresh = [], [], []
-        for pid, i in last_of.items():
-            key = (source, pid)
-            slot = self._slot.get(key)
-            if slot is None:
-                if not self._free:
-                    rejected["persons_limit"] += 1
-                    first.setdefault("persons_limit", i)
-                    continue
-                slot = self._free.pop()
-                self._slot[key] = slot
-                self._key[slot] = key
-                self._active[slot] = True
-                self._source[slot] = source
-                fresh.append(True)
-            else:
-                if stamp_s <= self._last_t[slot]:
-                    rejected["stale_sample"] += 1  # repeated or out-of-order sample: no motion
-                    first.setdefault("stale_sample", i)
-                    continue
-                fresh.append(False)
-            rows.append(i)
-            slots.append(slot)
-        rows_a = np.asarray(rows, dtype=np.int64)
-        s = np.asarray(slots, dtype=np.int64)
-        new_xy = xy[rows_a] if len(rows_a) else np.zeros((0, 2))
-        new = np.asarray(fresh, dtype=bool)
-        gap = ~new & (stamp_s - self._last_t[s] > self.max_gap_s)
-        restart = new | gap
+        mine = self._slots.setdefault(source, {})
+        rows = list(last_of.values())  # frame order
+        slots = list(map(mine.get, last_of))
+        fresh = None
+        if None in slots:
+            rows, slots, fresh = self._take_new(source, mine, ids, rows, slots, rejected, first)
+        s = np.array(slots, dtype=np.int64)
+        last_t = self._last_t[s]
+        go = last_t < stamp_s  # else a repeated or out-of-order sample: no motion
+        if fresh is not None:
+            go |= fresh
+        if not go.all():
+            rejected["stale_sample"] += len(go) - int(go.sum())
+            first["stale_sample"] = rows[int(go.argmin())]
+            keep = go.nonzero()[0]
+            rows, s, last_t = [rows[j] for j in keep.tolist()], s[keep], last_t[keep]
+            fresh = None if fresh is None else fresh[keep]
+        # Everyone listed once and taken (most frames): the frame's own arrays, in its order.
+        new_xy = np.zeros((0, 2)) if not rows else xy if len(rows) == len(xy) else xy[rows]
+        gap = stamp_s - last_t > self.max_gap_s
+        restart = gap
+        if fresh is not None:
+            gap &= ~fresh
+            restart = gap | fresh
         go_on, go_on_xy = s, new_xy  # most frames: everyone continues their piece
         if restart.any():
             go_on, go_on_xy = s[~restart], new_xy[~restart]
@@ -152,7 +152,8 @@ class TrackBuffers:
             self._oldest[source] = min(self._oldest.get(source, math.inf), stamp_s)
         history = self._history(s, stamp_s)
         predictable = np.isfinite(history[:, -2:]).all(axis=(1, 2)) if len(s) else np.zeros(0, dtype=bool)
-        return Ingested([ids[i] for i in rows], history, predictable, obs, rejected, int(gap.sum()), first)
+        taken = ids[:] if len(rows) == len(ids) else [ids[i] for i in rows]
+        return Ingested(taken, history, predictable, obs, rejected, int(gap.sum()), first)
 
     def forget_source(self, source: int) -> int:
         """Forget every person of ``source`` (it went silent); how many there were."""
@@ -160,6 +161,30 @@ class TrackBuffers:
         return self._release(np.flatnonzero(self._active & (self._source == source)))
 
     # ------------------------------------------------------------------ internals
+    def _take_new(
+        self, source: int, mine: dict[str, int], ids: list[str], rows: list[int], slots: list[int | None],
+        rejected: Counter, first: dict[str, int],
+    ) -> tuple[list[int], list[int], np.ndarray]:
+        """Free slots for the persons new to ``source`` (slot None), in frame order while any are
+        left: the rows and slots taken, and which of them are new."""
+        taken_rows, taken, fresh = [], [], []
+        for i, slot in zip(rows, slots):
+            is_new = slot is None
+            if is_new:
+                if not self._free:
+                    rejected["persons_limit"] += 1
+                    first.setdefault("persons_limit", i)
+                    continue
+                slot = self._free.pop()
+                mine[ids[i]] = slot
+                self._key[slot] = (source, ids[i])
+                self._active[slot] = True
+                self._source[slot] = source
+            taken_rows.append(i)
+            taken.append(slot)
+            fresh.append(is_new)
+        return taken_rows, taken, np.array(fresh, dtype=bool)
+
     def _expire(self, source: int, stamp_s: float) -> None:
         """Forget the persons of ``source`` not seen for ``timeout_s``. A scan of every slot
         costs more than the rest of a small frame, so it runs only when the source's oldest
@@ -174,7 +199,8 @@ class TrackBuffers:
 
     def _release(self, old: np.ndarray) -> int:
         for slot in old.tolist():
-            del self._slot[self._key[slot]]
+            source, pid = self._key[slot]
+            del self._slots[source][pid]
             self._key[slot] = None
             self._free.append(slot)
         self._active[old] = False
@@ -185,6 +211,7 @@ class TrackBuffers:
         self._grid_t0[s] = t
         self._grid_next[s] = 1
         self._grid_prev[s] = xy
+        self._ring_t[s] = -np.inf  # the previous piece's samples may lie within the next queries
         self._ring_t[s, 0] = t
         self._ring_xy[s, 0] = xy
         self._ring_n[s] = 1
@@ -236,33 +263,41 @@ class TrackBuffers:
 
     def _history(self, s: np.ndarray, now: float) -> np.ndarray:
         """Positions at now - j dt, j = O..0, by linear interpolation between raw samples."""
-        q = now - self.dt_s * np.arange(self.obs_steps, -1, -1, dtype=float)  # (Q,)
         p, r = len(s), self.ring
         if p == 0:
             return np.zeros((0, self.obs_steps + 1, 2))
-        n = self._ring_n[s]
-        # Only the newest n ring entries hold samples (older ones are dropped below); one
-        # column more than the longest, so that every row ends in an unused (infinite) time.
-        m = np.arange(int(n.max()) + 1)
-        order = (self._ring_head[s][:, None] - n[:, None] + m[None, :]) % r
-        valid = m[None, :] < n[:, None]
-        rows = np.arange(p)[:, None]
-        ts = np.where(valid, self._ring_t[s[:, None], order], np.inf)  # (P, M) ascending
-        # Samples at or before each query time (the first later one's index: rows ascend and
-        # end in inf; argmax stops at it, a sum would read the whole row); 0 means the query is
-        # before the kept track.
+        q = now - self._back  # (Q,)
+        n = self._ring_n[s][:, None]
+        # Each person's newest m ring entries in time order (m the most any person keeps), then
+        # the +inf after the ring, as flat indices; a gather by flat index (take) costs a fraction
+        # of one by (slot, place). The m - n entries before a person's samples are older than
+        # every query time: unused (-inf, see _start_piece) or dropped (below). So the window
+        # ascends and ends in inf, and the first entry after a query time is never before start.
+        m = int(n.max())
+        flat = np.empty((p, m + 1), dtype=np.int64)
+        np.remainder(self._ring_head[s][:, None] + self._window[-m:], r, out=flat[:, :m])
+        flat[:, :m] += (s * r)[:, None]
+        flat[:, m] = len(self._ring_t_flat) - 1
+        ts = self._ring_t_flat.take(flat)  # (P, m + 1)
+        # argmax stops at the first later entry; a sum would read the whole row.
         i = (ts[:, None, :] > q[None, :, None]).argmax(axis=2)  # (P, Q)
-        known = i > 0
-        a = np.maximum(i - 1, 0)
-        b = np.minimum(i, n[:, None] - 1)
-        ta, tb = ts[rows, a], ts[rows, b]
+        start = m - n  # the person's oldest sample
+        known = i > start  # a sample at or before the query time is kept
+        a = np.maximum(i - 1, start)
+        b = np.minimum(i, m - 1)
+        at = np.arange(0, p * (m + 1), m + 1)[:, None]
+        a += at
+        b += at
+        ta, tb = ts.take(a), ts.take(b)
         span = tb - ta
-        frac = np.divide(q[None, :] - ta, span, out=np.zeros_like(span), where=span > 0)
-        xa = self._ring_xy[s[:, None], order[rows, a]]
-        xb = self._ring_xy[s[:, None], order[rows, b]]
+        # span is 0 only where a = b: at the current time (q - ta = 0) and before a track starts.
+        frac = (q - ta) / np.where(span > 0, span, np.inf)
+        ring_xy = self._ring_xy.reshape(-1, 2)
+        xa = ring_xy.take(flat.take(a), axis=0)
+        xb = ring_xy.take(flat.take(b), axis=0)
         out = xa + frac[..., None] * (xb - xa)
         out[~known] = np.nan
         # Query times only move forward, so samples older than the oldest one used now are never
-        # used again: dropping them keeps the search at O dt of samples whatever the ring size.
-        self._ring_n[s] = n - a[:, 0]
+        # used again: dropping them keeps the window at O dt of samples whatever the ring size.
+        self._ring_n[s] = m - (a[:, 0] - at[:, 0])
         return out

@@ -123,7 +123,7 @@ def test_persons_expire_on_the_frame_a_full_scan_would_expire_them():
             if last.get((src, pid), -np.inf) < stamp:
                 last[(src, pid)] = stamp
         buf.update(src, stamp, ids, rng.normal(0, 5, (len(ids), 2)))
-        assert set(buf._slot) == set(last)
+        assert {k for k in buf._key if k is not None} == set(last)
     assert expired > 100
 
 
