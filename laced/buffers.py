@@ -25,6 +25,10 @@ from laced.observations import Observations
 from laced.tracks import GRID_TOLERANCE
 
 
+# What a frame without new grid points learns: one shared instance, as its arrays hold nothing.
+_NO_OBSERVATIONS = Observations.empty()
+
+
 @dataclass(frozen=True)
 class Ingested:
     """The accepted persons of one frame (frame order, duplicates removed).
@@ -228,15 +232,17 @@ class TrackBuffers:
         """Grid points passed between each person's last sample and this one, as observations
         (position reached, velocity over the last grid step), like Observations.from_segments."""
         if len(s) == 0:
-            return Observations.empty()
+            return _NO_OBSERVATIONS
         dt = self.dt_s
         t0 = self._grid_t0[s]
-        k_max = np.floor((t - t0) / dt + GRID_TOLERANCE).astype(np.int64)
+        reached = (t - t0) / dt + GRID_TOLERANCE
         first = self._grid_next[s]
+        # floor(reached) >= first, as first is an integer: most frames pass no grid point.
+        if not (reached >= first).any():
+            return _NO_OBSERVATIONS
+        k_max = np.floor(reached).astype(np.int64)
         n = np.maximum(k_max - first + 1, 0)
         total = int(n.sum())
-        if total == 0:
-            return Observations.empty()
         who = np.repeat(np.arange(len(s)), n)
         start = np.concatenate([[0], np.cumsum(n)[:-1]])
         k = first[who] + np.arange(total) - start[who]

@@ -6,6 +6,7 @@ columns disagree with their positions, so they are never used.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,6 +108,15 @@ def check_observations(X: Observations) -> Observations:
 SPEED_ESTIMATES = ("speeds", "velocity")
 
 
+@functools.lru_cache(maxsize=64)
+def _age_kernel(n_vel: int, sigma_steps: float) -> np.ndarray:
+    """The Gaussian weights of velocities 1 (oldest) .. n_vel (newest) of a history, read only."""
+    age = np.arange(n_vel, 0, -1, dtype=float)
+    w = np.exp(-0.5 * (age / sigma_steps) ** 2)
+    w.flags.writeable = False
+    return w
+
+
 class PastVelocities:
     """The O finite-difference velocities of each person's history (P, O + 1, 2), weighted by a
     zero-mean Gaussian kernel of ``sigma_steps`` over their age (1 for the most recent), as in
@@ -116,13 +126,14 @@ class PastVelocities:
     zero where undefined; total: the weight sums (P,), 1 where all are zero; speed: |v| (P, O).
     """
 
+    # Each numpy call on these small arrays costs microseconds (the daemon runs it once per
+    # frame, after 100 ms idle): the steps below are those of np.diff and of np.where with a
+    # guarded division, written with fewer calls, for the same numbers.
+
     def __init__(self, history: np.ndarray, dt_s: float, sigma_steps: float = 1.5) -> None:
-        v = np.diff(history, axis=1) / dt_s  # (P, O, 2)
-        n_vel = v.shape[1]
-        age = np.arange(n_vel, 0, -1, dtype=float)
-        w = np.exp(-0.5 * (age / sigma_steps) ** 2)
+        v = (history[:, 1:] - history[:, :-1]) / dt_s  # (P, O, 2)
         valid = np.isfinite(v).all(axis=2)
-        w = np.where(valid, w, 0.0)
+        w = np.where(valid, _age_kernel(v.shape[1], sigma_steps), 0.0)
         total = w.sum(axis=1)
         self.dt_s = dt_s
         self.total = np.where(total > 0, total, 1.0)
@@ -139,8 +150,8 @@ class PastVelocities:
             speed = (w * s).sum(axis=1) / self.total
         else:
             speed = np.hypot((w * v[..., 0]).sum(axis=1), (w * v[..., 1]).sum(axis=1)) / self.total
-        with np.errstate(invalid="ignore", divide="ignore"):
-            unit = np.where(s[..., None] > 0, v / s[..., None], 0.0)
+        moving = s[..., None] > 0
+        unit = np.divide(v, s[..., None], out=np.zeros_like(v), where=moving)
         cx = (w * unit[..., 0]).sum(axis=1)
         cy = (w * unit[..., 1]).sum(axis=1)
         return speed, np.arctan2(cy, cx)
@@ -149,11 +160,13 @@ class PastVelocities:
         """Turn rate (rad/s) per person: see `observed_turn_rate`."""
         v, w, s = self.v, self.w, self.speed
         direction = np.arctan2(v[..., 1], v[..., 0])
-        change = wrap_angle(np.diff(direction, axis=1))
-        ok = (s[:, 1:] >= min_speed_m_s) & (s[:, :-1] >= min_speed_m_s) & (w[:, 1:] > 0) & (w[:, :-1] > 0)
-        wt = np.where(ok, w[:, 1:], 0.0)
+        change = direction[:, 1:] - direction[:, :-1]
+        wrap_angle(change, out=change)
+        usable = (s >= min_speed_m_s) & (w > 0)
+        wt = np.where(usable[:, 1:] & usable[:, :-1], w[:, 1:], 0.0)
         total = wt.sum(axis=1)
-        return np.where(total > 0, (wt * change).sum(axis=1) / np.where(total > 0, total, 1.0), 0.0) / self.dt_s
+        mean = np.divide((wt * change).sum(axis=1), total, out=np.zeros(len(total)), where=total > 0)
+        return mean / self.dt_s
 
 
 def observed_motion(

@@ -135,8 +135,12 @@ class Pipeline:
         sid = self.source_id(source)
         if sid is None:
             raise LacedError(f"more than {self.config.limits.max_sources} sources")
-        ids = [p.id for p in frame.persons]
-        xy = np.array([(p.x_m, p.y_m) for p in frame.persons], dtype=float).reshape(-1, 2)
+        persons = frame.persons
+        ids = [p.id for p in persons]
+        # Column by column: a list of floats fills an array faster than a list of pairs does.
+        xy = np.empty((len(persons), 2))
+        xy[:, 0] = [p.x_m for p in persons]
+        xy[:, 1] = [p.y_m for p in persons]
         ing = self.buffers.update(sid, frame.stamp_s, ids, xy)
         keep = np.flatnonzero(ing.predictable)
         self._note_gaps(source, ing.gaps, len(keep))
