@@ -53,7 +53,7 @@ def listed_once(ids: list[str]) -> tuple[dict[str, int], int]:
     """The persons of a frame to take: index of each id listed once (frame order), and how many
     entries were dropped. A person listed twice in one frame: which entry is right is unknown,
     so none is taken (a ghost position would teach the map a jump that never happened)."""
-    once = {pid: i for i, pid in enumerate(ids)}
+    once = dict(zip(ids, range(len(ids))))  # a later entry overwrites the index, not the place
     if len(once) == len(ids):
         return once, 0
     seen = Counter(ids)
@@ -131,8 +131,10 @@ class TrackBuffers:
         go = last_t < stamp_s  # else a repeated or out-of-order sample: no motion
         if fresh is not None:
             go |= fresh
-        if not go.all():
-            rejected["stale_sample"] += len(go) - int(go.sum())
+        # count_nonzero, not .all(): on a small array the reduction machinery costs more.
+        stale = len(go) - np.count_nonzero(go)
+        if stale:
+            rejected["stale_sample"] += stale
             first["stale_sample"] = rows[int(go.argmin())]
             keep = go.nonzero()[0]
             rows, s, last_t = [rows[j] for j in keep.tolist()], s[keep], last_t[keep]
@@ -145,7 +147,7 @@ class TrackBuffers:
             gap &= ~fresh
             restart = gap | fresh
         go_on, go_on_xy = s, new_xy  # most frames: everyone continues their piece
-        if restart.any():
+        if np.count_nonzero(restart):
             go_on, go_on_xy = s[~restart], new_xy[~restart]
             self._start_piece(s[restart], stamp_s, new_xy[restart])
         obs = self._grid(go_on, stamp_s, go_on_xy)
@@ -223,8 +225,9 @@ class TrackBuffers:
 
     def _append(self, s: np.ndarray, t: float, xy: np.ndarray) -> None:
         h = self._ring_head[s]
-        self._ring_t[s, h] = t
-        self._ring_xy[s, h] = xy
+        at = s * self.ring + h  # flat indices: faster to scatter to than (slot, place) pairs
+        self._ring_t_flat[at] = t
+        self._ring_xy.reshape(-1, 2)[at] = xy
         self._ring_head[s] = (h + 1) % self.ring
         self._ring_n[s] = np.minimum(self._ring_n[s] + 1, self.ring)
 
@@ -238,7 +241,7 @@ class TrackBuffers:
         reached = (t - t0) / dt + GRID_TOLERANCE
         first = self._grid_next[s]
         # floor(reached) >= first, as first is an integer: most frames pass no grid point.
-        if not (reached >= first).any():
+        if not np.count_nonzero(reached >= first):
             return _NO_OBSERVATIONS
         k_max = np.floor(reached).astype(np.int64)
         n = np.maximum(k_max - first + 1, 0)
@@ -289,21 +292,24 @@ class TrackBuffers:
         i = (ts[:, None, :] > q[None, :, None]).argmax(axis=2)  # (P, Q)
         start = m - n  # the person's oldest sample
         known = i > start  # a sample at or before the query time is kept
-        a = np.maximum(i - 1, start)
-        b = np.minimum(i, m - 1)
-        at = np.arange(0, p * (m + 1), m + 1)[:, None]
-        a += at
-        b += at
-        ta, tb = ts.take(a), ts.take(b)
-        span = tb - ta
-        # span is 0 only where a = b: at the current time (q - ta = 0) and before a track starts.
-        frac = (q - ta) / np.where(span > 0, span, np.inf)
-        ring_xy = self._ring_xy.reshape(-1, 2)
-        xa = ring_xy.take(flat.take(a), axis=0)
-        xb = ring_xy.take(flat.take(b), axis=0)
-        out = xa + frac[..., None] * (xb - xa)
-        out[~known] = np.nan
+        # The entries around each query time: the last at or before it and the next one (the
+        # same one at the current time and where the track starts later), both in one array so
+        # that each gather below is one call.
+        ab = np.empty((p, 2, len(q)), dtype=np.int64)
+        np.maximum(i - 1, start, out=ab[:, 0])
+        np.minimum(i, m - 1, out=ab[:, 1])
         # Query times only move forward, so samples older than the oldest one used now are never
         # used again: dropping them keeps the window at O dt of samples whatever the ring size.
-        self._ring_n[s] = m - (a[:, 0] - at[:, 0])
+        self._ring_n[s] = m - ab[:, 0, 0]
+        ab += np.arange(0, p * (m + 1), m + 1)[:, None, None]
+        t_ab = ts.take(ab)
+        ta = t_ab[:, 0]
+        span = t_ab[:, 1] - ta
+        # span is 0 only where both are one entry: at the current time (q - ta = 0) and before a
+        # track starts (replaced by NaN below).
+        frac = (q - ta) / np.where(span > 0, span, np.inf)
+        xy_ab = self._ring_xy.reshape(-1, 2).take(flat.take(ab), axis=0)  # (P, 2, Q, 2)
+        xa = xy_ab[:, 0]
+        out = xa + frac[..., None] * (xy_ab[:, 1] - xa)
+        out[~known] = np.nan
         return out
