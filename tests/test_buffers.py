@@ -176,3 +176,43 @@ def test_history_at_a_grid_time_is_laced_eval_s_window(rate_hz):
     assert on_grid.sum() >= 2
     for i in np.flatnonzero(on_grid):
         np.testing.assert_allclose(history[at[i]], windows.history[i], atol=1e-5)
+
+
+@pytest.mark.parametrize("ring", [4, 64])
+def test_history_after_restarts_and_slots_reused_across_sources(ring):
+    # The history search reads a window of each person's ring and relies on what lies before
+    # their samples there: nothing of an earlier piece of theirs (a gap shorter than O dt) nor
+    # of a slot's earlier occupant (another source, whose clock is 1000 s ahead). Persons come,
+    # go, pause and are refused at the persons limit; trackers run at 1 to 30 Hz. Every
+    # history is the current piece's interpolation (its newest ``ring`` samples), NaN before it.
+    rng = np.random.default_rng(11)
+    dt, steps, max_gap = 1.0, 3, 1.5
+    buf = TrackBuffers(dt, steps, max_gap, 3.0, 12, ring=ring)
+    clock = {0: 1000.0, 1: 2000.0}
+    rate = {0: 30.0, 1: 1.0}
+    seen: dict[tuple[int, str], list[tuple[float, float, float]]] = {}
+    checked = nan_rows = refused = 0
+    for k in range(3000):
+        src = int(rng.integers(2))
+        if k % 500 == 0:
+            rate[src] = float(rng.choice([1.0, 2.5, 10.0, 30.0]))
+        clock[src] += rng.uniform(0.7, 1.3) / rate[src] + (rng.uniform(1.6, 2.9) if rng.random() < 0.02 else 0.0)
+        ids = sorted({str(i) for i in rng.integers(0, 16, int(rng.integers(0, 10)))})
+        xy = rng.normal(0, 5, (len(ids), 2))
+        ing = buf.update(src, clock[src], ids, xy)
+        refused += ing.rejected["persons_limit"]
+        taken = {pid: p for pid, p in zip(ids, xy)}
+        for pid, hist in zip(ing.ids, ing.history):
+            samples = seen.setdefault((src, pid), [])
+            if samples and clock[src] - samples[-1][0] > max_gap:
+                samples.clear()  # a new piece
+            samples.append((clock[src], *taken[pid]))
+            piece = np.array(samples[-ring:])
+            q = clock[src] - dt * np.arange(steps, -1, -1)
+            inside = q >= piece[0, 0]
+            want = np.column_stack([np.interp(q, piece[:, 0], piece[:, 1]), np.interp(q, piece[:, 0], piece[:, 2])])
+            np.testing.assert_allclose(hist[inside], want[inside], rtol=0, atol=1e-9)
+            assert np.isnan(hist[~inside]).all()
+            checked += 1
+            nan_rows += int((~inside).sum())
+    assert checked > 5000 and nan_rows > 1000 and refused > 100
