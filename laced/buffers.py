@@ -112,7 +112,7 @@ class TrackBuffers:
         return sum(map(len, self._slots.values()))
 
     def update(self, source: int, stamp_s: float, ids: list[str], xy: np.ndarray) -> Ingested:
-        """Add one frame of ``source`` (an integer id) at ``stamp_s``: ids (N,), xy float64 (N, 2)."""
+        """Add one frame of ``source`` (an integer id) at ``stamp_s``: ids (N,), xy float64 (N, 2), finite."""
         rejected: Counter = Counter()
         first: dict[str, int] = {}
         self._expire(source, stamp_s)
@@ -156,8 +156,8 @@ class TrackBuffers:
         self._last_xy[s] = new_xy
         if len(s):
             self._oldest[source] = min(self._oldest.get(source, math.inf), stamp_s)
-        history = self._history(s, stamp_s)
-        predictable = np.isfinite(history[:, -2:]).all(axis=(1, 2)) if len(s) else np.zeros(0, dtype=bool)
+        history, known = self._history(s, stamp_s)
+        predictable = known[:, -2]  # the current row is always known
         taken = ids[:] if len(rows) == len(ids) else [ids[i] for i in rows]
         return Ingested(taken, history, predictable, obs, rejected, int(gap.sum()), first)
 
@@ -270,11 +270,12 @@ class TrackBuffers:
             t=tk, xy=pts, speed=np.hypot(d[:, 0], d[:, 1]) / dt, direction=np.arctan2(d[:, 1], d[:, 0]) % TWO_PI
         )
 
-    def _history(self, s: np.ndarray, now: float) -> np.ndarray:
-        """Positions at now - j dt, j = O..0, by linear interpolation between raw samples."""
+    def _history(self, s: np.ndarray, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """Positions at now - j dt, j = O..0, by linear interpolation between raw samples
+        (P, O + 1, 2), NaN where unknown, and which are known (P, O + 1)."""
         p, r = len(s), self.ring
         if p == 0:
-            return np.zeros((0, self.obs_steps + 1, 2))
+            return np.zeros((0, self.obs_steps + 1, 2)), np.zeros((0, self.obs_steps + 1), dtype=bool)
         q = now - self._back  # (Q,)
         n = self._ring_n[s][:, None]
         # Each person's newest m ring entries in time order (m the most any person keeps), then
@@ -312,4 +313,4 @@ class TrackBuffers:
         xa = xy_ab[:, 0]
         out = xa + frac[..., None] * (xy_ab[:, 1] - xa)
         out[~known] = np.nan
-        return out
+        return out, known

@@ -142,14 +142,18 @@ class Pipeline:
         xy[:, 0] = [p.x_m for p in persons]
         xy[:, 1] = [p.y_m for p in persons]
         ing = self.buffers.update(sid, frame.stamp_s, ids, xy)
-        keep = np.flatnonzero(ing.predictable)
-        self._note_gaps(source, ing.gaps, len(keep))
+        n_predicted = int(np.count_nonzero(ing.predictable))
+        if n_predicted == len(ing.ids):  # everyone (most frames): the buffers' own list and array
+            predicted, history = ing.ids, ing.history
+        else:
+            keep = np.flatnonzero(ing.predictable)
+            predicted, history = [ing.ids[i] for i in keep.tolist()], ing.history[keep]
+        self._note_gaps(source, ing.gaps, n_predicted)
         out = FrameOutput(
-            source=source, index=index, stamp_s=frame.stamp_s, ids=[ing.ids[i] for i in keep],
-            history=ing.history[keep], prediction=None, outgoing=None, observations=ing.observations,
-            rejected=ing.rejected, first_rejected=ing.first_rejected,
+            source=source, index=index, stamp_s=frame.stamp_s, ids=predicted, history=history, prediction=None,
+            outgoing=None, observations=ing.observations, rejected=ing.rejected, first_rejected=ing.first_rejected,
         )
-        if len(keep) == 0:
+        if n_predicted == 0:
             return out
         rng = np.random.default_rng((self.config.predict.seed, index))
         pred = self.predictor.predict(History(out.history, self.dt_s), self.horizon_steps, self.drawn_samples, rng)

@@ -117,3 +117,26 @@ def test_a_tracker_too_slow_for_max_gap_is_told_why_nobody_is_predicted(caplog):
     assert "slower than 0.667 Hz needs a longer predict.max_gap_s" in said[0]
     n, said = predicted(1.0)
     assert n > 10 and said == []
+
+
+def test_predicted_persons_are_the_buffers_predictable_ones_whether_or_not_all_are():
+    # A frame where everyone is predictable hands the buffers' arrays on as they are; one where
+    # someone has just entered picks the predictable rows. Both are what the buffers say.
+    from laced.buffers import TrackBuffers
+
+    frames = walker_frames(n_persons=8, duration_s=20.0)
+    pipe = Pipeline({"lace": mapfile.load(default_map())}, load_config(None, {}), learn=False)
+    b = pipe.buffers
+    twin = TrackBuffers(b.dt_s, b.obs_steps, b.max_gap_s, b.timeout_s, b.max_persons, b.ring)
+    kinds = set()
+    for i, frame in enumerate(frames):
+        out = pipe.process("t", frame, i)
+        xy = np.array([(p.x_m, p.y_m) for p in frame.persons]).reshape(-1, 2)
+        ing = twin.update(0, frame.stamp_s, [p.id for p in frame.persons], xy)
+        assert out.ids == [pid for pid, ok in zip(ing.ids, ing.predictable) if ok]
+        np.testing.assert_array_equal(out.history, ing.history[ing.predictable])
+        assert (out.prediction is None) == (not out.ids)
+        if out.prediction is not None:
+            assert len(out.prediction.positions) == len(out.ids)
+        kinds.add((bool(ing.predictable.any()), bool(ing.predictable.all())))
+    assert {(True, True), (True, False)} <= kinds
