@@ -164,7 +164,9 @@ class TrackBuffers:
     def forget_source(self, source: int) -> int:
         """Forget every person of ``source`` (it went silent); how many there were."""
         self._oldest.pop(source, None)
-        return self._release(np.flatnonzero(self._active & (self._source == source)))
+        n = self._release(np.flatnonzero(self._active & (self._source == source)))
+        self._slots.pop(source, None)  # sources come and go under new ids: keep no empty dict
+        return n
 
     # ------------------------------------------------------------------ internals
     def _take_new(
