@@ -388,11 +388,16 @@ def test_publish_hands_each_frame_over_before_an_answer_to_it_can_come(tmp_path)
     keys, handed, early = Keys(), set(), []
     session = open_session(client_settings(listen=f"tcp/127.0.0.1:{free_port()}"))  # a peer, alone
     try:
-        # A subscriber of the same session: Zenoh delivers to it within put(), before it returns.
+        # A subscriber of the same session, which Zenoh delivers to within a millisecond or so of
+        # put(). on_frame takes 20 ms before it notes the frame: called after put(), it would note
+        # it after the subscriber saw it (early True); called before, the frame is noted first.
         sub = session.declare_subscriber(keys.tracks_all, lambda sample: early.append(
             msgspec.json.decode(sample.payload.to_bytes(), type=TrackFrame).stamp_s not in handed))
         assert publish(ReplayLog.read([path]), session, keys, speed=1000.0,
-                       on_frame=lambda f, t_put: handed.add(f.frame.stamp_s)) == 20
+                       on_frame=lambda f, t_put: (time.sleep(0.02), handed.add(f.frame.stamp_s))) == 20
+        deadline = time.monotonic() + 5.0  # the last samples may still be on their way
+        while len(early) < 20 and time.monotonic() < deadline:
+            time.sleep(0.01)
         sub.undeclare()
     finally:
         session.close()
