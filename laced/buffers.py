@@ -141,11 +141,10 @@ class TrackBuffers:
             fresh = None if fresh is None else fresh[keep]
         # Everyone listed once and taken (most frames): the frame's own arrays, in its order.
         new_xy = np.zeros((0, 2)) if not rows else xy if len(rows) == len(xy) else xy[rows]
-        gap = stamp_s - last_t > self.max_gap_s
-        restart = gap
+        gap = stamp_s - last_t > self.max_gap_s  # a person seen before whose piece ends here
         if fresh is not None:
             gap &= ~fresh
-            restart = gap | fresh
+        restart = gap if fresh is None else gap | fresh
         go_on, go_on_xy = s, new_xy  # most frames: everyone continues their piece
         if np.count_nonzero(restart):
             go_on, go_on_xy = s[~restart], new_xy[~restart]
