@@ -85,6 +85,7 @@ class Pipeline:
         self.sources: dict[str, int] = {}
         self._next_source_id = 0
         self._writer = PointWriter()
+        self._ahead: tuple[int, np.random.Generator] | None = None  # see prepare
         self.refiner: OnlineRefiner | None = None
         self._age_checked = False
         self._gap_frames: dict[str, int] = {}  # per source: frames running in which every track started over
@@ -155,11 +156,24 @@ class Pipeline:
         )
         if n_predicted == 0:
             return out
-        rng = np.random.default_rng((self.config.predict.seed, index))
-        pred = self.predictor.predict(History(out.history, self.dt_s), self.horizon_steps, self.drawn_samples, rng)
+        pred = self.predictor.predict(History(out.history, self.dt_s), self.horizon_steps, self.drawn_samples,
+                                      self._generator(index))
         out.prediction = pred
         out.outgoing = self._outgoing(source, frame, out.ids, out.history[:, -1], pred)
         return out
+
+    def prepare(self, index: int) -> None:
+        """Make frame ``index``'s generator ahead, between frames. Made on the frame's own clock
+        it cost about 0.2 ms of a 50-person frame: the seeding code runs once a frame, so it
+        always meets cold caches (measured after the 100 ms between frames at 10 Hz)."""
+        self._ahead = (index, np.random.default_rng((self.config.predict.seed, index)))
+
+    def _generator(self, index: int) -> np.random.Generator:
+        """``default_rng((seed, index))``: the one `prepare` made when it is frame ``index``'s."""
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and ahead[0] == index:
+            return ahead[1]
+        return np.random.default_rng((self.config.predict.seed, index))
 
     def _note_gaps(self, source: str, gaps: int, predictable: int) -> None:
         """A tracker slower than 1 / predict.max_gap_s starts every track over at every frame:

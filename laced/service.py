@@ -488,6 +488,7 @@ class Service:
         self._record_frame(item.key, source, frame, out)
         events = self.pipeline.learn(out.observations)
         self._record_events(events)
+        self.pipeline.prepare(index + 1)
 
     def _forget_idle_sources(self) -> None:
         now = time.perf_counter()
