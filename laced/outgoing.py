@@ -2,9 +2,10 @@
 PredictionFrame Struct (for code that reads it) or written straight to JSON or msgpack.
 
 The direct paths format the coordinates with numpy (`laced.pointjson`) instead of building
-tens of thousands of small lists for the encoder, and give the same bytes as encoding the
-Struct (a test checks it), so the daemon, the recorder and `laced replay` agree byte for byte
-whichever path produced a message.
+tens of thousands of small lists for the encoder. They decode to exactly the Struct's values
+(tests check it; the msgpack bytes are even msgspec's own, the JSON pads its numbers to one
+width), and the daemon, the recorder and `laced replay` all publish through them, so they
+agree byte for byte.
 """
 
 from __future__ import annotations
@@ -49,22 +50,22 @@ class Outgoing:
 
     @cached_property
     def json(self) -> bytes:
-        """``msgspec.json.encode(self.frame)``, without building the lists."""
+        """The frame in JSON, without building the lists: decoded, it is ``self.frame``."""
         writer = self.writer or PointWriter()
         return self._encode(_json, lambda xy: writer.lists(xy, self.decimals))
 
     @cached_property
     def msgpack(self) -> bytes:
         """``msgspec.msgpack.encode(self.frame)``, without building the lists."""
-        return self._encode(_msgpack, lambda xy: msgpack_point_lists(xy, self.decimals))
+        return self._encode(_msgpack, lambda xy: msgpack_point_lists(xy, self.decimals) if formattable(xy) else None)
 
-    def _encode(self, encoder, point_rows: Callable[[np.ndarray], list[msgspec.Raw]]) -> bytes:
-        """The frame encoded with its paths as pre-encoded rows (all paths, then the outputs)."""
+    def _encode(self, encoder, point_rows: Callable[[np.ndarray], list[msgspec.Raw] | None]) -> bytes:
+        """The frame encoded with its paths as pre-encoded rows (all paths, then the outputs),
+        or as the Struct where ``point_rows`` cannot write them (None)."""
         p, k, t = self.points.shape[:3]
-        xy = np.concatenate([self.points.reshape(p * k, t, 2), self.output])
-        if not formattable(xy):
+        rows = point_rows(np.concatenate([self.points.reshape(p * k, t, 2), self.output]))
+        if rows is None:
             return encoder.encode(self.frame)
-        rows = point_rows(xy)
         return encoder.encode(self._build([rows[i * k : (i + 1) * k] for i in range(p)], rows[p * k :]))
 
     def _build(self, points: list, output: list) -> PredictionFrame:

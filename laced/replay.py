@@ -28,12 +28,13 @@ from laced.errors import DataError
 from laced.evaluation import EvalConfig, EvalResult, evaluate, method_result, score_prediction
 from laced.intake import IDLE_CHECK_S, Timeline, take_token
 from laced.methods import make_predictors
+from laced.outgoing import Outgoing
 from laced.keys import Keys
 from laced.mcaplog import (
     METADATA_NAME, LogContents, LoggedFrame, frames_to_tracks, map_attachment, read_track_frames, recorded_settings,
     source_restarts, source_runs,
 )
-from laced.messages import MapEvent, PredictionFrame
+from laced.messages import MapEvent
 from laced.pipeline import FrameOutput, Pipeline
 from laced.tracks import Tracks
 from laced.windows import Windows
@@ -210,7 +211,8 @@ def run_pipeline(frames: Sequence[LoggedFrame], pipeline: Pipeline, on_events: C
 class ReplayResult:
     result: EvalResult
     frames: int
-    predictions: list[PredictionFrame] = field(default_factory=list)
+    # With keep_predictions: each prediction message as published (.json, .msgpack, .frame).
+    predictions: list[Outgoing] = field(default_factory=list)
     events: list[MapEvent] = field(default_factory=list)
     map_version_start: int = 0
     map_version_end: int = 0
@@ -256,7 +258,7 @@ def replay(
             continue
         predicted += 1
         if keep_predictions:
-            out.predictions.append(o.message)
+            out.predictions.append(o.outgoing)
         who = np.array([number[(o.source, pid, runs[n])] for pid in o.ids], dtype=np.int64)
         now = np.full(len(who), o.stamp_s)
         future, ok = truth.future(who, now, dt, steps)

@@ -168,9 +168,9 @@ def test_replay_reproduces_the_published_predictions(served):
     out = replay(log_, log_.start_maps(), cfg, learn=False, keep_predictions=True)
     by_source = defaultdict(list)
     for p in out.predictions:
-        by_source[p.source].append(p)
-    assert [data for _, data in served["got"]["cam1"]] == [msgspec.json.encode(p) for p in by_source["cam1"]]
-    assert [data for _, data in served["got"]["cam2"]] == [msgspec.msgpack.encode(p) for p in by_source["cam2"]]
+        by_source[p.frame.source].append(p)
+    assert [data for _, data in served["got"]["cam1"]] == [p.json for p in by_source["cam1"]]
+    assert [data for _, data in served["got"]["cam2"]] == [p.msgpack for p in by_source["cam2"]]
     assert out.to_json()["windows"] > 100
     r = runner.invoke(app, ["replay", str(rec), "--json", str(d.tmp / "replay.json")])
     assert r.exit_code == 0, r.output
@@ -198,7 +198,7 @@ def test_learning_daemon_killed_hard_loses_at_most_about_a_second(tmp_path):
         # online refinement depends on the data only: replaying with learning on gives the same
         # predictions, map versions included
         out = replay(log_, log_.start_maps(), config_for(log_), learn=True, keep_predictions=True)
-        assert [data for _, data in got["cam"]] == [msgspec.json.encode(p) for p in out.predictions]
+        assert [data for _, data in got["cam"]] == [p.json for p in out.predictions]
         assert out.map_version_end == status.map_version
     finally:
         d.close()
@@ -240,7 +240,7 @@ def test_a_recording_replays_on_its_own_whatever_maps_the_daemon_served(tmp_path
         maps = log_.start_maps()
         assert sorted(maps) == ["cliff", "lace"]
         out = replay(log_, maps, config_for(log_), learn=False, keep_predictions=True)
-        assert [data for _, data in got["cam"]] == [msgspec.json.encode(p) for p in out.predictions]
+        assert [data for _, data in got["cam"]] == [p.json for p in out.predictions]
         r = runner.invoke(app, ["replay", *map(str, d.recordings())])
         assert r.exit_code == 0 and "CLiFF-LHMP" in r.output, r.output
         # a scene every 4 s: each person drawn until the next (a fixed 1 s left it blank 3 s in 4)
@@ -286,7 +286,7 @@ def test_every_recorded_file_replays_on_its_own_with_the_maps_it_began_with(tmp_
         if not late:
             continue
         out = replay(log_, maps, config_for(log_), learn=False, keep_predictions=True)
-        mine = {p.stamp_s: msgspec.json.encode(p) for p in out.predictions}
+        mine = {p.frame.stamp_s: p.json for p in out.predictions}
         assert [mine[msgspec.json.decode(data)["stamp_s"]] for data in late] == late
         compared += 1
     assert compared >= 1 and compared >= len(files) - 2, (compared, len(files))

@@ -268,7 +268,7 @@ def test_a_tracker_that_goes_back_in_time_is_taken_as_restarted_after_restart_af
         assert d.terminate(signal.SIGTERM)[0] == 0
         log_ = ReplayLog.read(d.recordings())
         out = replay(log_, log_.start_maps(), config_for(log_), learn=False, keep_predictions=True)
-        assert [msgspec.json.encode(p) for p in out.predictions] == preds.raw
+        assert [p.json for p in out.predictions] == preds.raw
         # The scene channel draws the second pass too: it waited for the data time of the first
         # pass's next scene, which the second pass's stamps never reached.
         from laced.mcaplog import read_log, source_restarts

@@ -155,8 +155,8 @@ def test_good_frames_are_predicted_as_if_the_bad_ones_were_never_sent(hostile_ru
     published = []
     for i, frame in enumerate(hostile_run["good"]):
         out = pipeline.process("cam", frame, i)
-        if out.message is not None:
-            published.append(msgspec.json.encode(out.message))
+        if out.outgoing is not None:
+            published.append(out.outgoing.json)
         pipeline.learn(out.observations)
     assert hostile_run["received"] == published and len(published) > 100
     # ...and the map learned exactly what the good frames hold: nothing else reached it

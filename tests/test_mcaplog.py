@@ -228,7 +228,7 @@ def _published(frames, config) -> list[bytes]:
 
     maps = {"lace": mapfile.load(default_map())}
     out = replay(ReplayLog([], frames, LogContents({}, {})), maps, config, learn=False, keep_predictions=True)
-    return [msgspec.json.encode(p) for p in out.predictions]
+    return [p.json for p in out.predictions]
 
 
 def test_replay_forgets_silent_sources_as_the_daemon_does():

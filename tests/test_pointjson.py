@@ -1,4 +1,7 @@
-"""The numpy JSON writer of prediction paths gives exactly msgspec's bytes."""
+"""The numpy JSON writer of prediction paths: JSON that reads back as exactly the rounded
+doubles (signed zeros too), every number at one width."""
+
+import json
 
 import msgspec
 import numpy as np
@@ -12,39 +15,61 @@ point_lists = PointWriter().lists  # one writer throughout: its buffer is reused
 enc = msgspec.json.Encoder()
 
 
-def reference(xy, decimals):
-    return enc.encode(np.round(xy, decimals).tolist())
+def check_written(xy, decimals):
+    """The rows read back (by the standard library's strict parser and by msgspec, each row and
+    the list of them) as np.round's doubles bit for bit, and all have one length."""
+    rows = point_lists(xy, decimals)
+    want = np.round(xy, decimals).view(np.int64)
+    for read in (lambda r: json.loads(bytes(r)), msgspec.json.decode):
+        got = np.array([read(r) for r in rows]).reshape(xy.shape)
+        assert np.array_equal(got.view(np.int64), want)
+    whole = msgspec.json.decode(enc.encode(rows))
+    assert np.array_equal(np.array(whole).reshape(xy.shape).view(np.int64), want)
+    assert len({len(r) for r in rows}) == 1
+    return rows
 
 
 @pytest.mark.parametrize("decimals", [1, 2, 3, 4])
 @pytest.mark.parametrize("scale", [1e-4, 0.3, 40.0, 3e3, 2e5, 1e7])
-def test_random_paths_match_msgspec(decimals, scale):
-    xy = np.random.default_rng(int(scale * 10) + decimals).normal(0.0, scale, (23, 11, 2))
+def test_random_paths_read_back_exactly(decimals, scale):
+    rng = np.random.default_rng(int(scale * 10) + decimals)
+    xy = rng.normal(0.0, scale, (23, 11, 2))
     assert formattable(xy)
-    assert enc.encode(point_lists(xy, decimals)) == reference(xy, decimals)
+    check_written(xy, decimals)
+    check_written(np.abs(xy), decimals)  # no sign column then
+    check_written(-np.abs(xy), decimals)
 
 
-def test_rows_longer_than_65535_characters_match_msgspec():
-    # the per-row character counts switch to a wider type
-    xy = np.random.default_rng(9).normal(0.0, 40.0, (3, 4000, 2))
-    assert len(enc.encode(point_lists(xy[:1], 4))) > 2**16
-    assert enc.encode(point_lists(xy, 4)) == reference(xy, 4)
+def test_numbers_are_as_wide_as_the_widest_needs():
+    # sign and digits right-aligned in groups of four columns, four fraction columns
+    assert bytes(point_lists(np.array([[[1.5, -2.25], [-0.0, 12.3456]]]), 4)[0]) == b"[[   1.5000,  -2.2500],[  -0.0000,  12.3456]]"
+    assert bytes(point_lists(np.array([[[999.5, -7.0]]]), 2)[0]) == b"[[ 999.50  ,  -7.00  ]]"
+    # a fifth column (the sign of -1000) takes a second group, for every number of the call
+    assert bytes(point_lists(np.array([[[-999.99996, 3.0]]]), 4)[0]) == b"[[   -1000.0000,       3.0000]]"
+    assert bytes(point_lists(np.array([[[9999.4, 3.0]]]), 1)[0]) == b"[[9999.4   ,   3.0   ]]"
 
 
-def test_edge_values_match_msgspec():
+def test_edge_values_read_back_exactly():
     v = [0.0, -0.0, 4e-5, -4e-5, 5e-5, -5e-5, 1e-4, -1e-4, 0.5, 9999.99995, 10000.0, -10000.00004,
-         12345678.12345, -99999999.99994, 1.0, 100.0, 0.00995, 123.4]
+         12345678.12345, -99999999.99994, 1.0, 100.0, 0.00995, 123.4, -999.4, 999.99996, -99.99996]
     xy = np.array(v + v[::-1]).reshape(1, -1, 2)
     for d in (1, 2, 3, 4):
-        assert enc.encode(point_lists(xy, d)) == reference(xy, d)
+        check_written(xy, d)
+        for value in v:  # each alone: its own width
+            check_written(np.array([[[value, 0.0], [0.0, value]]]), d)
     assert enc.encode(point_lists(np.zeros((3, 0, 2)), 4)) == b"[[],[],[]]"
     assert point_lists(np.zeros((0, 5, 2)), 4) == []
 
 
-def test_formattable_refuses_what_it_cannot_write():
-    assert not formattable(np.array([[[np.nan, 0.0]]]))
-    assert not formattable(np.array([[[np.inf, 0.0]]]))
+def test_what_cannot_be_written_is_refused():
+    for bad in (np.nan, np.inf, -np.inf, 2 * MAX_ABS, -2 * MAX_ABS):
+        xy = np.array([[[bad, 0.0]]])
+        assert not formattable(xy)
+        assert point_lists(xy, 4) is None
     assert not formattable(np.array([[[MAX_ABS, 0.0]]]))
+    xy = np.zeros((2 * 1024 + 5, 2, 2))
+    xy[-1, 0, 0] = np.nan  # in a later block than the first
+    assert point_lists(xy, 4) is None
     with pytest.raises(ValueError, match="decimals"):
         point_lists(np.zeros((1, 1, 2)), 5)
 
@@ -61,12 +86,13 @@ def outgoing(points, output):
     )
 
 
-def test_outgoing_json_is_the_struct_encoded():
+def test_outgoing_json_decodes_to_the_struct():
     rng = np.random.default_rng(3)
     o = outgoing(rng.uniform(-50, 50, (7, 5, 20, 2)), rng.uniform(-50, 50, (7, 20, 2)))
-    assert o.json == enc.encode(o.frame)
+    decoded = msgspec.json.decode(o.json, type=type(o.frame))  # and so it is schema-valid
+    assert decoded == msgspec.json.decode(enc.encode(o.frame), type=type(o.frame))
+    assert json.loads(o.json) == msgspec.to_builtins(o.frame)
     assert o.msgpack == msgspec.msgpack.encode(o.frame)
-    assert enc.encode(msgspec.json.decode(o.json, type=type(o.frame))) == o.json  # and it is schema-valid
     # beyond what the writer handles, the Struct is encoded as it is
     far = outgoing(np.full((1, 1, 3, 2), 2 * MAX_ABS), np.zeros((1, 3, 2)))
     assert far.json == enc.encode(far.frame)
@@ -76,7 +102,9 @@ def test_outgoing_json_is_the_struct_encoded():
 def test_more_rows_than_a_block():
     xy = np.random.default_rng(9).uniform(-80, 80, (2 * 1024 + 37, 3, 2))
     xy[1500] = 12345.5  # a wider block than the others
-    assert enc.encode(point_lists(xy, 4)) == reference(xy, 4)
+    rows = point_lists(xy, 4)
+    assert np.array_equal(np.array(msgspec.json.decode(enc.encode(rows))), np.round(xy, 4))
+    assert len(rows[1500]) > len(rows[0]) == len(rows[-1])
 
 
 @pytest.mark.parametrize("steps", [0, 1, 15, 16, 20])
