@@ -140,3 +140,22 @@ def test_predicted_persons_are_the_buffers_predictable_ones_whether_or_not_all_a
             assert len(out.prediction.positions) == len(out.ids)
         kinds.add((bool(ing.predictable.any()), bool(ing.predictable.all())))
     assert {(True, True), (True, False)} <= kinds
+
+
+def test_a_generator_made_ahead_gives_the_frame_its_own_draws():
+    # The worker makes frame n + 1's generator between frames; a prepared one for another
+    # frame (a frame that was rejected meanwhile) must not be used.
+    frames = walker_frames(n_persons=5, duration_s=8.0)
+    _, plain = run(load_config(None, {}), frames)
+    pipe = Pipeline({"lace": mapfile.load(default_map())}, load_config(None, {}), learn=False)
+    ahead = []
+    for i, f in enumerate(frames):
+        ahead.append(pipe.process("t", f, i))
+        pipe.prepare(i + 1 if i % 3 else i + 2)  # every third, the wrong frame's
+    got = [o.prediction.positions for o in ahead if o.prediction is not None]
+    want = [o.prediction.positions for o in plain if o.prediction is not None]
+    assert len(got) == len(want) > 5 and all(np.array_equal(a, b) for a, b in zip(got, want))
+    # and a generator is used once: the same frame number again draws afresh, as before
+    pipe.prepare(7)
+    first = pipe._generator(7).random()
+    assert pipe._generator(7).random() == first
