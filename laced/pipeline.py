@@ -23,7 +23,7 @@ from laced.messages import MapEvent, PredictionFrame, TrackFrame
 from laced.methods import make_predictors, preset
 from laced.observations import Observations
 from laced.outgoing import Outgoing
-from laced.pointjson import PointWriter
+from laced.fixedjson import FrameWriter
 from laced.predictors.base import History, Prediction
 from laced.refine import OnlineRefiner, RefineSettings
 from laced.selection import select
@@ -37,6 +37,8 @@ GAP_FRAMES_WARNED = 5
 
 # Published coordinates are rounded to 0.1 mm: far below tracking noise, and it halves the JSON.
 POINT_DECIMALS = 4
+# Published scores (log_prob, probability, laminar_dominance) are rounded to 1e-6.
+SCORE_DECIMALS = 6
 
 
 @dataclass
@@ -84,7 +86,7 @@ class Pipeline:
         self.buffers = TrackBuffers(self.dt_s, p.obs_steps, p.max_gap_s, lim.track_timeout_s, lim.max_persons, ring)
         self.sources: dict[str, int] = {}
         self._next_source_id = 0
-        self._writer = PointWriter()
+        self._writer = FrameWriter(POINT_DECIMALS, SCORE_DECIMALS)
         self._ahead: tuple[int, np.random.Generator] | None = None  # see prepare
         self.refiner: OnlineRefiner | None = None
         self._age_checked = False
@@ -257,12 +259,12 @@ class Pipeline:
             horizon_s=self.horizon_steps * self.dt_s, method=self.method, source=source,
             select="constant-velocity" if self.predictor.deterministic else self.options.select,
         )
-        return Outgoing(
-            header=header, ids=ids, on_map=on_map.tolist(),
-            laminar_dominance=[v if ok else None for v, ok in zip(np.round(kl, 6).tolist(), np.isfinite(kl).tolist())],
-            points=pred.positions[rows, rank], log_prob=np.round(finite, 6).tolist(), probability=np.round(prob, 6).tolist(),
-            output=self.single_output(pred), decimals=POINT_DECIMALS, writer=self._writer,
-        )
+        p, _, t = pred.positions.shape[:3]
+        paths = np.empty((p, k + 1, t, 2))
+        paths[:, :k] = pred.positions[rows, rank]
+        paths[:, k] = self.single_output(pred)
+        return Outgoing(header=header, ids=ids, on_map=on_map, laminar_dominance=kl, paths=paths, log_prob=finite,
+                        probability=prob, writer=self._writer)
 
     def _dominance(self, current: np.ndarray, pred: Prediction) -> tuple[np.ndarray, np.ndarray]:
         """On the map (a usable centre within r_s, as the LaCE predictor decides it) and the KL

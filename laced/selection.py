@@ -76,8 +76,11 @@ def select(
         if mode == "weighted":
             score = pred.log_prob
             weight = np.exp((score - score.max(axis=1, keepdims=True)) / temperature)[:, :, None]  # (P, S, 1)
-            if not unmasked:
-                weight = weight * valid  # (P, S, T)
+            if unmasked:
+                # x and y side by side in one axis: a product broadcast over an axis of 2 is slow.
+                paths = (weight * kept.reshape(p, s, 2 * t)).sum(axis=1).reshape(p, t, 2)
+                return paths / weight.sum(axis=1)[..., None], defined
+            weight = weight * valid  # (P, S, T)
             return (weight[..., None] * kept).sum(axis=1) / weight.sum(axis=1)[..., None], defined
         centre = kept.sum(axis=1) / count
         if mode == "median":

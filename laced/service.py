@@ -518,7 +518,7 @@ class Service:
             pub = self._publishers[source] = self.session.declare_publisher(self.keys.predictions(source))
         pub.put(data, encoding=enc)
         self.counts["predictions_out"] += 1
-        self._count_on_map(len(out.ids), sum(out.outgoing.on_map))
+        self._count_on_map(len(out.ids), int(np.count_nonzero(out.outgoing.on_map)))
 
     def _count_on_map(self, predicted: int, on_map: int) -> None:
         """Count the persons predicted and those on the map, and judge each ON_MAP_BLOCK of them:
