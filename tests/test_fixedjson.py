@@ -145,3 +145,11 @@ def test_more_persons_than_a_block_and_a_wider_one():
 def test_msgpack_paths_match_msgspec(steps):
     xy = np.random.default_rng(steps).normal(0.0, 30.0, (9, steps, 2))
     assert msgspec.msgpack.encode(msgpack_point_lists(xy, 4)) == msgspec.msgpack.encode(np.round(xy, 4).tolist())
+
+
+def test_a_frame_after_a_smaller_one_in_the_same_layout():
+    # the last person's closing "]" of one frame is a comma again in the next, longer one
+    rng = np.random.default_rng(11)
+    writer = FrameWriter()
+    for p in (2, 5, 3, 5):
+        check_message(outgoing(rng.uniform(-5, 5, (p, 3, 4, 2)), writer=writer))
