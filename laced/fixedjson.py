@@ -169,7 +169,6 @@ class _Layout:
 
     width: int  # of a row, its trailing comma included
     id_at: int
-    id_width: int
     on_map_at: int
     dominance_at: int
     scores_at: tuple[int, int]  # log_prob, probability of the first path
@@ -289,7 +288,7 @@ class FrameWriter:
         buffer[1:].reshape(rows, len(row))[...] = row
         n = _number_width(pg, pd)
         return _Layout(
-            width=len(row), id_at=id_at, id_width=id_width, on_map_at=on_map_at, dominance_at=dominance_at,
+            width=len(row), id_at=id_at, on_map_at=on_map_at, dominance_at=dominance_at,
             scores_at=(first[1], first[2]), path_stride=starts[1] - starts[0] if k > 1 else len(row),
             points_at=first[0], output_at=output_at, point_stride=2 * n + 4, y_offset=n + 1, buffer=buffer,
         )
