@@ -166,8 +166,8 @@ class Pipeline:
 
     def prepare(self, index: int) -> None:
         """Make frame ``index``'s generator ahead, between frames. Made on the frame's own clock
-        it cost about 0.2 ms of a 50-person frame: the seeding code runs once a frame, so it
-        always meets cold caches (measured after the 100 ms between frames at 10 Hz)."""
+        it cost 0.1-0.2 ms of a 50-person frame: the seeding code runs once a frame, so it always
+        meets cold caches (measured after the 100 ms between frames at 10 Hz)."""
         self._ahead = (index, np.random.default_rng((self.config.predict.seed, index)))
 
     def _generator(self, index: int) -> np.random.Generator:
