@@ -37,6 +37,7 @@ from laced.messages import TrackFrame
 log = logging.getLogger(__name__)
 
 IDLE_CHECK_S = 1.0  # how often the daemon (and replay, by log time) looks for silent sources
+KEYS_REMEMBERED_PER_SOURCE = 4  # valid track keys remembered, per limits.max_sources
 
 # What each reason means (frame-level; the buffers' person-level reasons are prefixed person_).
 REASONS = {
@@ -160,6 +161,7 @@ class Intake:
         # tf2 names frames without a leading slash; ROS 1 trackers still send "/map".
         self._frame = frame_id.lstrip("/")
         self._sources: dict[str, _Source] = {}
+        self._key_sources: dict[str, str] = {}  # valid track keys seen, and their source
         self._decoders = {
             transport.JSON: msgspec.json.Decoder(TrackFrame),
             transport.MSGPACK: msgspec.msgpack.Decoder(TrackFrame),
@@ -173,10 +175,17 @@ class Intake:
               mono_s: float) -> Admitted | Rejection:
         """``payload`` None means it was over the size limit (``size`` bytes) and not kept."""
         lim = self.limits
-        try:
-            source = self.keys.source_of(key, "tracks")
-        except ValueError as exc:
-            return Rejection("bad_key", "key", str(exc))
+        source = self._key_sources.get(key)
+        if source is None:
+            try:
+                source = self.keys.source_of(key, "tracks")
+            except ValueError as exc:
+                return Rejection("bad_key", "key", str(exc))
+            # The keys of a run are few and come every frame, and the check's regular
+            # expression cost 50 us of a frame cold; bounded against a flood of new keys.
+            if len(self._key_sources) >= KEYS_REMEMBERED_PER_SOURCE * lim.max_sources:
+                self._key_sources.clear()
+            self._key_sources[key] = source
         if payload is None or size > lim.max_payload_bytes:
             return Rejection("payload_too_large", "payload", f"{size} bytes > limits.max_payload_bytes {lim.max_payload_bytes}")
         state = self._sources.get(source)

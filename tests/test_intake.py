@@ -42,6 +42,21 @@ def test_sources_are_bounded_and_silent_ones_forgotten():
     assert not isinstance(admit(intake, frame(NOW), key="laced/default/tracks/c", t=6), Rejection)
 
 
+def test_keys_are_checked_once_and_remembered_within_a_bound():
+    from laced.intake import KEYS_REMEMBERED_PER_SOURCE
+
+    intake = Intake(Keys(), Limits(max_sources=2, max_frames_per_s=1e6, source_idle_s=1e-9))
+    bad = admit(intake, frame(NOW), key="laced/default/tracks/a*b")
+    assert bad.reason == "bad_key" and admit(intake, frame(NOW), key="laced/default/tracks/a*b").reason == "bad_key"
+    assert admit(intake, frame(NOW), key="laced/other/tracks/cam").reason == "bad_key"
+    for i in range(50):  # a flood of new valid keys, each source forgotten before the next
+        intake.forget_idle(i + 0.5)
+        r = admit(intake, frame(NOW + i), key=f"laced/default/tracks/s{i}", t=i + 1.0)
+        assert r.source == f"s{i}", r
+        assert len(intake._key_sources) <= KEYS_REMEMBERED_PER_SOURCE * 2
+    assert admit(intake, frame(NOW + 60), key="laced/default/tracks/s49", t=51.0).source == "s49"
+
+
 def test_stamp_window_around_the_host_clock():
     intake = Intake(Keys(), Limits(max_stamp_age_s=60, max_stamp_ahead_s=10))
     assert admit(intake, frame(NOW - 61)).reason == "stamp_too_old"
