@@ -333,3 +333,20 @@ def test_lace_map_parameters_of_the_wrong_type_are_refused_by_name(params, messa
     # cannot be interpreted as an integer", "Bounds.__new__() missing 1 required positional argument").
     with pytest.raises(ValueError, match=message):
         LaceMap(4, **params).fit(random_observations(n=300))
+
+
+def test_lace_parameters_changed_after_a_prediction_are_checked_again():
+    # The checks run once per set of parameter objects (they are on every frame's clock).
+    import inspect
+
+    assert LacePredictor._PARAMS == tuple(inspect.signature(LacePredictor.__init__).parameters)[1:]
+    predictor = LacePredictor(LaceMap(4).fit(random_observations(n=300)))
+    predictor.predict(HISTORY, 3, 2, np.random.default_rng(0))
+    for name, bad in [("radius_m", float("inf")), ("beta_scale", -1.0), ("stand_speed_m_s", None),
+                      ("turn_half_life_s", "0.6"), ("lace_map", LaceMap(4))]:
+        good = getattr(predictor, name)
+        setattr(predictor, name, bad)
+        with pytest.raises((ValueError, NotFittedError), match=name if name != "lace_map" else "not fitted"):
+            predictor.predict(HISTORY, 3, 2, np.random.default_rng(0))
+        setattr(predictor, name, good)
+        predictor.predict(HISTORY, 3, 2, np.random.default_rng(0))

@@ -71,6 +71,9 @@ class LacePredictor:
     name = "lace"
     deterministic = False
     uses_map = True
+    # The constructor's parameters, in its order (a test checks it): what _validate checks.
+    _PARAMS = ("lace_map", "radius_m", "sigma_obs_steps", "off_map_log_prob", "beta_base", "beta_scale", "speed_estimate",
+               "stand_speed_m_s", "speed_relax_s", "turn_half_life_s")
 
     def __init__(
         self,
@@ -96,8 +99,20 @@ class LacePredictor:
         self.speed_relax_s = speed_relax_s
         self.turn_half_life_s = turn_half_life_s
         self._tables_version = None
+        self._validated: tuple | None = None
 
     def _validate(self) -> None:
+        # Once per set of parameter objects, not on every call: the daemon predicts every frame,
+        # and the checks cost 50 us of a cold one. Compared by identity, so that any new value
+        # (1 for 1.0, True for 1) is checked again.
+        params = tuple(getattr(self, name) for name in self._PARAMS)
+        done = self._validated
+        if done is not None and all(a is b for a, b in zip(params, done)):
+            return
+        self._check_params()
+        self._validated = params
+
+    def _check_params(self) -> None:
         check_map(self.lace_map, LaceMap, "lace_map")
         check_numbers(self, "radius_m", "stand_speed_m_s", "beta_scale", "beta_base")
         # inf never finished building the nearest-centre grid (laced eval --radius inf hung).
