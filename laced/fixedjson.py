@@ -134,15 +134,15 @@ class _Template:
         self.parts.append(b)
         self.size += len(b)
 
-    def blank(self, width: int, fill: bytes = b" ") -> int:
+    def blank(self, width: int) -> int:
         at = self.size
-        self.text(fill * width)
+        self.text(b" " * width)
         return at
 
     def number(self, groups: int, decimals: int) -> int:
         """A number field: integer columns, the point, fraction columns; its offset."""
-        at = self.blank(4 * groups)
-        self.text(b"." + b" " * (4 * -(-decimals // 4)))
+        at, width = self.size, _number_width(groups, decimals)
+        self.text(b" " * (4 * groups) + b"." + b" " * (width - 4 * groups - 1))
         return at
 
     def points(self, steps: int, groups: int, decimals: int) -> int:
@@ -160,13 +160,21 @@ class _Template:
 
 
 def _number_width(groups: int, decimals: int) -> int:
+    """Columns of a number: ``groups`` integer words, the point, the fraction words."""
     return 4 * groups + 1 + 4 * -(-decimals // 4)
+
+
+def _word_column(i: int, groups: int) -> int:
+    """Where the i-th word of `number_words` starts in its field: the integer words, then the
+    fraction words after the point."""
+    return 4 * i if i < groups else 4 * i + 1
 
 
 @dataclass
 class _Layout:
     """Where each field of a person's row lies, and the rows' buffer with the constants in place."""
 
+    key: tuple[int, ...]  # (paths k, steps, point groups, score groups, id columns)
     width: int  # of a row, its trailing comma included
     id_at: int
     on_map_at: int
@@ -189,7 +197,6 @@ class FrameWriter:
         self.point_decimals = point_decimals
         self.score_decimals = score_decimals
         self._lock = threading.Lock()
-        self._key = None
         self._layout: _Layout | None = None
 
     def persons(
@@ -234,15 +241,14 @@ class FrameWriter:
 
         pg, pw = point_words
         if t:
-            n_int = 4 * pg
             for i, word in enumerate(pw):
-                col = 4 * i if i < pg else n_int + 1 + 4 * (i - pg)
+                col = _word_column(i, pg)
                 view(lay.points_at + col, (p, k, t, 2), (lay.path_stride, lay.point_stride, lay.y_offset))[...] = word[:, :k]
                 view(lay.output_at + col, (p, t, 2), (lay.point_stride, lay.y_offset))[...] = word[:, k]
         sg, sw = score_words
         n_scores = p * k
         for i, word in enumerate(sw):
-            col = 4 * i if i < sg else 4 * sg + 1 + 4 * (i - sg)
+            col = _word_column(i, sg)
             for at, part in zip(lay.scores_at, (word[:n_scores], word[n_scores : 2 * n_scores])):
                 view(at + col, (p, k), (lay.path_stride,))[...] = part.reshape(p, k)
             view(lay.dominance_at + col, (p,), ())[...] = word[2 * n_scores :]
@@ -250,10 +256,10 @@ class FrameWriter:
     def _layout_for(self, p: int, k: int, t: int, point_groups: int, score_groups: int, id_width: int) -> _Layout:
         key = (k, t, point_groups, score_groups, id_width)
         lay = self._layout
-        if key != self._key or lay is None or len(lay.buffer) < 1 + p * lay.width:
-            rows = max(p, 2 * (len(lay.buffer) // lay.width) if lay is not None and key == self._key else p)
+        same = lay is not None and lay.key == key
+        if not same or len(lay.buffer) < 1 + p * lay.width:
+            rows = max(p, 2 * (len(lay.buffer) // lay.width) if same else p)
             self._layout = lay = self._build(key, rows)
-            self._key = key
         return lay
 
     def _build(self, key: tuple[int, ...], rows: int) -> _Layout:
@@ -288,7 +294,7 @@ class FrameWriter:
         buffer[1:].reshape(rows, len(row))[...] = row
         n = _number_width(pg, pd)
         return _Layout(
-            width=len(row), id_at=id_at, on_map_at=on_map_at, dominance_at=dominance_at,
+            key=key, width=len(row), id_at=id_at, on_map_at=on_map_at, dominance_at=dominance_at,
             scores_at=(first[1], first[2]), path_stride=starts[1] - starts[0] if k > 1 else len(row),
             points_at=first[0], output_at=output_at, point_stride=2 * n + 4, y_offset=n + 1, buffer=buffer,
         )

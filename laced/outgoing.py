@@ -68,12 +68,12 @@ class Outgoing:
     @cached_property
     def msgpack(self) -> bytes:
         """``msgspec.msgpack.encode(self.frame)``, without building the lists of points."""
-        p, paths, t = self.paths.shape[:3]
-        flat = self.paths.reshape(p * paths, t, 2)
+        p, n, t = self.paths.shape[:3]  # n = k + 1 paths a person
+        flat = self.paths.reshape(p * n, t, 2)
         if not np.isfinite(flat).all():
             return _msgpack.encode(self.frame)
         rows = msgpack_point_lists(flat, self.writer.point_decimals)
-        return _msgpack.encode(self._build([rows[i * paths : (i + 1) * paths - 1] for i in range(p)], rows[paths - 1 :: paths]))
+        return _msgpack.encode(self._build([rows[i * n : (i + 1) * n - 1] for i in range(p)], rows[n - 1 :: n]))
 
     def _build(self, points: list, output: list) -> PredictionFrame:
         d = self.writer.score_decimals
