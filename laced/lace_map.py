@@ -200,9 +200,10 @@ class LaceMap(BaseEstimator):
         hi = np.maximum([self.bounds_.xmax, self.bounds_.ymax], centers.max(axis=0) + margin_m)
         self.bounds_ = Bounds(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
         self._tree = None
-        self._lookup = None
-        self._usable_lookup = None
-        self._derive()
+        self._lookup = None  # assignment must see the new centres
+        # The usable lookup stays: the new clusters hold no data, so the usable centres are the
+        # same until they learn (it is kept while they are). Only the new rows are derived.
+        self._derive(appended=n_new)
         self.version_ += 1
         return self
 
@@ -270,14 +271,23 @@ class LaceMap(BaseEstimator):
             work = self._work = laminar.Workspace(max(rows, getattr(work, "rows", 0)), *shape)
         return work
 
-    def _derive(self, rows: np.ndarray | None = None) -> None:
+    def _derive(self, rows: np.ndarray | None = None, appended: int = 0) -> None:
         """Mark derived tables (histograms, laminar components, KL) stale, for all clusters or
-        only ``rows``; they are recomputed from the running sums when next read, so a stream of
-        partial_fit batches pays for them once."""
+        only ``rows``, or only the last ``appended`` clusters (new ones); they are recomputed from
+        the running sums when next read, so a stream of partial_fit batches pays for them once."""
         k = len(self.cluster_centers_)
         # Every caller bumps version_ right after: the changed rows carry that version, so
         # consumers of the tables (the predictor) can update just those (changed_clusters).
         stamp = getattr(self, "version_", 0) + 1
+        if appended and getattr(self, "_stale", None) is not None and len(self._stale) == k - appended:
+            # Growth: the old rows keep their derived values and versions (a predictor then only
+            # extends its tables); the new rows are derived on the next read.
+            self._stale = np.append(self._stale, np.ones(appended, dtype=bool))
+            self._row_version = np.append(self._row_version, np.full(appended, stamp, dtype=np.int64))
+            if self._derived is not None:
+                self._derived = {name: np.concatenate([a, np.zeros((appended,) + a.shape[1:])])
+                                 for name, a in self._derived.items()}
+            return
         if rows is None or getattr(self, "_stale", None) is None or len(self._stale) != k:
             self._stale = np.ones(k, dtype=bool)
             self._derived = None
@@ -373,8 +383,10 @@ class LaceMap(BaseEstimator):
         the centres and the usable set stay (building one costs tens of milliseconds)."""
         self._require_fitted()
         usable = self.usable_
-        key = (float(radius_m), len(self.cluster_centers_), usable.tobytes())
+        key = (float(radius_m), usable.tobytes())
         cached = getattr(self, "_usable_lookup", None)
+        if cached is not None and cached[0] != key and _same_usable(cached, float(radius_m), usable):
+            cached = self._usable_lookup = (key,) + cached[1:]  # clusters appended without data
         if cached is None or cached[0] != key:
             labels = np.flatnonzero(usable)
             cached = self._usable_lookup = (key, NearestCentre(self.cluster_centers_[labels], radius_m), labels)
@@ -500,6 +512,14 @@ class LaceMap(BaseEstimator):
         self.t_min_, self.t_max_ = (float(v) if v is not None else float("nan") for v in time_span)
         self.sources_ = sources
         self.version_ = version
+
+
+def _same_usable(cached: tuple, radius_m: float, usable: np.ndarray) -> bool:
+    """Whether a cached usable lookup (key, lookup, labels) answers for ``usable`` too: the same
+    reach and usable clusters, the map having grown by clusters that hold no data yet."""
+    (radius, mask), _, labels = cached
+    n = len(mask)
+    return radius == radius_m and len(usable) > n and usable[:n].tobytes() == mask and not usable[n:].any()
 
 
 def kl_divergence(raw: np.ndarray, lam: np.ndarray, epsilon: float = KL_EPSILON) -> np.ndarray:

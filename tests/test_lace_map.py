@@ -1,3 +1,5 @@
+import copy
+
 import numpy as np
 import pytest
 
@@ -116,8 +118,13 @@ def test_forgetting_half_life_discounts_old_data():
 def test_add_clusters_grows_the_map_and_new_clusters_learn():
     obs = random_observations(n=1000, extent=5.0)
     model = LaceMap(5).fit(obs)
+    model.kl_  # derived before growth: the new rows are added to what is derived
     model.add_clusters([[20.0, 20.0]], margin_m=1.0)
     assert model.n_clusters_ == 6 and not model.usable_[5]
+    everything = copy.deepcopy(model)
+    everything._derive()  # all rows derived again
+    for name in ("n_obs_", "raw_", "laminar_", "kl_"):
+        np.testing.assert_array_equal(getattr(model, name), getattr(everything, name), err_msg=name)
     far = Observations(np.array([2000.0, 2001.0]), np.array([[20.1, 20.0], [19.9, 20.0]]), np.ones(2), np.zeros(2))
     model.partial_fit(far)
     assert model.n_obs_[5] == 2 and model.usable_[5]

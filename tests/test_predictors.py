@@ -162,8 +162,59 @@ def test_tables_follow_partial_fit_row_by_row(corridor_tracks):
     b = LacePredictor(model).predict(h, 10, 4, np.random.default_rng(1))
     np.testing.assert_array_equal(a.positions, b.positions)
     np.testing.assert_array_equal(a.step_log_prob, b.step_log_prob)
-    model.add_clusters([[200.0, 200.0]])
-    assert model.changed_clusters(model.version_ - 1) is None
+
+
+TABLES = ("_flat_cdf", "_flat_cell", "_guide", "_neg_beta", "_block_last", "_usable", "_usable_pos")
+
+
+def test_tables_follow_map_growth_by_adding_rows(corridor_tracks, monkeypatch):
+    """Growth appends clusters without data: the predictor keeps its tables and the usable
+    lookup; once the new clusters learn they take the next rows. A cluster that learns before a
+    usable one above it forces a full rebuild. Every time, the tables and the samples are exactly
+    a fresh predictor's."""
+    model = LaceMap(40, random_state=0).fit(Observations.from_segments(resample(corridor_tracks)))
+    kept = LacePredictor(model)
+    updated = []
+    update_rows = kept._update_rows
+    monkeypatch.setattr(kept, "_update_rows", lambda rows: (updated.append(int(np.count_nonzero(rows >= 0))),
+                                                            update_rows(rows)))
+    # Persons walking through the corridor and through each cluster about to grow.
+    far = np.array([[60.0, 60.0], [70.0, 60.0]])
+    xy = np.concatenate([cut_windows(resample(l_corridor_tracks(n_persons=4, seed=9, t0=3e9)), 3, 10).history[:6],
+                         far[:, None, :] + np.array([[-3.0, 0.0], [-2.0, 0.0], [-1.0, 0.0], [0.0, 0.0]])[None]])
+    h = History(xy, 1.0)
+
+    def same_as_fresh():
+        a = kept.predict(h, 10, 4, np.random.default_rng(5))
+        fresh = LacePredictor(model)
+        b = fresh.predict(h, 10, 4, np.random.default_rng(5))
+        for name in TABLES:
+            np.testing.assert_array_equal(getattr(kept, name), getattr(fresh, name), err_msg=name)
+        np.testing.assert_array_equal(a.positions, b.positions)
+        np.testing.assert_array_equal(a.step_log_prob, b.step_log_prob)
+        np.testing.assert_array_equal(a.on_map, b.on_map)
+        return a
+
+    same_as_fresh()
+    updated.clear()
+    lookup = model.usable_lookup(kept.radius_m)[0]
+    model.add_clusters(far, margin_m=2.0)
+    assert model.changed_clusters(model.version_ - 1).tolist() == [40, 41]
+    assert not same_as_fresh().on_map[-2:, :, 0].any()  # the new clusters have no data yet
+    assert model.usable_lookup(kept.radius_m)[0] is lookup and updated == [0]
+
+    def learn_at(i):
+        t = model.t_max_ + 1.0 + np.arange(3)
+        model.partial_fit(Observations(t, np.repeat(far[i : i + 1], 3, axis=0), np.ones(3), np.zeros(3)))
+
+    learn_at(1)  # the upper one first: appended after the 40
+    updated.clear()
+    assert same_as_fresh().on_map[-1, :, 0].all()
+    assert updated == [1]
+    learn_at(0)  # now one below a usable cluster: all rows again
+    updated.clear()
+    assert same_as_fresh().on_map[-2, :, 0].all()
+    assert updated == [42]
 
 
 @pytest.fixture(scope="module")

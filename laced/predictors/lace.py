@@ -136,55 +136,75 @@ class LacePredictor:
 
     def _tables(self):
         """Sampling tables of the map, kept in step with it: online refinement changes a few
-        clusters per batch, and only their rows are recomputed."""
+        clusters per batch, and only their rows are recomputed; map growth appends clusters,
+        and only theirs are added."""
         m = self.lace_map
         static = (id(m), self.beta_base, self.beta_scale, self.radius_m)
         if self._tables_version == (static, m.version_):
             return self
+        usable = np.flatnonzero(m.usable_)
+        k_old = len(self._usable) if self._tables_version is not None else 0
         if self._tables_version is not None and self._tables_version[0] == static:
             changed = m.changed_clusters(self._tables_version[1])
-            if changed is not None and np.array_equal(m.usable_, self._usable_mask):
+            # The usable clusters as before, plus any beyond them (grown clusters that learned):
+            # those take the next rows of the tables, which keep their rows otherwise.
+            if (changed is not None and len(usable) >= k_old and np.array_equal(usable[:k_old], self._usable)
+                    and self._layout(usable, m)):
+                # Clusters that became usable learned, so they are among the changed ones.
                 self._update_rows(self._usable_pos[changed])
                 self._tables_version = (static, m.version_)
                 return self
-        usable = np.flatnonzero(m.usable_)
-        ns = m.grid.n_states
-        self._usable_mask = m.usable_.copy()
-        self._usable_pos = np.full(len(self._usable_mask), -1, dtype=np.int64)
-        self._usable_pos[usable] = np.arange(len(usable))
-        self._usable = usable
-        # One flat, increasing array: cluster j's CDF is shifted by j, so a single
-        # searchsorted of (j + u) samples every (person, sample) from its own cluster.
-        k = len(usable)
-        self._flat_cdf = self._buffer("_cdf_rows", k, (ns,), float).reshape(-1)
-        # log Gamma_L and the direction of every (cluster, cell), side by side: a step reads both
-        # for each walker from one cache line (the daemon wakes up to cold caches every frame).
-        self._flat_cell = self._buffer("_cell_rows", k, (ns, 2), float).reshape(-1, 2)
-        self._cell_direction = m.grid.cell_direction(np.arange(ns))
-        # One spare row, all open, for c + u rounded up to c + 1 in the last cluster (below).
-        guide_dtype = np.int32 if (k + 1) * ns < 2**31 else np.int64
-        self._guide = self._buffer("_guide_rows", k + 1, (GUIDE_BUCKETS,), guide_dtype)
-        self._guide[k] = -1
-        self._neg_beta = np.empty(len(usable))
+        self._layout(usable, m, fresh=True)
         self._update_rows(np.arange(len(usable)))
-        # Each cluster's last flat index.
-        self._block_last = (np.arange(1, len(usable) + 1) * ns - 1).astype(np.int64)
-        self._nearest = m.usable_lookup(self.radius_m)[0]
-        self._n_states = ns
-        self._label_dtype = np.int16 if len(usable) < 2**15 else np.int64
-        self._grid = m.grid
         self._tables_version = (static, m.version_)
         return self
+
+    def _layout(self, usable: np.ndarray, m: LaceMap, fresh: bool = False) -> bool:
+        """Shape the tables for the usable clusters ``usable`` (labels, ascending): views of the
+        kept buffers, whose rows then still hold what they held, and the indexes around them.
+        False (nothing changed) when the buffers lack room and ``fresh`` was not asked for: the
+        rows would be lost, so all must be computed again."""
+        ns = m.grid.n_states
+        k = len(usable)
+        tables = (("_cdf_rows", k, (ns,), float), ("_cell_rows", k, (ns, 2), float),
+                  ("_guide_rows", k + 1, (GUIDE_BUCKETS,), np.int32 if (k + 1) * ns < 2**31 else np.int64),
+                  ("_neg_beta_rows", k, (), float))
+        if not fresh and not all(self._fits(*table) for table in tables):
+            return False
+        cdf, cell, guide, neg_beta = (self._buffer(*table) for table in tables)
+        self._usable = usable
+        self._usable_pos = np.full(len(m.usable_), -1, dtype=np.int64)
+        self._usable_pos[usable] = np.arange(k)
+        # One flat, increasing array: cluster j's CDF is shifted by j, so a single
+        # searchsorted of (j + u) samples every (person, sample) from its own cluster.
+        self._flat_cdf = cdf.reshape(-1)
+        # log Gamma_L and the direction of every (cluster, cell), side by side: a step reads both
+        # for each walker from one cache line (the daemon wakes up to cold caches every frame).
+        self._flat_cell = cell.reshape(-1, 2)
+        self._cell_direction = m.grid.cell_direction(np.arange(ns))
+        # One spare row, all open, for c + u rounded up to c + 1 in the last cluster (below).
+        self._guide = guide
+        self._guide[k] = -1
+        self._neg_beta = neg_beta
+        # Each cluster's last flat index.
+        self._block_last = (np.arange(1, k + 1) * ns - 1).astype(np.int64)
+        self._nearest = m.usable_lookup(self.radius_m)[0]
+        self._n_states = ns
+        self._label_dtype = np.int16 if k < 2**15 else np.int64
+        self._grid = m.grid
+        return True
+
+    def _fits(self, name: str, rows: int, tail: tuple[int, ...], dtype) -> bool:
+        buf = getattr(self, name, None)
+        return buf is not None and len(buf) >= rows and buf.shape[1:] == tail and buf.dtype == dtype
 
     def _buffer(self, name: str, rows: int, tail: tuple[int, ...], dtype) -> np.ndarray:
         """The first ``rows`` rows of a table buffer kept across full rebuilds, with room for
         TABLE_HEADROOM more clusters: the usable set changes every time the map grows, and
         freeing and allocating tens of megabytes each time leaves the heap larger."""
-        buf = getattr(self, name, None)
-        if buf is None or len(buf) < rows or buf.shape[1:] != tail or buf.dtype != dtype:
-            buf = np.empty((rows + TABLE_HEADROOM,) + tail, dtype=dtype)
-            setattr(self, name, buf)
-        return buf[:rows]
+        if not self._fits(name, rows, tail, dtype):
+            setattr(self, name, np.empty((rows + TABLE_HEADROOM,) + tail, dtype=dtype))
+        return getattr(self, name)[:rows]
 
     def _update_rows(self, rows: np.ndarray) -> None:
         """Recompute the tables of usable clusters ``rows`` (positions among the usable ones)."""
