@@ -36,7 +36,7 @@ import numpy as np
 import zenoh
 
 from laced import mapfile, transport
-from laced.checks import is_number
+from laced.checks import is_integer, is_number
 from laced.errors import LacedError
 from laced.keys import DEFAULT_PREFIX, DEFAULT_SITE, Keys, validate_chunk
 from laced.messages import MapSummary, PersonPrediction, PredictionFrame, Status, TrackFrame
@@ -175,7 +175,7 @@ class PredictionStream(Subscription):
     def __init__(self, client: "Client", key: str, queue_size: int, timeout_s: float | None) -> None:
         super().__init__(client, key)
         # 2.5 never equalled the queue's length: the queue grew without bound behind a slow consumer.
-        if not isinstance(queue_size, (int, np.integer)) or queue_size < 1:
+        if not is_integer(queue_size) or queue_size < 1:
             raise ValueError(f"queue_size must be an integer of at least 1, got {queue_size!r}")
         self.timeout_s = timeout_s
         self.dropped = 0

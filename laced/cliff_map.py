@@ -13,6 +13,7 @@ import numpy as np
 from sklearn.base import BaseEstimator
 
 from laced import mapfile, swgmm
+from laced.checks import is_number
 from laced.errors import NotFittedError
 from laced.geometry import Bounds
 from laced.observations import Observations, check_observations
@@ -107,7 +108,7 @@ class CliffMap(BaseEstimator):
                     "reg_direction_deg", "reg_speed_m_s", "tol")
         for name in positive:
             value = getattr(self, name)
-            if not (isinstance(value, (int, float, np.floating, np.integer)) and value > 0):
+            if not (is_number(value) and not isinstance(value, bool) and value > 0):
                 raise ValueError(f"{name} must be positive, got {value!r}")
         if self.bandwidth_direction_deg > 45:
             raise ValueError(f"bandwidth_direction_deg must be at most 45, got {self.bandwidth_direction_deg}")

@@ -12,7 +12,7 @@ from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans, kmeans_plusplus
 
 from laced import laminar, mapfile
-from laced.checks import is_number
+from laced.checks import is_integer, is_number
 from laced.errors import NotFittedError
 from laced.geometry import Bounds
 from laced.histogram import VelocityGrid
@@ -98,7 +98,7 @@ class LaceMap(BaseEstimator):
         return VelocityGrid(self.speed_bin_m_s, self.n_speed_bins, self.n_direction_bins)
 
     def _validate_params(self) -> None:
-        if self.centers is None and (not isinstance(self.n_clusters, (int, np.integer)) or self.n_clusters < 1):
+        if self.centers is None and (not is_integer(self.n_clusters) or self.n_clusters < 1):
             raise ValueError(f"n_clusters must be a positive integer, got {self.n_clusters!r}")
         # None or a string failed in the checks below with a TypeError naming no parameter.
         for name in ("dt_s", "sigma_direction_deg", "sigma_speed_m_s", "speed_bin_m_s", "half_life_s"):
@@ -106,7 +106,7 @@ class LaceMap(BaseEstimator):
             if not is_number(value) and not (name == "half_life_s" and value is None):
                 raise ValueError(f"{name} must be a number, got {value!r}")
         for name in ("n_speed_bins", "n_direction_bins"):
-            if not isinstance(getattr(self, name), (int, np.integer)):
+            if not is_integer(getattr(self, name)):
                 raise ValueError(f"{name} must be an integer, got {getattr(self, name)!r}")
         if not self.sigma_direction_deg > 0 or not self.sigma_speed_m_s > 0:
             raise ValueError(
@@ -118,11 +118,11 @@ class LaceMap(BaseEstimator):
         if self.half_life_s is not None and not self.half_life_s > 0:
             raise ValueError(f"half_life_s must be positive or None, got {self.half_life_s}")
         # A chunk size below 1 fed no observation through the filter: a uniform map, silently.
-        if not isinstance(self.chunk_size, (int, np.integer)) or self.chunk_size < 1:
+        if not is_integer(self.chunk_size) or self.chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive integer, got {self.chunk_size!r}")
         # An integer or None, as a map file records it (a Generator failed inside scikit-learn,
         # a RandomState fitted and then could not be saved).
-        if self.random_state is not None and not isinstance(self.random_state, (int, np.integer)):
+        if self.random_state is not None and not is_integer(self.random_state):
             raise ValueError(f"random_state must be an integer seed or None, got {self.random_state!r}")
         self.grid  # noqa: B018 - validates the grid
 

@@ -100,10 +100,10 @@ def load_serving_maps(config: Config) -> tuple[dict[str, Any], str]:
     source = ", ".join(config.maps) if config.maps else f"bundled default map ({default_map().name})"
     state = config.snapshot.state_dir
     if state:
-        for path in Path(state).glob(SNAPSHOT_GLOB):
-            if not _SNAPSHOT_STAMP.match(path.name):
-                log.warning("ignoring %s: not a name laced gives its snapshots (snapshot-<unix ms>-v<version>.lace)", path)
-        for path in snapshot_files(Path(state)):
+        snapshots, others = _snapshot_names(Path(state))
+        for path in others:
+            log.warning("ignoring %s: not a name laced gives its snapshots (snapshot-<unix ms>-v<version>.lace)", path)
+        for path in snapshots:
             try:
                 snap = mapfile.load(path)
             except MapFileError as exc:
@@ -119,7 +119,15 @@ def snapshot_files(state: Path) -> list[Path]:
     """The snapshots in ``state``, newest first. Only the names laced gives them: a copy an
     operator keeps there (snapshot-before-upgrade.lace) sorted after every stamp, so it was
     loaded at every start over the newest, and held a place in the rotation for good."""
-    return sorted((p for p in state.glob(SNAPSHOT_GLOB) if _SNAPSHOT_STAMP.match(p.name)), reverse=True)
+    return _snapshot_names(state)[0]
+
+
+def _snapshot_names(state: Path) -> tuple[list[Path], list[Path]]:
+    """The snapshots in ``state`` (newest first) and the other files its glob matches, from one
+    listing of the folder."""
+    found = list(state.glob(SNAPSHOT_GLOB))
+    return (sorted((p for p in found if _SNAPSHOT_STAMP.match(p.name)), reverse=True),
+            [p for p in found if not _SNAPSHOT_STAMP.match(p.name)])
 
 
 def snapshot_path(state: Path, version: int, now_ms: int | None = None) -> Path:

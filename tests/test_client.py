@@ -365,6 +365,8 @@ def test_a_prediction_queue_size_that_is_no_integer_is_refused():
     with Client(listen=f"tcp/127.0.0.1:{free_port()}") as c:
         with pytest.raises(ValueError, match=r"queue_size must be an integer of at least 1, got 2.5"):
             c.predictions(queue_size=2.5)
+        with pytest.raises(ValueError, match=r"queue_size must be an integer of at least 1, got True"):
+            c.predictions(queue_size=True)
         assert c.predictions(queue_size=np.int64(3))._size == 3
 
 

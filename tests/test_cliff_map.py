@@ -69,6 +69,8 @@ def test_invalid_parameters_are_named():
         CliffMap(bandwidth_direction_deg=60).fit(obs)
     with pytest.raises(ValueError, match="grid_spacing_m must be positive"):
         CliffMap(grid_spacing_m=0).fit(obs)
+    with pytest.raises(ValueError, match="radius_m must be positive, got True"):
+        CliffMap(radius_m=True).fit(obs)
 
 
 def test_cliff_beats_cvm_in_a_corridor_with_a_turn(corridor_cliff_map):

@@ -6,7 +6,7 @@ import pytest
 from laced.cliff_map import CliffMap
 from laced.errors import NotFittedError
 from laced.lace_map import LaceMap
-from laced.predictors import CliffPredictor, History, LacePredictor
+from laced.predictors import CliffPredictor, CvmPredictor, History, LacePredictor
 from tests.synthetic import random_observations
 
 HISTORY = History(np.array([[[1.0, 1.0], [2.0, 1.2], [3.0, 1.4], [4.0, 1.6]]]), 1.0)
@@ -325,6 +325,11 @@ def test_a_predictor_follows_its_map_when_the_map_is_fitted_again(kind):
         ({"sigma_speed_m_s": None}, "sigma_speed_m_s must be a number"),
         ({"half_life_s": "5"}, "half_life_s must be a number"),
         ({"n_speed_bins": 25.0}, "n_speed_bins must be an integer"),
+        # Python takes a bool for an int: True clusters, bins or chunk rows were one, silently.
+        ({"n_clusters": True}, "n_clusters must be a positive integer, got True"),
+        ({"n_direction_bins": True}, "n_direction_bins must be an integer"),
+        ({"chunk_size": True}, "chunk_size must be a positive integer"),
+        ({"random_state": False}, "random_state must be an integer seed"),
         ({"bounds": (0.0, 10.0, 0.0)}, r"bounds need four numbers XMIN, XMAX, YMIN, YMAX \(m\), got 3"),
     ],
 )
@@ -332,7 +337,15 @@ def test_lace_map_parameters_of_the_wrong_type_are_refused_by_name(params, messa
     # Each failed with a TypeError naming no parameter ("'>' not supported ...", "'float' object
     # cannot be interpreted as an integer", "Bounds.__new__() missing 1 required positional argument").
     with pytest.raises(ValueError, match=message):
-        LaceMap(4, **params).fit(random_observations(n=300))
+        LaceMap(**{"n_clusters": 4, **params}).fit(random_observations(n=300))
+
+
+@pytest.mark.parametrize("make", [CvmPredictor, lambda: LacePredictor(LaceMap(4).fit(random_observations(n=300)))])
+def test_a_bool_is_no_step_count_nor_sample_count(make):
+    predictor = make()
+    for steps, samples, name in ((True, 2, "horizon_steps"), (3, True, "n_samples")):
+        with pytest.raises(ValueError, match=f"{name} must be an integer >= 1, got True"):
+            predictor.predict(HISTORY, steps, samples, np.random.default_rng(0))
 
 
 def test_lace_parameters_changed_after_a_prediction_are_checked_again():

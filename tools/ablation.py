@@ -31,6 +31,7 @@ from laced.lace_map import LaceMap
 from laced.methods import PRESETS, MethodOptions, make_predictors
 from laced.observations import Observations
 from laced.tracks import Tracks, resample
+from toolargs import json_output
 
 MIDDLE = Bounds(-25.0, 0.0, -10.0, 15.0)
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -244,14 +245,12 @@ def main() -> None:
     ap.add_argument("--thor", type=Path, default=SHARED / "thor-magni",
                     help="folder of magni-A.csv and magni-B.csv (thor; default: ../shared/data/thor-magni)")
     ap.add_argument("--seeds", type=int, default=3, help="random seeds each LaCE-LHMP figure is averaged over (default: 3)")
-    ap.add_argument("--json", type=Path, help="also write the figures here (ADE, FDE in m)")
+    ap.add_argument("--json", type=json_output, help="also write the figures here (ADE, FDE in m)")
     args = ap.parse_args()
-    # Checked before the work: --seeds 0 and a --json into a missing folder failed at the end, a
-    # missing THOR-MAGNI file with a DataError traceback.
+    # Checked before the work: --seeds 0 failed at the end, a missing THOR-MAGNI file with a
+    # DataError traceback (--json's folder is checked as it is read).
     if args.seeds < 1:
         ap.error(f"--seeds must be at least 1, got {args.seeds}")
-    if args.json and not args.json.parent.is_dir():
-        ap.error(f"--json {args.json}: no folder {args.json.parent}")
     if args.part == "thor":
         missing = [f.name for f in (args.thor / "magni-A.csv", args.thor / "magni-B.csv") if not f.is_file()]
         if missing:

@@ -47,6 +47,7 @@ from laced.resources import sample_tracks
 from laced.tracks import resample
 from laced.datasets import load_tracks
 from laced.windows import cut_windows
+from toolargs import json_output
 
 MIDDLE = Bounds(-25.0, 0.0, -10.0, 15.0)
 DEFAULT_ATC = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "atc-1024"
@@ -64,7 +65,7 @@ def timed(fn, repeat: int) -> tuple[float, object]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", type=Path, help="also write the figures to this file")
+    ap.add_argument("--json", type=json_output, help="also write the figures to this file")
     ap.add_argument("--atc", type=Path, default=DEFAULT_ATC,
                     help="folder of the atc-1024 CSVs (default: ../shared/data/atc-1024; absent: the bundled sample)")
     ap.add_argument("--repeat", type=int, default=5, help="runs of each timing, the median reported (builds: half as many)")
@@ -72,7 +73,7 @@ def main() -> None:
     ap.add_argument("--daemon-seconds", type=float, default=60.0, help="length of the 200-person run (s)")
     args = ap.parse_args()
     # Checked before the work: each was a traceback after the build (--repeat 0), after the
-    # daemon had run (a short --daemon-seconds) or at the very end (--json into a missing folder).
+    # daemon had run (a short --daemon-seconds); --json's folder is checked as it is read.
     from daemon_bench import MIN_SECONDS, WARMUP_S, daemon_figures
 
     if args.repeat < 1:
@@ -80,8 +81,6 @@ def main() -> None:
     if args.daemon and not MIN_SECONDS <= args.daemon_seconds < float("inf"):
         ap.error(f"--daemon-seconds must be at least {MIN_SECONDS:g} (the first {WARMUP_S:g} s are not measured), "
                  f"got {args.daemon_seconds:g}")
-    if args.json and not args.json.parent.is_dir():
-        ap.error(f"--json {args.json}: no folder {args.json.parent}")
 
     files = sorted(args.atc.glob("atc-1024-*.csv")) if args.atc.is_dir() else []
     data = f"atc-1024 ({len(files)} files), middle area" if files else "bundled sample (atc-1024 not found)"

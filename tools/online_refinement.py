@@ -28,6 +28,7 @@ from laced.framing import frames_from_tracks
 from laced.mcaplog import LogContents, LoggedFrame
 from laced.metrics import ade_fde
 from laced.replay import ReplayLog, replay
+from toolargs import json_output
 
 DEFAULT_ATC = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "atc-1024"
 HOURS = range(10, 21)
@@ -63,15 +64,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--atc", type=Path, default=DEFAULT_ATC,
                     help="folder of the atc-1024 CSVs, hours 9-20 (default: ../shared/data/atc-1024)")
-    ap.add_argument("--json", type=Path, help="also write the table's figures (ADE, FDE in m; predictions) here")
+    ap.add_argument("--json", type=json_output, help="also write the table's figures (ADE, FDE in m; predictions) here")
     args = ap.parse_args()
-    # Both checked before the minutes of work: a missing folder was a DataError traceback, a
-    # --json into a missing folder one at the very end, the table lost.
+    # Checked before the minutes of work: a missing folder was a DataError traceback (--json's
+    # folder is checked as it is read).
     missing = [h for h in (9, *HOURS) if not hour_files(args.atc, [h])]
     if missing:
         ap.error(f"{args.atc}: no atc-1024 files of hours {', '.join(map(str, missing))} (atc-1024-H_*.csv)")
-    if args.json and not args.json.parent.is_dir():
-        ap.error(f"--json {args.json}: no folder {args.json.parent}")
     t0 = time.time()
     config = Config()
     opts = BuildOptions(clusters=500)

@@ -33,6 +33,7 @@ from daemon_bench import AREA, Walkers
 from laced.demo import free_port, wait_for_status
 from laced.keys import Keys
 from laced.transport import client_settings, open_session
+from toolargs import json_output
 
 SOURCE = "soak"
 P99_TARGET_MS = 50.0
@@ -200,19 +201,17 @@ def main() -> int:
     ap.add_argument("--set", dest="settings", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a setting of laced serve (repeatable), e.g. record.scene=false")
     ap.add_argument("--msgpack", action="store_true", help="tracks and predictions in msgpack instead of JSON")
-    ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("--json", type=json_output, help="write the figures here")
     ap.add_argument("--publisher", metavar="ENDPOINT", help=argparse.SUPPRESS)
     ap.add_argument("--seconds", type=float, help=argparse.SUPPRESS)
     args = ap.parse_args()
     # Checked before the daemon starts: --rate 0 stopped the publisher with a ZeroDivisionError
-    # (the soak then ran its minutes without a frame), --minutes 0 ended in an IndexError, a
-    # --json into a missing folder in a traceback after the run.
+    # (the soak then ran its minutes without a frame), --minutes 0 ended in an IndexError
+    # (--json's folder is checked as it is read).
     for name, value in (("--persons", args.persons), ("--rate", args.rate), ("--minutes", args.minutes),
                         ("--interval", args.interval)):
         if not 0 < value < float("inf"):
             ap.error(f"{name} must be positive and finite, got {value:g}")
-    if args.json and not args.json.parent.is_dir():
-        ap.error(f"--json {args.json}: no folder {args.json.parent}")
     if args.publisher:
         publish(args.publisher, args.persons, args.rate, args.seconds, args.seed, args.msgpack)
         return 0

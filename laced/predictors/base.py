@@ -9,7 +9,7 @@ from typing import Protocol
 
 import numpy as np
 
-from laced.checks import is_number
+from laced.checks import is_integer, is_number
 
 # Log-probability of a step taken off the map (no cluster within reach): a CVM step with a fixed
 # penalty, so trajectories never stop and every method covers every window to the full horizon.
@@ -101,7 +101,7 @@ def check_request(history: History, horizon_steps: int, n_samples: int) -> None:
         raise TypeError(f"expected History, got {type(history).__name__}")
     # int() would truncate 5.5 to 5 steps (LaCE) where CVM failed inside numpy: refuse both.
     for name, value in (("horizon_steps", horizon_steps), ("n_samples", n_samples)):
-        if not isinstance(value, (int, np.integer)) or value < 1:
+        if not is_integer(value) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
