@@ -67,7 +67,8 @@ class NearestCentre:
         self._lo_rows = lo[None, :]
         self._inv_cell = 1.0 / cell
         self._top = shape - 1
-        self._strides = np.array([shape[1], 1], dtype=np.int64)  # (ix, iy) -> flat cell index
+        self._shape = (int(shape[0]), int(shape[1]))  # (ix, iy) -> flat cell index, row-major
+        self._row_starts = np.zeros(0, dtype=np.int64)
 
     def _block_layout(self, lo: np.ndarray, extent: np.ndarray, cell: float):
         """Cells only in the blocks within reach of a centre (see the module docstring), for a
@@ -160,11 +161,13 @@ class NearestCentre:
             # The grid origin repeated per point: subtracting a (2,) row would broadcast over an
             # axis of length 2, four times slower than this elementwise subtraction.
             self._lo_rows = np.tile(self._lo, (max(n, 2 * len(self._lo_rows)), 1))
-        g = ((xy - self._lo_rows[:n]) * self._inv_cell).astype(np.int64)
-        np.minimum(np.maximum(g, 0, out=g), self._top, out=g)  # np.clip is slower here
+        g = ((xy - self._lo_rows[:n]) * self._inv_cell).astype(np.intp)
         if self._blocks is None:
-            flat = g @ self._strides
+            # One call clamps both columns and combines them: a step of the roll-out makes this
+            # query, so its numpy calls count.
+            flat = np.ravel_multi_index((g[:, 0], g[:, 1]), self._shape, mode="clip")
         else:
+            np.minimum(np.maximum(g, 0, out=g), self._top, out=g)  # np.clip is slower here
             flat = self._blocks.take((g >> self._shift) @ self._block_strides) + (g & self._mask) @ self._local_strides
         # Most cells decide alone; the others compare the squared distances of their candidates.
         nearest = self._first.take(flat)
@@ -183,7 +186,9 @@ class NearestCentre:
             dy *= dy
             dx += dy
             best = dx.argmin(axis=1)
-            best += np.arange(0, dx.size, dx.shape[1])
+            if len(self._row_starts) < len(best):  # where each row of dx starts, flat
+                self._row_starts = np.arange(0, 2 * dx.size, dx.shape[1])
+            best += self._row_starts[: len(best)]
             near, d2 = cand.take(best), dx.take(best)
             if self._any_fallback:
                 slow = self._fallback.take(cells).nonzero()[0]
