@@ -24,11 +24,13 @@ def test_paper_settings_hold_the_observed_speed_of_a_jittering_person(corridor_m
 
 
 def test_a_person_observed_slower_than_the_standing_speed_stays_put(corridor_map):
-    hist = np.array([[[2.0, 0.0], [2.3, 0.0], [2.0, 0.0], [2.3, 0.0]], [[2.0, 0.0], [3.2, 0.0], [4.4, 0.0], [5.6, 0.0]]])
+    hist = np.array([[[2.0, 0.0], [2.3, 0.0], [2.0, 0.0], [2.3, 0.0]], [[2.0, 0.0], [3.2, 0.0], [4.4, 0.0], [5.6, 0.0]],
+                     [[2.0 + FAR, 0.0], [2.3 + FAR, 0.0], [2.0 + FAR, 0.0], [2.3 + FAR, 0.0]]])  # standing off the map
     pred = LacePredictor(corridor_map, stand_speed_m_s=0.5).predict(History(hist, 1.0), 10, 4, np.random.default_rng(0))
-    np.testing.assert_array_equal(pred.positions[0], np.broadcast_to(hist[0, -1], (4, 10, 2)))
-    np.testing.assert_array_equal(pred.step_log_prob[0], 0.0)
-    assert pred.on_map[0].all()
+    for i in (0, 2):
+        np.testing.assert_array_equal(pred.positions[i], np.broadcast_to(hist[i, -1], (4, 10, 2)))
+        np.testing.assert_array_equal(pred.step_log_prob[i], 0.0)
+    assert pred.on_map[0].all() and not pred.on_map[2].any()
     walked = np.linalg.norm(pred.positions[1, :, -1] - hist[1, -1], axis=-1)
     assert (walked > 5.0).all()
 

@@ -278,9 +278,14 @@ class LacePredictor:
             walked = (out.transpose(1, 0, 2).reshape(pw, s, h, 2), logp.T.reshape(pw, s, h), on.T.reshape(pw, s, h))
             if pw == p:
                 return Prediction(*(np.ascontiguousarray(a) for a in walked), start_cluster=start_cluster)
-        positions = np.broadcast_to(history.current[:, None, None, :], (p, s, h, 2)).copy()
+        # Standing persons keep the current point, score 0 and stay on or off the map as they are;
+        # only their rows are filled here (the walkers' are written once, below).
+        stand = (~moving).nonzero()[0]
+        positions = np.empty((p, s, h, 2))
+        positions[stand] = history.current[stand, None, None, :]
         step_log_prob = np.zeros((p, s, h))
-        on_map = np.broadcast_to(here[:, None, None], (p, s, h)).copy()
+        on_map = np.empty((p, s, h), dtype=bool)
+        on_map[stand] = here[stand, None, None]
         if pw:
             positions[walker], step_log_prob[walker], on_map[walker] = walked
         return Prediction(positions=positions, step_log_prob=step_log_prob, on_map=on_map, start_cluster=start_cluster)
