@@ -22,6 +22,9 @@ from laced.observations import Observations, check_observations
 # Added to Gamma_L in KL(Gamma_R || Gamma_L); Gamma_L is positive everywhere in exact arithmetic,
 # this only guards against underflow in imported or heavily forgotten maps.
 KL_EPSILON = 1e-12
+# Grown clusters that assign compares one by one (a k-d tree of their own) before its lookup is
+# built again over all centres.
+GROWN_UNINDEXED = 256
 
 
 class LaceMap(BaseEstimator):
@@ -200,7 +203,11 @@ class LaceMap(BaseEstimator):
         hi = np.maximum([self.bounds_.xmax, self.bounds_.ymax], centers.max(axis=0) + margin_m)
         self.bounds_ = Bounds(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
         self._tree = None
-        self._lookup = None  # assignment must see the new centres
+        # The assignment lookup is kept, and assign compares its answers with the grown centres,
+        # until these are many: building it again takes tens of milliseconds (hundreds at 3,000
+        # clusters) on the daemon worker's clock at every growth event.
+        if getattr(self, "_lookup", None) is not None and len(self.cluster_centers_) - len(self._lookup.centres) > GROWN_UNINDEXED:
+            self._lookup = None
         # The usable lookup stays: the new clusters hold no data, so the usable centres are the
         # same until they learn (it is kept while they are). Only the new rows are derived.
         self._derive(appended=n_new)
@@ -372,9 +379,23 @@ class LaceMap(BaseEstimator):
         labels, hit = self._lookup.query(xy)
         miss = np.flatnonzero(~hit)
         if miss.size:
-            labels[miss] = self.tree.query(xy[miss], k=1)[1]
+            labels[miss] = self.tree.query(xy[miss], k=1)[1]  # the tree holds every centre
         d = self.cluster_centers_[labels] - xy
-        return labels, np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+        dist = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+        covered = len(self._lookup.centres)
+        if covered < len(self.cluster_centers_) and len(xy):
+            # Clusters grown since the lookup was built: nearer to some of its answers?
+            grown = self.cluster_centers_[covered:]
+            cached = getattr(self, "_grown_tree", None)
+            if cached is None or cached[0] != (covered, len(self.cluster_centers_)):
+                cached = self._grown_tree = ((covered, len(self.cluster_centers_)), cKDTree(grown))
+            _, j = cached[1].query(xy, k=1)
+            d = grown[j] - xy
+            d_grown = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+            nearer = np.flatnonzero(d_grown < dist)
+            labels[nearer] = covered + j[nearer]
+            dist[nearer] = d_grown[nearer]
+        return labels, dist
 
     def usable_lookup(self, radius_m: float) -> tuple[NearestCentre, np.ndarray]:
         """The nearest usable cluster within ``radius_m`` of a point, the question both the

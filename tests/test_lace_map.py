@@ -130,6 +130,27 @@ def test_add_clusters_grows_the_map_and_new_clusters_learn():
     assert model.n_obs_[5] == 2 and model.usable_[5]
 
 
+@pytest.mark.parametrize("unindexed", [0, 256])  # the lookup built again at once, or kept
+def test_assign_after_growth_is_the_nearest_centre(monkeypatch, unindexed):
+    """Grown clusters the assignment lookup does not cover yet still win the points they are
+    nearest to, next to an old centre (inside the lookup's reach) as far from all of them."""
+    import laced.lace_map as lm
+
+    monkeypatch.setattr(lm, "GROWN_UNINDEXED", unindexed)
+    model = LaceMap(20).fit(random_observations(n=2000, extent=10.0))
+    rng = np.random.default_rng(1)
+    xy = np.vstack([rng.uniform(-2.0, 12.0, (3000, 2)), rng.uniform(28.0, 32.0, (500, 2))])
+    model.assign(xy)  # the lookup is built before growth
+    near_old = model.cluster_centers_[3] + [0.05, 0.0]
+    model.add_clusters([near_old, [30.0, 30.0]], margin_m=2.0)
+    model.add_clusters([[31.0, 29.0]], margin_m=2.0)
+    labels, dist = model.assign(xy)
+    all_d = np.linalg.norm(xy[:, None, :] - model.cluster_centers_[None], axis=-1)
+    np.testing.assert_array_equal(labels, all_d.argmin(axis=1))
+    np.testing.assert_allclose(dist, all_d.min(axis=1), rtol=0, atol=1e-12)
+    assert {20, 21, 22} <= set(labels.tolist())
+
+
 def test_partial_fit_first_call_fits_and_unfitted_errors():
     obs = random_observations(n=500)
     model = LaceMap(5).partial_fit(obs)
