@@ -206,7 +206,8 @@ class LaceMap(BaseEstimator):
         # The assignment lookup is kept, and assign compares its answers with the grown centres,
         # until these are many: building it again takes tens of milliseconds (hundreds at 3,000
         # clusters) on the daemon worker's clock at every growth event.
-        if getattr(self, "_lookup", None) is not None and len(self.cluster_centers_) - len(self._lookup.centres) > GROWN_UNINDEXED:
+        lookup = getattr(self, "_lookup", None)
+        if lookup is not None and len(self.cluster_centers_) - len(lookup.centres) > GROWN_UNINDEXED:
             self._lookup = None
         # The usable lookup stays: the new clusters hold no data, so the usable centres are the
         # same until they learn (it is kept while they are). Only the new rows are derived.
@@ -376,6 +377,7 @@ class LaceMap(BaseEstimator):
             # few centres far from the rest, whose box would make it tens of metres.
             spacing = centre_spacing(self.cluster_centers_, (b.xmax - b.xmin) * (b.ymax - b.ymin), self.tree)
             self._lookup = NearestCentre(self.cluster_centers_, spacing)
+            self._grown_tree = None  # it served the lookup before (a refit's centres may differ)
         labels, hit = self._lookup.query(xy)
         miss = np.flatnonzero(~hit)
         if miss.size:
@@ -538,7 +540,7 @@ class LaceMap(BaseEstimator):
 def _same_usable(cached: tuple, radius_m: float, usable: np.ndarray) -> bool:
     """Whether a cached usable lookup (key, lookup, labels) answers for ``usable`` too: the same
     reach and usable clusters, the map having grown by clusters that hold no data yet."""
-    (radius, mask), _, labels = cached
+    radius, mask = cached[0]
     n = len(mask)
     return radius == radius_m and len(usable) > n and usable[:n].tobytes() == mask and not usable[n:].any()
 

@@ -149,6 +149,13 @@ def test_assign_after_growth_is_the_nearest_centre(monkeypatch, unindexed):
     np.testing.assert_array_equal(labels, all_d.argmin(axis=1))
     np.testing.assert_allclose(dist, all_d.min(axis=1), rtol=0, atol=1e-12)
     assert {20, 21, 22} <= set(labels.tolist())
+    # Fitted again and grown as much: the grown centres are the new ones, not those of before.
+    model.fit(random_observations(n=2000, extent=10.0, seed=7))
+    model.assign(xy)
+    model.add_clusters([[30.5, 30.5], model.cluster_centers_[5] + [0.05, 0.0]], margin_m=2.0)
+    model.add_clusters([[29.0, 31.0]], margin_m=2.0)
+    all_d = np.linalg.norm(xy[:, None, :] - model.cluster_centers_[None], axis=-1)
+    np.testing.assert_array_equal(model.assign(xy)[0], all_d.argmin(axis=1))
 
 
 def test_partial_fit_first_call_fits_and_unfitted_errors():
