@@ -94,7 +94,7 @@ class LearnSettings(Section):
     max_clusters: Annotated[int, _f(
         "growth stops at this many clusters (each costs about 85 kB of memory and 15 kB of every snapshot)", ge=1)] = 5000
     half_life_s: Annotated[Union[Annotated[float, msgspec.Meta(gt=0)], None], _f(
-        "forgetting half-life (s of data time); unset: the map's own")] = None
+        "forgetting half-life (s of data time); unset: the map's own; inf: none (forgetting off, also for a map that had one)")] = None
 
 
 class SnapshotSettings(Section):

@@ -8,6 +8,7 @@ on the data alone, so feeding the same frames in the same order gives the same p
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -106,7 +107,9 @@ class Pipeline:
             log.warning("the LaCE map has no running sums (imported); serving it frozen")
             return None
         if lc.half_life_s is not None:
-            m.half_life_s = lc.half_life_s
+            # inf forgets nothing: the map's half-life is then dropped (also from its snapshots),
+            # not kept as inf, which would rescale every sum at every batch for nothing.
+            m.half_life_s = None if math.isinf(lc.half_life_s) else lc.half_life_s
         return OnlineRefiner(
             m,
             RefineSettings(lc.batch_observations, lc.growth, lc.growth_radius_m, lc.growth_min_observations, lc.max_pooled,

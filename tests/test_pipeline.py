@@ -100,6 +100,19 @@ def test_a_half_life_that_will_wipe_the_map_is_warned_about_once(caplog):
     assert said == [] and pipe.lace_map.n_obs_.sum() > 38_000
 
 
+def test_an_infinite_half_life_switches_off_a_maps_own_forgetting():
+    # A half-life once set was carried by the map and its snapshots: no setting turned it off.
+    frames = walker_frames(n_persons=4, duration_s=6.0, t0=1.7e9)
+    served = mapfile.load(default_map())
+    served.half_life_s = 86_400.0  # as a snapshot of a daemon that forgot brings it
+    cfg = load_config(None, {"learn.half_life_s": float("inf"), "learn.batch_observations": 5})
+    pipe = Pipeline({"lace": served}, cfg, learn=True)
+    for i, f in enumerate(frames):
+        pipe.learn(pipe.process("t", f, i).observations)
+    assert pipe.refiner.batches > 0 and pipe.lace_map.n_obs_.sum() > 39_848  # nothing of 2012 forgotten
+    assert mapfile.from_bytes(mapfile.to_bytes(pipe.lace_map)).half_life_s is None
+
+
 def test_a_tracker_too_slow_for_max_gap_is_told_why_nobody_is_predicted(caplog):
     # Every 2 s is over predict.max_gap_s (1.5 s): each sample starts its person's track over,
     # so nobody is ever predicted, and nothing was rejected or logged.
