@@ -27,6 +27,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
+from laced.config import Config
 from laced.errors import LacedError
 from laced.keys import Keys
 from laced.mcaplog import frames_to_tracks, source_runs
@@ -161,7 +162,11 @@ def _follow(session, keys: Keys, log_: ReplayLog, speed: float, truth: TrackTrut
             state.frames_sent += 1
 
     sub = session.declare_subscriber(keys.predictions_all, on_prediction)
-    sender = threading.Thread(target=publish, args=(log_, session, keys, speed), kwargs={"on_frame": on_frame}, daemon=True)
+    # The daemon runs the default limits but for the frame rate (lifted): the frames of a --log
+    # that it rejects after a tracker restart are said before they go out, as `laced replay
+    # --publish` says them.
+    sender = threading.Thread(target=publish, args=(log_, session, keys, speed), daemon=True,
+                              kwargs={"on_frame": on_frame, "restart_after_s": Config().limits.restart_after_s})
     decoder = msgspec.json.Decoder(PredictionFrame)
     sender.start()
     last_update = 0.0

@@ -426,9 +426,11 @@ def test_the_recorder_error_is_cleared_once_recording_resumes(tmp_path):
         rec.close(5.0)
 
 
-def test_the_demo_scores_a_log_whose_tracker_restarted_against_the_right_walks(tmp_path):
+def test_the_demo_scores_a_log_whose_tracker_restarted_against_the_right_walks(tmp_path, caplog):
     # The log's tracker restarted with its clock back at the start, its persons 30 m away: scored
     # by (source, id), the first run's predictions were held against the second run's walks.
+    # That the daemon rejects the frames of the first 2 s after the restart is said, as `laced
+    # replay --publish` says it.
     from laced.demo import run_demo
 
     frames = [lf.frame for lf in read_track_frames(sample_log())][2000:2400]
@@ -436,6 +438,9 @@ def test_the_demo_scores_a_log_whose_tracker_restarted_against_the_right_walks(t
              for f in frames[:200]]
     log = tmp_path / "restarted.mcap"
     write_track_log(frames + moved, log)
-    state = run_demo(log, tmp_path / "demo", speed=100)
+    with caplog.at_level("WARNING", logger="laced.replay"):
+        state = run_demo(log, tmp_path / "demo", speed=100)
     ade, fde = state.rolling()
     assert len(state.ade) > 100 and ade < 5.0 and fde < 10.0, (len(state.ade), ade, fde)
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert "come after a tracker restarted in the log (stamps going back)" in said, said
