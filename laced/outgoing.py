@@ -41,11 +41,6 @@ class Outgoing:
     writer: FrameWriter  # the run's, reused from frame to frame
 
     @property
-    def points(self) -> np.ndarray:
-        """The ranked samples (P, k, T, 2)."""
-        return self.paths[:, :-1]
-
-    @property
     def output(self) -> np.ndarray:
         """The single trajectory (P, T, 2)."""
         return self.paths[:, -1]
