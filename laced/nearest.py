@@ -14,6 +14,8 @@ reach of a centre get cells; the others share one block of empty cells.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -26,12 +28,17 @@ MAX_CELLS = 1_000_000
 # such outliers keep the area spacing).
 NEIGHBOUR_SPACING = 2.0
 BLOCK_SHIFT = 4  # blocks of at least 16 x 16 cells (more where the box is wide)
+# A lookup extended by new centres (a growing map) is built anew once they pass this fraction of
+# the centres it was built for: its cells keep the size chosen for the old centres' spacing.
+EXTEND_FRACTION = 0.25
 
 
 class NearestCentre:
-    """Nearest of ``centres`` (K, 2) to query points, and whether it lies within ``radius_m``."""
+    """Nearest of ``centres`` (K, 2) to query points, and whether it lies within ``radius_m``.
+    ``cell_m`` fixes the grid's cell side (default: from the centres' spacing); ``margin_m``
+    widens the grid by that much on every side, room for centres that `extended` adds later."""
 
-    def __init__(self, centres: np.ndarray, radius_m: float, cell_m: float | None = None) -> None:
+    def __init__(self, centres: np.ndarray, radius_m: float, cell_m: float | None = None, margin_m: float = 0.0) -> None:
         centres = np.ascontiguousarray(centres, dtype=float).reshape(-1, 2)
         # An infinite reach made an infinite grid: the build never ended.
         if not 0 < radius_m < float("inf"):
@@ -51,6 +58,9 @@ class NearestCentre:
         # An eighth of the mean centre spacing leaves most cells with one or two candidates.
         spacing = centre_spacing(centres, extent[0] * extent[1], self._tree)
         cell = cell_m or max(spacing / 8.0, 1e-3)
+        # Room around the centres for more to come (a growing map: see `extended`).
+        lo, hi = lo - margin_m, hi + margin_m
+        extent = hi - lo
         self._blocks = None
         if cell_m is None and np.prod(np.ceil(extent / cell) + 2) > MAX_CELLS:
             cell, lo, shape, cells = self._block_layout(lo, extent, cell)
@@ -62,6 +72,8 @@ class NearestCentre:
             gx = lo[0] + (np.arange(shape[0]) + 0.5) * cell
             gy = lo[1] + (np.arange(shape[1]) + 0.5) * cell
             cells = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
+        self._cell = cell
+        self._built_for = len(centres)
         self._fill(cells, cell)
         self._lo = lo
         self._lo_rows = lo[None, :]
@@ -111,21 +123,27 @@ class NearestCentre:
 
     def _fill(self, grid: np.ndarray, cell: float) -> None:
         """The candidate tables of the cells centred at ``grid`` (M, 2), side ``cell``."""
+        self._n = len(self.centres)
+        table, count, self._first, self._fallback = self._cell_tables(grid, cell)
+        # Keep only as many columns as the busiest cell needs: fewer gathers per query.
+        self._table = np.ascontiguousarray(table[:, : max(int(count.max()), 1)])
+        self._any_fallback = bool(self._fallback.any())
+
+    def _cell_tables(self, grid: np.ndarray, cell: float) -> tuple[np.ndarray, ...]:
+        """For the cells centred at ``grid`` (M, 2), side ``cell``: their candidates (M,
+        CANDIDATES) int64, how many of those are possible (M,), the centre that decides each
+        cell alone (M,) (-1: none; len(centres): the cell is out of reach), and whether the
+        tree must answer for the cell (M,) bool."""
         centres, radius_m = self.centres, self.radius_m
         k = min(CANDIDATES + 1, len(centres))
         # Every point of a cell is within half a diagonal of its centre, so a centre can only
         # be nearest to one of them if it is within d_1 + a diagonal of the cell centre.
         half_diag = cell * np.sqrt(0.5)
-        # A cell whose nearest centre is farther than the reach plus half a diagonal is out of
-        # reach, so only centres within the reach plus three half diagonals can be candidates of
-        # a cell in reach: the tree skips the rest (inf), which fills a grid about twice as fast
-        # (the bundled map 28 -> 15 ms, 3,000 centres 221 -> 110 ms). The margin covers rounding.
-        bound = (radius_m + 3.0 * half_diag) * (1 + 1e-9) + 1e-9
-        dist, idx = self._tree.query(grid, k=k, distance_upper_bound=bound)
+        dist, idx = self._tree.query(grid, k=k, distance_upper_bound=_search_bound(radius_m, cell))
         dist, idx = dist.reshape(len(grid), k), idx.reshape(len(grid), k)
         possible = dist <= dist[:, :1] + 2.0 * half_diag
         # Impossible candidates repeat the nearest one, so they never win the argmin.
-        table = np.where(possible[:, :CANDIDATES], idx[:, :CANDIDATES], idx[:, :1])
+        table = np.where(possible[:, :CANDIDATES], idx[:, :CANDIDATES], idx[:, :1]).astype(np.int64, copy=False)
         if table.shape[1] < CANDIDATES:
             table = np.pad(table, ((0, 0), (0, CANDIDATES - table.shape[1])), mode="edge")
         # No point of the cell is within reach of any centre: only the sentinel, at infinity.
@@ -133,17 +151,76 @@ class NearestCentre:
         table[off] = len(centres)
         count = np.where(off, 1, possible[:, :CANDIDATES].sum(axis=1))
         fallback = (possible[:, CANDIDATES] & ~off) if k > CANDIDATES else np.zeros(len(grid), dtype=bool)
-        # Keep only as many columns as the busiest cell needs: fewer gathers per query.
-        self._table = np.ascontiguousarray(table[:, : max(int(count.max()), 1)], dtype=np.int64)
         # Cells with one possible centre whose every point is within reach of it (with a margin
-        # far above rounding) are decided by the lookup alone: ``_first`` holds that centre. It
+        # far above rounding) are decided by the lookup alone: ``first`` holds that centre. It
         # holds len(centres) in cells out of reach, and -1 in the rest, which compare their
         # candidates' exact squared distances. One table, so a query gathers once.
         inside = (count == 1) & ~off & ~fallback & (dist[:, 0] + half_diag <= radius_m * (1 - 1e-9) - 1e-9)
-        self._first = np.where(inside | off, self._table[:, 0], -1)
-        self._n = len(centres)
-        self._fallback = fallback
-        self._any_fallback = bool(fallback.any())
+        first = np.where(inside | off, table[:, 0], -1)
+        return table, count, first, fallback
+
+    def extended(self, more: np.ndarray) -> NearestCentre | None:
+        """This lookup with the centres ``more`` (M, 2) appended, which take the indices after
+        the old ones; None where it cannot be extended, and one must be built anew: when they
+        lie near the edge of its grid or in blocks it has no cells for, or would make the
+        centres more than EXTEND_FRACTION above those it was built for (its cells were sized
+        for their spacing), or when it holds too few centres.
+
+        Only the cells within the search bound of a new centre are filled again: every other
+        cell's candidates are the old ones, since the tree never returns a centre beyond the
+        bound. Growing a map by a few clusters then costs milliseconds instead of a whole
+        build (hundreds of milliseconds at 3,000 clusters). Its answers are those of a new
+        lookup (up to ties between equidistant centres)."""
+        more = np.ascontiguousarray(more, dtype=float).reshape(-1, 2)
+        n_old, n_new = len(self.centres), len(self.centres) + len(more)
+        if self._tree is None or n_old <= CANDIDATES or not len(more) or n_new > self._built_for * (1 + EXTEND_FRACTION):
+            return None
+        cell = self._cell
+        bound = _search_bound(self.radius_m, cell)
+        # The cells whose centres may lie within the bound of a new centre: a square of them
+        # around each. Off the grid's spare border, so that points clamped onto the border
+        # stay out of reach of every centre.
+        lo = np.floor((more - bound - self._lo) * self._inv_cell).astype(np.int64)
+        hi = np.floor((more + bound - self._lo) * self._inv_cell).astype(np.int64)
+        if (lo < 1).any() or (hi > self._top - 1).any():
+            return None
+        span = np.arange(int((hi - lo).max()) + 1)
+        gx = np.broadcast_to((lo[:, 0, None] + span)[:, :, None], (len(more), len(span), len(span)))
+        gy = np.broadcast_to((lo[:, 1, None] + span)[:, None, :], gx.shape)
+        within = (gx <= hi[:, 0, None, None]) & (gy <= hi[:, 1, None, None])
+        g = np.unique(np.column_stack([gx[within], gy[within]]), axis=0)
+        rows = self._rows_of(g)
+        if self._blocks is not None and rows.min() < 1 << (2 * self._shift):
+            return None  # a block without cells: they lie out of reach of every old centre
+        new = copy.copy(self)  # the grid's geometry is shared; the tables are new arrays
+        new.centres = np.vstack([self.centres, more])
+        new._cx = np.append(new.centres[:, 0], np.inf)
+        new._cy = np.append(new.centres[:, 1], np.inf)
+        new._tree = cKDTree(new.centres)
+        new._n = n_new
+        table, count, first, fallback = new._cell_tables(self._lo + (g + 0.5) * cell, cell)
+        # The sentinel index moves to the end, past the new centres.
+        width = max(self._table.shape[1], int(count.max()))
+        new._table = np.where(self._table == n_old, n_new, self._table)
+        if width > new._table.shape[1]:  # repeating a row's last candidate changes no argmin
+            new._table = np.pad(new._table, ((0, 0), (0, width - new._table.shape[1])), mode="edge")
+        new._table[rows] = table[:, :width]
+        new._first = np.where(self._first == n_old, n_new, self._first)
+        new._first[rows] = first
+        new._fallback = self._fallback.copy()
+        new._fallback[rows] = fallback
+        new._any_fallback = bool(new._fallback.any())
+        return new
+
+    def _rows_of(self, g: np.ndarray) -> np.ndarray:
+        """The table rows of the cells at integer grid coordinates ``g`` (N, 2), clamped onto the
+        grid (``g`` may be changed in place)."""
+        if self._blocks is None:
+            # One call clamps both columns and combines them: a step of the roll-out makes a
+            # query, so its numpy calls count.
+            return np.ravel_multi_index((g[:, 0], g[:, 1]), self._shape, mode="clip")
+        np.minimum(np.maximum(g, 0, out=g), self._top, out=g)  # np.clip is slower here
+        return self._blocks.take((g >> self._shift) @ self._block_strides) + (g & self._mask) @ self._local_strides
 
     def query(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Index of the nearest centre (N,) and whether it is within reach (N,) bool, for xy (N, 2).
@@ -161,14 +238,7 @@ class NearestCentre:
             # The grid origin repeated per point: subtracting a (2,) row would broadcast over an
             # axis of length 2, four times slower than this elementwise subtraction.
             self._lo_rows = np.tile(self._lo, (max(n, 2 * len(self._lo_rows)), 1))
-        g = ((xy - self._lo_rows[:n]) * self._inv_cell).astype(np.intp)
-        if self._blocks is None:
-            # One call clamps both columns and combines them: a step of the roll-out makes this
-            # query, so its numpy calls count.
-            flat = np.ravel_multi_index((g[:, 0], g[:, 1]), self._shape, mode="clip")
-        else:
-            np.minimum(np.maximum(g, 0, out=g), self._top, out=g)  # np.clip is slower here
-            flat = self._blocks.take((g >> self._shift) @ self._block_strides) + (g & self._mask) @ self._local_strides
+        flat = self._rows_of(((xy - self._lo_rows[:n]) * self._inv_cell).astype(np.intp))
         # Most cells decide alone; the others compare the squared distances of their candidates.
         nearest = self._first.take(flat)
         check = (nearest < 0).nonzero()[0]
@@ -210,6 +280,15 @@ def centre_spacing(centres: np.ndarray, area_m2: float, tree: cKDTree) -> float:
         if neighbour > 0:
             spacing = min(spacing, NEIGHBOUR_SPACING * neighbour)
     return spacing
+
+
+def _search_bound(radius_m: float, cell: float) -> float:
+    """How far from a cell's centre its candidates are searched. A cell whose nearest centre is
+    farther than the reach plus half a diagonal is out of reach, so only centres within the
+    reach plus three half diagonals can be candidates of a cell in reach: the tree skips the
+    rest, which fills a grid about twice as fast (the bundled map 28 -> 15 ms, 3,000 centres
+    221 -> 110 ms). The margin covers rounding."""
+    return (radius_m + 3.0 * (cell * np.sqrt(0.5))) * (1 + 1e-9) + 1e-9
 
 
 def _largest_square_within(r: float) -> float:

@@ -225,6 +225,46 @@ def bundled_map():
     return mapfile.load(default_map())
 
 
+def test_grown_clusters_extend_the_usable_lookup_and_predict_as_with_a_new_one(bundled_map):
+    """Clusters grown between the map's centres, once they learn, join the usable-centre lookup
+    by extension (only the cells near them are filled again; a build takes tens of ms). The
+    predictions, for persons walking through them, are those with a lookup built anew. One
+    grown beyond the lookup's grid builds it anew, with room for the next one beside it."""
+    import copy
+
+    model = copy.deepcopy(bundled_map)
+    radius = LacePredictor(model).radius_m
+    before = model.usable_lookup(radius)[0]
+    c = model.cluster_centers_
+    grown = (c[:2] + c[[np.argsort(np.hypot(*(c - c[i]).T))[1] for i in range(2)]]) / 2  # between neighbours
+    model.add_clusters(grown)
+    t = model.t_max_ + 1.0 + np.arange(6)
+    model.partial_fit(Observations(t, np.repeat(grown, 3, axis=0), np.ones(6), np.zeros(6)))
+    lookup = model.usable_lookup(radius)[0]
+    assert lookup is not before and lookup._built_for == len(before.centres) == len(c)
+    assert len(lookup.centres) == len(c) + 2
+    rebuilt = copy.deepcopy(model)
+    rebuilt._usable_lookup = None
+    xy = np.concatenate([grown[:, None, :] + np.array([[-2.0, 0.0], [-1.0, 0.0], [0.0, 0.0]])[None],
+                         c[5:25, None, :] + np.array([[0.0, -2.0], [0.0, -1.0], [0.0, 0.0]])[None]])
+    h = History(xy, model.dt_s)
+    a = LacePredictor(model).predict(h, 20, 5, np.random.default_rng(4))
+    b = LacePredictor(rebuilt).predict(h, 20, 5, np.random.default_rng(4))
+    assert rebuilt.usable_lookup(radius)[0]._built_for == len(c) + 2
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.step_log_prob, b.step_log_prob)
+    np.testing.assert_array_equal(a.on_map, b.on_map)
+    np.testing.assert_array_equal(a.start_cluster, b.start_cluster)
+    assert (a.start_cluster[:2] == [len(c), len(c) + 1]).all()
+    # A cluster beyond the lookup's grid builds it anew, with room for the next ones there.
+    east = model.bounds_.xmax + np.array([[3.0, 0.0], [6.0, 0.0]]) + [0.0, model.bounds_.ymin + 5.0]
+    for i, k in ((0, len(c) + 3), (1, len(c) + 3)):  # built for: the build, then kept and extended
+        model.add_clusters(east[i : i + 1])
+        model.partial_fit(Observations(model.t_max_ + 1.0 + np.arange(3), np.repeat(east[i : i + 1], 3, axis=0), np.ones(3), np.zeros(3)))
+        lookup = model.usable_lookup(radius)[0]
+        assert lookup._built_for == k and len(lookup.centres) == len(c) + 3 + i
+
+
 @pytest.mark.parametrize("which", ["corridor", "bundled"])  # the bundled one has heavy first cells
 @pytest.mark.parametrize("n", [300, 20_000])  # the daemon's batches and the sorted large ones
 def test_guide_table_draws_exactly_what_the_binary_search_draws(corridor_map, bundled_map, which, n):
