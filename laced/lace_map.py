@@ -31,6 +31,9 @@ GROWN_UNINDEXED = 256
 # 3,000-cluster map, 9 builds during its growth became 1 (bundled map 10 -> 2), for a grid with
 # more cells (+57 % on the bundled map with a cluster 40 m east of it, +28 % at 3,000 clusters).
 GROWTH_ROOM_M = 5.0
+# Rows of room kept after the per-cluster arrays of a map that grew, so that the next growth
+# events do not copy them (at the default bins a cluster's rows take 36 kB: 2.3 MB of room).
+GROWTH_ROWS_ROOM = 64
 
 
 class LaceMap(BaseEstimator):
@@ -202,9 +205,7 @@ class LaceMap(BaseEstimator):
             return self
         ns = self.grid.n_states
         self.cluster_centers_ = np.vstack([self.cluster_centers_, centers])
-        self._cum = np.vstack([self._cum, np.zeros((n_new, ns))])
-        self._post = np.vstack([self._post, np.zeros((n_new, ns))])
-        self._counts = np.vstack([self._counts, np.zeros((n_new, ns))])
+        self._cum, self._post, self._counts = (_with_zero_rows(a, n_new) for a in (self._cum, self._post, self._counts))
         lo = np.minimum([self.bounds_.xmin, self.bounds_.ymin], centers.min(axis=0) - margin_m)
         hi = np.maximum([self.bounds_.xmax, self.bounds_.ymax], centers.max(axis=0) + margin_m)
         self.bounds_ = Bounds(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
@@ -299,8 +300,7 @@ class LaceMap(BaseEstimator):
             self._stale = np.append(self._stale, np.ones(appended, dtype=bool))
             self._row_version = np.append(self._row_version, np.full(appended, stamp, dtype=np.int64))
             if self._derived is not None:
-                self._derived = {name: np.concatenate([a, np.zeros((appended,) + a.shape[1:])])
-                                 for name, a in self._derived.items()}
+                self._derived = {name: _with_zero_rows(a, appended) for name, a in self._derived.items()}
             return
         if rows is None or getattr(self, "_stale", None) is None or len(self._stale) != k:
             self._stale = np.ones(k, dtype=bool)
@@ -559,6 +559,22 @@ def _same_usable(cached: tuple, radius_m: float, usable: np.ndarray) -> bool:
     radius, mask = cached[0]
     n = len(mask)
     return radius == radius_m and len(usable) > n and usable[:n].tobytes() == mask and not usable[n:].any()
+
+
+def _with_zero_rows(a: np.ndarray, n: int) -> np.ndarray:
+    """``a`` (K, ...) with ``n`` zero rows after its own: a view of a buffer with room for
+    GROWTH_ROWS_ROOM more rows. Growth adds a few clusters at a time, and copying every
+    per-cluster array at each growth event took about 25 ms of the worker's clock at 3,000
+    clusters (110 MB); the rows are now copied once per GROWTH_ROWS_ROOM clusters."""
+    k, base = len(a), a.base
+    if (isinstance(base, np.ndarray) and base.dtype == a.dtype and base.shape[1:] == a.shape[1:]
+            and len(base) >= k + n and a.ctypes.data == base.ctypes.data and a.flags.c_contiguous):
+        out = base[: k + n]  # a is base[:k]: the rows after it are the room
+    else:
+        out = np.empty((k + n + GROWTH_ROWS_ROOM,) + a.shape[1:], dtype=a.dtype)[: k + n]
+        out[:k] = a
+    out[k:] = 0
+    return out
 
 
 def kl_divergence(raw: np.ndarray, lam: np.ndarray, epsilon: float = KL_EPSILON) -> np.ndarray:

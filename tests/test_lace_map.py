@@ -130,6 +130,41 @@ def test_add_clusters_grows_the_map_and_new_clusters_learn():
     assert model.n_obs_[5] == 2 and model.usable_[5]
 
 
+def test_growth_in_small_steps_appends_rows_into_room_kept_after_them(monkeypatch):
+    """Growth writes the new clusters' rows into room after the per-cluster arrays, copying
+    them only when the room is used up, with the same sums and derived tables as copying them
+    at every growth event (each grown cluster learns in between, so stale rows would show)."""
+    import laced.lace_map as lm
+
+    monkeypatch.setattr(lm, "GROWTH_ROWS_ROOM", 3)
+
+    def grow(model):
+        buffers = []
+        for i in range(6):
+            model.add_clusters([[20.0 + 3 * i, 20.0]], margin_m=1.0)
+            buffers.append({"cum": model._cum, "raw": model._derived["raw"]})
+            t = 2000.0 + 10 * i + np.arange(2)
+            model.partial_fit(Observations(t, np.array([[20.1 + 3 * i, 20.0], [19.9 + 3 * i, 20.0]]), np.ones(2), np.zeros(2)))
+            model.kl_  # derived again: the next growth extends the derived tables too
+        return buffers
+
+    models = [LaceMap(5).fit(random_observations(n=1000, extent=5.0)) for _ in range(2)]
+    for m in models:
+        m.kl_
+    kept = grow(models[0])
+    with monkeypatch.context() as copying:  # what growth did before: copy every array
+        copying.setattr(lm, "_with_zero_rows", lambda a, n: np.concatenate([a, np.zeros((n,) + a.shape[1:])]))
+        copied = grow(models[1])
+    for name in ("cum", "raw"):
+        # Room for 3 more rows: the 1st growth copies, the next 3 fill its room, the 5th copies.
+        shared = [np.shares_memory(kept[i][name], kept[i + 1][name]) for i in range(5)]
+        assert shared == [True, True, True, False, True], name
+        assert not any(np.shares_memory(copied[i][name], copied[i + 1][name]) for i in range(5))
+    for name in ("_cum", "_post", "_counts", "n_obs_", "raw_", "laminar_", "kl_", "cluster_centers_"):
+        np.testing.assert_array_equal(getattr(models[0], name), getattr(models[1], name), err_msg=name)
+    assert models[0].n_clusters_ == 11 and models[0].usable_.all()
+
+
 @pytest.mark.parametrize("unindexed", [0, 256])  # the lookup built again at once, or kept
 def test_assign_after_growth_is_the_nearest_centre(monkeypatch, unindexed):
     """Grown clusters the assignment lookup does not cover yet still win the points they are
