@@ -203,7 +203,6 @@ class LaceMap(BaseEstimator):
         n_new = len(centers)
         if n_new == 0:
             return self
-        ns = self.grid.n_states
         self.cluster_centers_ = np.vstack([self.cluster_centers_, centers])
         self._cum, self._post, self._counts = (_with_zero_rows(a, n_new) for a in (self._cum, self._post, self._counts))
         lo = np.minimum([self.bounds_.xmin, self.bounds_.ymin], centers.min(axis=0) - margin_m)
