@@ -424,7 +424,8 @@ class LaceMap(BaseEstimator):
                 old = cached[2]
                 if len(labels) > len(old) and np.array_equal(labels[: len(old)], old):
                     lookup = cached[1].extended(self.cluster_centers_[labels[len(old) :]])
-                    margin = GROWTH_ROOM_M  # built anew for a growing map: room for its next clusters
+                    if lookup is None:
+                        margin = GROWTH_ROOM_M  # built anew for a growing map: room for its next clusters
             if lookup is None:
                 lookup = NearestCentre(self.cluster_centers_[labels], radius_m, margin_m=margin)
             cached = self._usable_lookup = (key, lookup, labels)

@@ -180,14 +180,14 @@ class NearestCentre:
         # The cells whose centres may lie within the bound of a new centre: a square of them
         # around each. Off the grid's spare border, so that points clamped onto the border
         # stay out of reach of every centre.
-        lo = np.floor((more - bound - self._lo) * self._inv_cell).astype(np.int64)
-        hi = np.floor((more + bound - self._lo) * self._inv_cell).astype(np.int64)
-        if (lo < 1).any() or (hi > self._top - 1).any():
+        low = np.floor((more - bound - self._lo) * self._inv_cell).astype(np.int64)  # cell coordinates
+        high = np.floor((more + bound - self._lo) * self._inv_cell).astype(np.int64)
+        if (low < 1).any() or (high > self._top - 1).any():
             return None
-        span = np.arange(int((hi - lo).max()) + 1)
-        gx = np.broadcast_to((lo[:, 0, None] + span)[:, :, None], (len(more), len(span), len(span)))
-        gy = np.broadcast_to((lo[:, 1, None] + span)[:, None, :], gx.shape)
-        within = (gx <= hi[:, 0, None, None]) & (gy <= hi[:, 1, None, None])
+        span = np.arange(int((high - low).max()) + 1)
+        gx = np.broadcast_to((low[:, 0, None] + span)[:, :, None], (len(more), len(span), len(span)))
+        gy = np.broadcast_to((low[:, 1, None] + span)[:, None, :], gx.shape)
+        within = (gx <= high[:, 0, None, None]) & (gy <= high[:, 1, None, None])
         g = np.unique(np.column_stack([gx[within], gy[within]]), axis=0)
         rows = self._rows_of(g)
         if self._blocks is not None and rows.min() < 1 << (2 * self._shift):
