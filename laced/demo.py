@@ -33,7 +33,7 @@ from laced.keys import Keys
 from laced.mcaplog import frames_to_tracks, source_runs
 from laced.messages import PredictionFrame, Status
 from laced.replay import ReplayLog, TrackTruth, publish
-from laced.service import SNAPSHOT_GLOB
+from laced.service import SNAPSHOT_GLOB, remove_snapshot
 from laced.transport import client_settings, open_session
 
 ROLLING = 500  # predictions in the rolling ADE/FDE
@@ -112,7 +112,7 @@ def run_demo(
     # The daemon loads the newest snapshot of its state folder over any --map: an earlier run's
     # would be served instead (the sample learned again on top of it, or a site's --map ignored).
     for earlier in state_dir.glob(SNAPSHOT_GLOB):
-        earlier.unlink()
+        remove_snapshot(earlier)
     cmd = [
         sys.executable, "-m", "laced", "serve", "--listen", endpoint, "--record", str(record_dir),
         "--state-dir", str(state_dir), "--set", f"limits.max_frames_per_s={rate:.0f}", *(extra_args or []),

@@ -51,6 +51,7 @@ class OnlineRefiner:
         self.clusters_added = 0
         self.pool_dropped = 0
         self.outside = 0
+        self.pool_changes = 0  # how often the pool changed: a snapshot keeps it (laced.poolfile)
         self.at_max_clusters = settings.growth and lace_map.n_clusters_ >= settings.max_clusters
         if self.at_max_clusters:
             log.warning("the map has %d clusters, learn.max_clusters is %d: it will not grow",
@@ -59,6 +60,22 @@ class OnlineRefiner:
     @property
     def pooled(self) -> int:
         return len(self._pool)
+
+    @property
+    def pool(self) -> Observations:
+        """The observations pooled for growth, not yet in reach of a cluster."""
+        return self._pool
+
+    def restore_pool(self, obs: Observations) -> int:
+        """Pool again the observations a snapshot kept (`pool`), so that growth goes on from
+        them after a restart; those now within reach (another map) are queued to learn. Returns
+        how many were pooled; none when growth is off."""
+        if not len(obs) or not self.settings.growth or self.at_max_clusters:
+            return 0
+        near = self._reachable(obs)
+        self._queue(obs[near])
+        self._pool_in(obs[~near])
+        return int(np.count_nonzero(~near))
 
     def add(self, obs: Observations) -> list[MapEvent]:
         """Take new observations; returns the map events of the batches and growth they caused."""
@@ -110,6 +127,7 @@ class OnlineRefiner:
             return
         self._pool = Observations.concatenate([self._pool, obs])
         self._pool_new += len(obs)
+        self.pool_changes += 1
         excess = len(self._pool) - self.settings.max_pooled
         if excess > 0:
             # The sparsest cells' observations go first (the oldest among equals): a pool that
@@ -146,6 +164,7 @@ class OnlineRefiner:
             full = np.sort(full[np.argsort(-counts[full], kind="stable")[:room]])
         if len(full) == 0:
             return []
+        self.pool_changes += 1
         sums = np.stack([np.bincount(inverse, weights=self._pool.xy[:, j], minlength=len(counts)) for j in (0, 1)], axis=1)
         centers = sums[full] / counts[full, None]
         stamp = float(self._pool.t.max())

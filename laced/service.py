@@ -38,7 +38,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from laced import foxglove, mapfile, transport
+from laced import foxglove, mapfile, poolfile, transport
 from laced.config import Config
 from laced.errors import LacedError, MapFileError
 from laced.intake import IDLE_CHECK_S, PERSON_REASONS, Intake, Rejection, RejectionLog
@@ -140,6 +140,12 @@ def snapshot_path(state: Path, version: int, now_ms: int | None = None) -> Path:
     return state / f"snapshot-{max([now_ms, *taken]):015d}-v{version:09d}.lace"
 
 
+def remove_snapshot(path: Path) -> None:
+    """Delete a snapshot and its growth pool."""
+    path.unlink(missing_ok=True)
+    poolfile.pool_path(path).unlink(missing_ok=True)
+
+
 def prepare_state_dir(path: str | Path) -> int:
     """Create the state folder, prove it writable and take it for this daemon, or fail the start
     with one clear line (snapshots are how the learned map survives; finding out at the first
@@ -154,6 +160,10 @@ def prepare_state_dir(path: str | Path) -> int:
         lock = lock_state_dir(p)
         for stale in p.glob(".snapshot-*.tmp"):
             stale.unlink()
+        # The pool of a snapshot whose own write then failed (it goes first).
+        for pool in p.glob(f"snapshot-*.lace{poolfile.SUFFIX}"):
+            if not pool.with_name(pool.name[: -len(poolfile.SUFFIX)]).exists():
+                pool.unlink()
     except OSError as exc:
         raise LacedError(
             f"state directory {p} is not writable ({exc.strerror or exc}): the learned map could not be kept"
@@ -236,6 +246,7 @@ class Service:
         # file, or the snapshot written last): unchanged, the next snapshot would be a copy, and a
         # copy of the configured map would win over another --map at the next start.
         self._saved_version: int | None = None
+        self._saved_pool = 0  # the refiner's pool_changes on disk: the growth pool changes alone too
         self.snapshot_errors = 0
         self._snapshot_thread: threading.Thread | None = None
         self._state_lock: int | None = None  # descriptor holding the state folder (lock_state_dir)
@@ -267,6 +278,7 @@ class Service:
         self.model = self.maps.get("lace") or next(iter(self.maps.values()))
         if "lace" in self.maps:
             self._saved_version = int(self.maps["lace"].version_)
+        self._restore_pool()
         log.info(
             "loaded %s: %s map v%d, %d clusters", self.map_source, self.model.kind,
             int(getattr(self.model, "version_", 0)), int(getattr(self.model, "n_clusters_", 0)),
@@ -579,7 +591,9 @@ class Service:
         model = self.maps.get("lace")
         if not state or model is None or not getattr(model, "has_running_sums_", False):
             return
-        if int(model.version_) == self._saved_version:
+        ref = self.pipeline.refiner
+        pool_changes = ref.pool_changes if ref is not None else 0
+        if int(model.version_) == self._saved_version and pool_changes == self._saved_pool:
             return
         busy = self._snapshot_thread is not None and self._snapshot_thread.is_alive()
         if busy and not final:
@@ -588,11 +602,30 @@ class Service:
         if busy:
             self._snapshot_thread.join()
         data, version = self._map_file("lace"), int(model.version_)
-        self._snapshot_thread = threading.Thread(target=self._write_snapshot, args=(data, Path(state), version),
+        pool = poolfile.to_bytes(ref.pool) if ref is not None and ref.pooled else None
+        self._snapshot_thread = threading.Thread(target=self._write_snapshot,
+                                                 args=(data, pool, Path(state), version, pool_changes),
                                                  name="laced-snapshot", daemon=True)
         self._snapshot_thread.start()
         if final:
             self._snapshot_thread.join()
+
+    def _restore_pool(self) -> None:
+        """Pool again what the loaded snapshot's growth pool holds, when it has one."""
+        ref = self.pipeline.refiner
+        if ref is None or not self.map_source.startswith(SNAPSHOT_SOURCE):
+            return
+        path = poolfile.pool_path(Path(self.map_source[len(SNAPSHOT_SOURCE) :]))
+        if not path.exists():
+            return
+        try:
+            pool = poolfile.load(path)
+        except LacedError as exc:
+            log.warning("skipping the growth pool: %s", exc)
+            return
+        pooled = ref.restore_pool(pool)  # none with growth off or at learn.max_clusters
+        self._saved_pool = ref.pool_changes
+        log.info("restored %d of the %d observations pooled for growth in %s", pooled, len(pool), path)
 
     def _map_file(self, kind: str) -> bytes:
         """The file bytes of the served map ``kind`` as it is now (worker only, or before it
@@ -609,11 +642,13 @@ class Service:
         """Every served map, not only the LaCE one: the method may use another (cliff)."""
         return {kind: self._map_file(kind) for kind in self.maps}
 
-    def _write_snapshot(self, data: bytes, state: Path, version: int) -> None:
+    def _write_snapshot(self, data: bytes, pool: bytes | None, state: Path, version: int, pool_changes: int) -> None:
         _name_native_thread("laced-snapshot")
         path = snapshot_path(state, version)
         while True:
             try:
+                if pool is not None:  # first: a snapshot on disk has its pool, or had none
+                    mapfile.write_atomic(pool, poolfile.pool_path(path))
                 mapfile.write_atomic(data, path)
                 break
             except OSError as exc:
@@ -623,19 +658,19 @@ class Service:
                 older = snapshot_files(state)[1:]
                 if exc.errno in (errno.ENOSPC, errno.EDQUOT) and older:
                     log.warning("state folder full: deleting the oldest snapshot %s to make room", older[-1])
-                    older[-1].unlink(missing_ok=True)
+                    remove_snapshot(older[-1])
                     continue
                 self.snapshot_errors += 1
                 self.snapshot_error = f"{path}: {exc}"
                 log.error("snapshot failed (%d so far): %s", self.snapshot_errors, self.snapshot_error)
                 return
         self.snapshot_error = None
-        self._saved_version = version
+        self._saved_version, self._saved_pool = version, pool_changes
         self.last_snapshot = str(path)
         self.snapshots_written += 1
         others = [p for p in snapshot_files(state) if p != path]
         for old in others[self.config.snapshot.keep - 1 :]:
-            old.unlink(missing_ok=True)
+            remove_snapshot(old)
         if self.recorder is not None:
             self.recorder.put(map_events_topic(self.keys), MAP_EVENT_SCHEMA,
                               SnapshotEvent(stamp_s=time.time(), map_version=version, path=str(path)))

@@ -345,3 +345,40 @@ def test_tracks_that_stand_off_the_map_are_counted_and_said(tmp_path):
         assert d.log_text().count("stood on the map") == 1  # once per streak
     finally:
         d.close()
+
+
+def test_the_growth_pool_is_snapshot_and_pooled_again_at_the_next_start(tmp_path):
+    """Observations pooled beyond the map, too few to grow, are kept with the snapshot at
+    SIGTERM (the map itself learned nothing); the next start pools them again, and a few more
+    grow a cluster there."""
+    from laced import poolfile
+    from laced.messages import PersonObservation, TrackFrame
+    from laced.resources import default_map
+
+    b = mapfile.load(default_map()).bounds_
+    x0, y0 = 2.0 * ((b.xmax + 30.0) // 2.0) + 0.3, 2.0 * (b.ymin // 2.0) + 0.3  # inside one 2-m growth cell
+
+    def frames(first: int, n: int) -> list:  # 10 persons walking slowly east, 10 Hz
+        return [TrackFrame(stamp_s=1.7e9 + k / 10, persons=[
+            PersonObservation(id=i, x_m=x0 + 0.02 * k, y_m=y0 + 0.1 * i) for i in range(10)]) for k in range(first, first + n)]
+
+    d = Daemon(tmp_path, "--learn", *SETTINGS)
+    try:
+        drive(d, {"cam": (frames(0, 45), "application/json")})
+        assert wait_until(lambda: d.status().frames_accepted == 45)
+        status = d.status()
+        assert 30 <= status.observations_pooled < 50 and status.map_version == d.first_status.map_version
+        assert d.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        d.close()
+    (snap,) = d.state_dir.glob("snapshot-*.lace")
+    assert len(poolfile.load(poolfile.pool_path(snap))) == status.observations_pooled
+    again = Daemon(tmp_path, "--learn", *SETTINGS)
+    try:
+        assert again.first_status.observations_pooled == status.observations_pooled
+        n = status.observations_pooled
+        assert f"restored {n} of the {n} observations pooled for growth in {poolfile.pool_path(snap)}" in again.log_text()
+        drive(again, {"cam": (frames(45, 30), "application/json")})
+        assert wait_until(lambda: again.status().map_clusters == status.map_clusters + 1), again.log_text()
+    finally:
+        again.close()

@@ -470,6 +470,22 @@ def test_a_second_daemon_on_the_same_state_folder_fails_with_one_line_and_a_kill
         d2.close()
 
 
+def test_a_snapshot_goes_with_its_growth_pool_and_a_pool_left_alone_is_removed_at_start(tmp_path):
+    # A pool goes to disk before its snapshot: one whose snapshot then failed is left alone.
+    from laced import poolfile
+    from laced.service import prepare_state_dir, remove_snapshot
+
+    kept, gone, failed = (tmp_path / f"snapshot-00000000000000{i}-v00000000{i}.lace" for i in (1, 2, 3))
+    for snap in (kept, gone):
+        snap.write_bytes(b"map")
+        poolfile.pool_path(snap).write_bytes(b"pool")
+    poolfile.pool_path(failed).write_bytes(b"pool")
+    remove_snapshot(gone)  # the rotation, and a full folder making room
+    assert not gone.exists() and not poolfile.pool_path(gone).exists()
+    os.close(prepare_state_dir(tmp_path))
+    assert not poolfile.pool_path(failed).exists() and poolfile.pool_path(kept).read_bytes() == b"pool"
+
+
 def test_a_lock_file_this_daemon_may_not_write_still_locks_the_state_folder(tmp_path):
     # Left by another user's daemon (root trying the folder by hand); immutable: EPERM for root too.
     from laced.errors import LacedError

@@ -81,3 +81,50 @@ def test_growth_stops_at_max_clusters_with_the_fullest_cells_and_pools_no_more(c
     assert model.n_clusters_ == k0 + 30 == refiner.clusters_added + k0 and refiner.pooled == 0
     assert "reached learn.max_clusters" in caplog.text
     assert refiner.learned + refiner._n_pending + refiner.pool_dropped + refiner.outside == n
+
+
+def test_a_growth_pool_kept_in_a_file_goes_on_growing_after_a_restart(corridor_map, tmp_path):
+    """30 observations pooled, then a restart with the pool restored from its file: 25 more
+    grow a cluster there, as 55 did without a restart, while 25 alone grow nothing."""
+    from laced import poolfile
+
+    rng = np.random.default_rng(8)
+    xy = [60.5, -41.5] + rng.uniform(0, 1, (55, 2))  # one 2-m growth cell, far from the corridor
+    far = Observations(3e9 + np.arange(55.0), xy, np.full(55, 1.0), rng.uniform(0, 2 * np.pi, 55))
+    settings = RefineSettings(growth_min_observations=50)
+    before = OnlineRefiner(copy.deepcopy(corridor_map), settings)
+    assert before.add(far[:30]) == [] and before.pooled == 30 and before.pool_changes == 1
+    path = tmp_path / "snapshot-000000000000001-v000000001.lace.pool"
+    path.write_bytes(poolfile.to_bytes(before.pool))
+    assert poolfile.pool_path(tmp_path / "snapshot-000000000000001-v000000001.lace") == path
+
+    def grows(restored: bool) -> int:
+        model = copy.deepcopy(corridor_map)
+        refiner = OnlineRefiner(model, settings)
+        if restored:
+            assert refiner.restore_pool(poolfile.load(path)) == 30
+        refiner.add(far[30:])
+        return model.n_clusters_ - corridor_map.n_clusters_
+
+    straight = copy.deepcopy(corridor_map)
+    OnlineRefiner(straight, settings).add(far)
+    assert grows(True) == straight.n_clusters_ - corridor_map.n_clusters_ == 1
+    assert grows(False) == 0
+    # Growth off (a restart with learn.growth = false): nothing to pool.
+    assert OnlineRefiner(copy.deepcopy(corridor_map), RefineSettings(growth=False)).restore_pool(poolfile.load(path)) == 0
+
+
+def test_a_damaged_growth_pool_file_is_refused_by_name(tmp_path):
+    import pytest
+
+    from laced import poolfile
+    from laced.errors import LacedError
+
+    bad = tmp_path / "cut.lace.pool"
+    bad.write_bytes(poolfile.to_bytes(Observations.empty())[:20])
+    with pytest.raises(LacedError, match="cut.lace.pool: not a growth pool"):
+        poolfile.load(bad)
+    nan = tmp_path / "nan.lace.pool"
+    nan.write_bytes(poolfile.to_bytes(Observations(np.array([1.0]), np.array([[np.nan, 0.0]]), np.ones(1), np.zeros(1))))
+    with pytest.raises(LacedError, match="NaN"):
+        poolfile.load(nan)
