@@ -410,13 +410,12 @@ class LaceMap(BaseEstimator):
         centres, whose answers index the second array, those clusters' labels (U,). Kept while
         the centres and the usable set stay (building one costs tens of milliseconds)."""
         self._require_fitted()
-        usable = self.usable_
-        key = (float(radius_m), usable.tobytes())
+        labels = np.flatnonzero(self.usable_)
+        # Keyed by the usable labels, not the mask: clusters grown without data leave them, and
+        # so the lookup, as they were.
+        key = (float(radius_m), labels.tobytes())
         cached = getattr(self, "_usable_lookup", None)
-        if cached is not None and cached[0] != key and _same_usable(cached, float(radius_m), usable):
-            cached = self._usable_lookup = (key,) + cached[1:]  # clusters appended without data
         if cached is None or cached[0] != key:
-            labels = np.flatnonzero(usable)
             lookup, margin = None, 0.0
             if cached is not None and cached[0][0] == key[0]:
                 # Grown clusters that learned join the usable ones after all the old ones: the
@@ -551,14 +550,6 @@ class LaceMap(BaseEstimator):
         self.t_min_, self.t_max_ = (float(v) if v is not None else float("nan") for v in time_span)
         self.sources_ = sources
         self.version_ = version
-
-
-def _same_usable(cached: tuple, radius_m: float, usable: np.ndarray) -> bool:
-    """Whether a cached usable lookup (key, lookup, labels) answers for ``usable`` too: the same
-    reach and usable clusters, the map having grown by clusters that hold no data yet."""
-    radius, mask = cached[0]
-    n = len(mask)
-    return radius == radius_m and len(usable) > n and usable[:n].tobytes() == mask and not usable[n:].any()
 
 
 def _with_zero_rows(a: np.ndarray, n: int) -> np.ndarray:
