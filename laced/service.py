@@ -125,9 +125,10 @@ def snapshot_files(state: Path) -> list[Path]:
 def _snapshot_names(state: Path) -> tuple[list[Path], list[Path]]:
     """The snapshots in ``state`` (newest first) and the other files its glob matches, from one
     listing of the folder."""
-    found = list(state.glob(SNAPSHOT_GLOB))
-    return (sorted((p for p in found if _SNAPSHOT_STAMP.match(p.name)), reverse=True),
-            [p for p in found if not _SNAPSHOT_STAMP.match(p.name)])
+    snapshots, others = [], []
+    for p in state.glob(SNAPSHOT_GLOB):
+        (snapshots if _SNAPSHOT_STAMP.match(p.name) else others).append(p)
+    return sorted(snapshots, reverse=True), others
 
 
 def snapshot_path(state: Path, version: int, now_ms: int | None = None) -> Path:
