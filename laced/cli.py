@@ -459,7 +459,7 @@ def serve(
 def replay(
     ctx: typer.Context,
     logs: Annotated[list[Path], typer.Argument(help="MCAP log(s) (rotated files of one daemon run, in order).")],
-    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log, else the bundled default map.")] = None,
+    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log (with the observations it had pooled for growth), else the bundled default map.")] = None,
     learn: Annotated[Optional[bool], typer.Option("--learn/--no-learn", help="Refine the map while replaying (default: as recorded).")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here (the shape of laced eval --json).")] = None,
     seed: Annotated[Optional[int], typer.Option(help="Seed of the sampler (default: as recorded).")] = None,
@@ -508,24 +508,28 @@ def replay(
     overrides.update({"predict.seed": seed, "predict.method": method})
     cfg = config_for(log_, load_config(config_file) if config_file else None, overrides)
     parse_methods(cfg.predict.method)
+    pool = None  # the log's growth pool goes with its own maps only
     if map_files:
         maps = load_maps(map_files)
     else:
         maps = log_.start_maps()
-        if not maps:
+        if maps:
+            pool = log_.start_pool()
+        else:
             from laced.resources import default_map
 
             maps = load_maps([default_map()])
     with _progress() as progress:
         task = progress.add_task("replaying", total=len(log_.frames))
-        out = run_replay(log_, maps, cfg, learn=cfg.learn.enabled if learn is None else learn,
+        out = run_replay(log_, maps, cfg, learn=cfg.learn.enabled if learn is None else learn, pool=pool,
                          progress=lambda done, total: progress.update(task, completed=done, total=total))
     result = out.to_json()
     console.print(eval_table(result))
     console.print(
         f"{out.frames:,} frames replayed{' (log truncated)' if log_.contents.truncated else ''}, "
         f"{result['windows']:,} predictions scored; map version {out.map_version_start} -> {out.map_version_end} "
-        f"(learning {'on' if result['config']['learn'] else 'off'})"
+        f"(learning {'on' if result['config']['learn'] else 'off'}"
+        f"{f', {out.pool_restored:,} observations of its growth pool pooled again' if out.pool_restored else ''})"
     )
     if json_out:
         json_out.parent.mkdir(parents=True, exist_ok=True)

@@ -5,8 +5,9 @@ A log holds JSON messages (message encoding ``json``) whose schemas are the JSON
 ``{prefix}/{site}/tracks/{source}``, the Zenoh key they came in on), predictions likewise,
 map events on ``{prefix}/{site}/map/events`` and optionally a ``foxglove.SceneUpdate`` channel.
 Track messages carry the daemon's frame number in ``sequence`` (it seeds that frame's sampler).
-A file may carry the settings it was recorded with (metadata ``laced``) and the maps served when
-it began (attachments ``map.<kind>``: ``map.lace``, ``map.cliff``).
+A file may carry the settings it was recorded with (metadata ``laced``), the maps served when
+it began (attachments ``map.<kind>``: ``map.lace``, ``map.cliff``) and the observations then
+pooled for map growth (attachment ``growth.pool``, a `laced.poolfile`).
 """
 
 from __future__ import annotations
@@ -49,6 +50,11 @@ SCENE_SCHEMA = "foxglove.SceneUpdate"
 def map_attachment(kind: str) -> str:
     """The name of the attachment holding the served map of ``kind`` (map.lace, map.cliff)."""
     return f"map.{kind}"
+
+
+# The growth pool when the file began: with it, a replay that learns grows the map as the daemon
+# did after a restart (the pool came back from its snapshot) or after a file before it.
+POOL_ATTACHMENT = "growth.pool"
 
 
 def map_events_topic(keys: Keys) -> str:

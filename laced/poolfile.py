@@ -2,7 +2,8 @@
 reach (`OnlineRefiner.pool`) and had not grown clusters from yet. Without it a restart forgot
 them, and a region walked rarely (fewer than ``learn.growth_min_observations`` between two
 restarts) never grew. One file per snapshot, named after it, written before it (a snapshot on
-disk has its pool, or had none)."""
+disk has its pool, or had none). Recordings carry the pool too, as it was when each file began
+(`laced.mcaplog.POOL_ATTACHMENT`), so that a replay which learns grows the map as the daemon did."""
 
 from __future__ import annotations
 
@@ -33,8 +34,18 @@ def to_bytes(pool: Observations) -> bytes:
 def load(path: Path) -> Observations:
     """The pool in ``path``, or an error naming the file and what is wrong with it."""
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {name: np.asarray(z[name], dtype=float) for name in _FIELDS}
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise LacedError(f"{path}: not a growth pool laced wrote ({exc})") from None
+    return from_bytes(data, str(path))
+
+
+def from_bytes(data: bytes, name: str) -> Observations:
+    """The pool in ``data`` (a file's bytes, or a recording's attachment), or an error naming
+    ``name`` and what is wrong with it."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            arrays = {field: np.asarray(z[field], dtype=float) for field in _FIELDS}
         return check_observations(Observations(**arrays))
     except (OSError, ValueError, TypeError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-        raise LacedError(f"{path}: not a growth pool laced wrote ({exc})") from None
+        raise LacedError(f"{name}: not a growth pool laced wrote ({exc})") from None

@@ -6,12 +6,12 @@ happen on the recorder's thread. A full queue drops the message and counts it. E
 ``flush_interval_s`` the open chunk is closed and written, so a killed daemon loses at most
 that much; a file cut short that way is still read up to its last complete chunk.
 
-Every file carries the maps served when it starts (attachments ``map.<kind>``), so that each
-one replays on its own once ``keep_bytes`` has deleted the older ones. The maps change as the
-worker refines them and only the worker may read them, so a new file is the owner's move: the
-recorder raises ``file_wanted`` (the file is full or old, or a failed one may be retried) and
-keeps writing until the owner calls ``new_file`` with the maps as they are at that point of
-the message stream.
+Every file carries the maps served when it starts (attachments ``map.<kind>``, and the growth
+pool: `laced.mcaplog`), so that each one replays on its own once ``keep_bytes`` has deleted the
+older ones. The maps change as the worker refines them and only the worker may read them, so a
+new file is the owner's move: the recorder raises ``file_wanted`` (the file is full or old, or a
+failed one may be retried) and keeps writing until the owner calls ``new_file`` with the
+attachments as they are at that point of the message stream.
 
 Recording must never stop serving: a write error (disk full, folder read-only or gone) ends
 the file where it is (readable up to its last complete chunk), is counted in ``errors`` and
@@ -37,7 +37,7 @@ from typing import Any, BinaryIO
 import msgspec
 
 from laced.config import RecordSettings
-from laced.mcaplog import METADATA_NAME, LogWriter, map_attachment
+from laced.mcaplog import METADATA_NAME, LogWriter
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +54,7 @@ class _Item:
 
 @dataclass(frozen=True)
 class _NewFile:
-    maps: dict[str, bytes]
+    attachments: dict[str, bytes]
 
 
 _STOP = object()
@@ -85,19 +85,19 @@ class Recorder:
     after every recording already there, whatever the clock says: `recording_stamp`).
 
     header: metadata written into every file (``laced`` record: config, instance, ...);
-    start_maps: map file bytes by kind, attached to the first file (``map.<kind>``); later files
-    get the maps given to `new_file`.
+    start_attachments: bytes by attachment name (``map.lace``, ...), attached to the first file;
+    later files get the ones given to `new_file`.
     """
 
     def __init__(self, settings: RecordSettings, instance: str, header: dict[str, str],
-                 start_maps: dict[str, bytes] | None = None) -> None:
+                 start_attachments: dict[str, bytes] | None = None) -> None:
         if settings.dir is None:
             raise ValueError("recording needs record.dir")
         self.settings = settings
         self.dir = Path(settings.dir)
         self.instance = instance
         self.header = header
-        self._start_maps = start_maps or {}
+        self._start_attachments = start_attachments or {}
         self._queue: queue.Queue = queue.Queue(maxsize=settings.queue_messages)
         self._thread = threading.Thread(target=self._run, name="laced-recorder", daemon=True)
         self._encoder = msgspec.json.Encoder()
@@ -131,21 +131,21 @@ class Recorder:
     def start(self) -> "Recorder":
         # The first file is opened here, so it exists once start returns; a folder that cannot
         # be written is counted and retried like any later failure, and serving goes on.
-        self._try_open(self._start_maps)
-        self._start_maps = {}
+        self._try_open(self._start_attachments)
+        self._start_attachments = {}
         self._thread.start()
         return self
 
-    def new_file(self, maps: dict[str, bytes]) -> None:
+    def new_file(self, attachments: dict[str, bytes]) -> None:
         """Answer ``file_wanted``: the messages put from now on go into a new file, which
-        carries ``maps`` (file bytes by kind). Never blocks; with the queue full the request
+        carries ``attachments`` (bytes by name). Never blocks; with the queue full the request
         stands and is answered at a later call."""
         with self._want_lock:
             # Pending before the request is in the queue: the thread may take it (and clear
             # the mark) before put_nowait returns here.
             self.file_wanted, self._new_file_pending = False, True
             try:
-                self._queue.put_nowait(_NewFile(maps))
+                self._queue.put_nowait(_NewFile(attachments))
             except queue.Full:
                 self.file_wanted, self._new_file_pending = True, False
 
@@ -221,7 +221,7 @@ class Recorder:
                         self._finish_file()
                     except Exception as exc:
                         self._fail(exc)
-                    if now >= self._retry_at and self._try_open(item.maps):
+                    if now >= self._retry_at and self._try_open(item.attachments):
                         next_flush = now + s.flush_interval_s
                     continue
                 if self._writer is None:
@@ -259,17 +259,17 @@ class Recorder:
         self._writer.write(item.topic, item.schema, bytes(data), item.log_time_ns, item.sequence, metadata=item.metadata)
         self.written += 1
 
-    def _try_open(self, maps: dict[str, bytes]) -> bool:
+    def _try_open(self, attachments: dict[str, bytes]) -> bool:
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
             path = self.dir / f"{RECORDING_PREFIX}{recording_stamp(self.dir)}-{self.instance}-{len(self.files):03d}.mcap"
             self._prune()
-            self._check_room(maps)
+            self._check_room(attachments)
             self._fh = open(path, "xb")
             self._writer = LogWriter(self._fh, self.settings.chunk_bytes)
             self._writer.metadata(METADATA_NAME, {**self.header, "file_index": str(len(self.files))})
-            for kind, data in maps.items():
-                self._writer.attach(map_attachment(kind), data, time.time_ns())
+            for name, data in attachments.items():
+                self._writer.attach(name, data, time.time_ns())
             self._writer.flush()
         except Exception as exc:
             opened = self._fh is not None
@@ -290,11 +290,11 @@ class Recorder:
         self._failing = False
         return True
 
-    def _check_room(self, maps: dict[str, bytes]) -> None:
-        """Refuse to begin a file on a disk without room for its maps and two chunks: each retry
-        would fill the disk (where the snapshots may live too) with megabytes of maps, then
-        remove them again."""
-        need = sum(len(data) for data in maps.values()) + 2 * self.settings.chunk_bytes
+    def _check_room(self, attachments: dict[str, bytes]) -> None:
+        """Refuse to begin a file on a disk without room for its maps (attachments) and two
+        chunks: each retry would fill the disk (where the snapshots may live too) with megabytes
+        of maps, then remove them again."""
+        need = sum(len(data) for data in attachments.values()) + 2 * self.settings.chunk_bytes
         free = shutil.disk_usage(self.dir).free
         if free < need:
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC),

@@ -20,21 +20,22 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from laced import mapfile
+from laced import mapfile, poolfile
 from laced.client import forward_elapsed, paced
 from laced.config import Config, with_overrides
 from laced.datasets import as_paths
-from laced.errors import DataError
+from laced.errors import DataError, LacedError
 from laced.evaluation import EvalConfig, EvalResult, evaluate, method_result, score_prediction
 from laced.intake import IDLE_CHECK_S, Timeline, take_token
 from laced.methods import make_predictors
 from laced.outgoing import Outgoing
 from laced.keys import Keys
 from laced.mcaplog import (
-    METADATA_NAME, LogContents, LoggedFrame, frames_to_tracks, map_attachment, read_track_frames, recorded_settings,
-    source_restarts, source_runs,
+    METADATA_NAME, POOL_ATTACHMENT, LogContents, LoggedFrame, frames_to_tracks, map_attachment, read_track_frames,
+    recorded_settings, source_restarts, source_runs,
 )
 from laced.messages import MapEvent
+from laced.observations import Observations
 from laced.pipeline import FrameOutput, Pipeline
 from laced.tracks import Tracks
 from laced.windows import Windows
@@ -139,6 +140,19 @@ class ReplayLog:
                             self.paths[0], index, served)
         return maps
 
+    def start_pool(self) -> Observations | None:
+        """The observations pooled for map growth when the first file began (None if it carries
+        none: nothing was pooled, or an older laced recorded it). A damaged pool is warned about
+        and left out: the replay then grows the map later than the daemon did, if at all."""
+        data = self.contents.attachments.get(POOL_ATTACHMENT)
+        if data is None:
+            return None
+        try:
+            return poolfile.from_bytes(data, f"{self.paths[0]}:{POOL_ATTACHMENT}")
+        except LacedError as exc:
+            log.warning("%s; replaying without it, so the map may grow unlike the daemon's", exc)
+            return None
+
 
 def _check_follows(before: tuple[str | Path, dict[str, str]], after: tuple[str | Path, dict[str, str]]) -> None:
     """Refuse a recorded file that does not continue the one before: of another daemon run
@@ -216,6 +230,7 @@ class ReplayResult:
     events: list[MapEvent] = field(default_factory=list)
     map_version_start: int = 0
     map_version_end: int = 0
+    pool_restored: int = 0  # observations of the log's growth pool pooled before the first frame
 
     def to_json(self) -> dict[str, Any]:
         return self.result.to_json()
@@ -229,10 +244,14 @@ def replay(
     keep_predictions: bool = False,
     baseline: bool = True,
     progress: Callable[[int, int], None] | None = None,
+    pool: Observations | None = None,
 ) -> ReplayResult:
     """Replay ``log_`` through a fresh pipeline over ``maps`` and score every prediction (and,
-    with ``baseline``, CVM from the same histories)."""
+    with ``baseline``, CVM from the same histories). With learning on, ``pool`` (the log's
+    `ReplayLog.start_pool`, when ``maps`` are its own) is pooled for growth first, as the daemon
+    pooled it again from its snapshot."""
     pipeline = Pipeline(maps, config, learn=learn)
+    restored = pipeline.refiner.restore_pool(pool) if pool is not None and pipeline.refiner is not None else 0
     tracks, keys = frames_to_tracks(log_.frames)
     number = {k: i for i, k in enumerate(keys)}
     truth = TrackTruth(tracks, config.predict.max_gap_s)
@@ -247,7 +266,7 @@ def replay(
     stochastic = not pipeline.predictor.deterministic
     parts, hist, fut, person, t_now = [], [], [], [], []
     predicted = 0  # frames that gave a prediction
-    out = ReplayResult(result=None, frames=0, map_version_start=pipeline.map_version)  # type: ignore[arg-type]
+    out = ReplayResult(result=None, frames=0, map_version_start=pipeline.map_version, pool_restored=restored)  # type: ignore[arg-type]
     total = len(log_.frames)
     runs = source_runs(log_.frames)  # the numbering of frames_to_tracks
     for n, o in enumerate(run_pipeline(log_.frames, pipeline, out.events.extend)):

@@ -44,7 +44,8 @@ from laced.errors import LacedError, MapFileError
 from laced.intake import IDLE_CHECK_S, PERSON_REASONS, Intake, Rejection, RejectionLog
 from laced.keys import Keys
 from laced.mcaplog import (
-    MAP_EVENT_SCHEMA, PREDICTION_SCHEMA, SCENE_SCHEMA, TRACK_SCHEMA, map_events_topic, scene_topic,
+    MAP_EVENT_SCHEMA, POOL_ATTACHMENT, PREDICTION_SCHEMA, SCENE_SCHEMA, TRACK_SCHEMA, map_attachment, map_events_topic,
+    scene_topic,
 )
 from laced.messages import LatencyStats, MapSummary, SnapshotEvent, Status, TrackFrame
 from laced.notify import Notifier
@@ -260,6 +261,7 @@ class Service:
         self._token = None
         self._publishers: dict[str, Any] = {}
         self._map_bytes: dict[str, tuple[int, bytes]] = {}  # kind -> (version, file bytes)
+        self._pool_bytes: tuple[int, bytes] | None = None  # (pool_changes, file bytes)
         self._next_scene: dict[str, float] = {}  # data time of the next scene per source
         self._started = time.monotonic()
         self._stopped = False
@@ -291,7 +293,7 @@ class Service:
                 "map_source": self.map_source,
                 "started_unix_s": repr(time.time()),
             }
-            self.recorder = Recorder(cfg.record, self.instance, header, self._map_files()).start()
+            self.recorder = Recorder(cfg.record, self.instance, header, self._attachments()).start()
         try:
             client = transport.zenoh_mode(cfg.zenoh) == "client"
             if client:
@@ -453,7 +455,7 @@ class Service:
                 # and a run's last events would end up apart from its frames. After a write
                 # error there is no file: the retry is answered at once (recorder_error clears).
                 if rec is not None and rec.file_wanted and (isinstance(item, _Frame) or not rec.recording):
-                    rec.new_file(self._map_files())
+                    rec.new_file(self._attachments())
                 if isinstance(item, _Frame):
                     self._handle_frame(item)
                 now = time.monotonic()
@@ -603,7 +605,7 @@ class Service:
         if busy:
             self._snapshot_thread.join()
         data, version = self._map_file("lace"), int(model.version_)
-        pool = poolfile.to_bytes(ref.pool) if ref is not None and ref.pooled else None
+        pool = self._pool_file()
         self._snapshot_thread = threading.Thread(target=self._write_snapshot,
                                                  args=(data, pool, Path(state), version, pool_changes),
                                                  name="laced-snapshot", daemon=True)
@@ -639,9 +641,25 @@ class Service:
             cached = self._map_bytes[kind] = (version, mapfile.to_bytes(model))
         return cached[1]
 
-    def _map_files(self) -> dict[str, bytes]:
-        """Every served map, not only the LaCE one: the method may use another (cliff)."""
-        return {kind: self._map_file(kind) for kind in self.maps}
+    def _attachments(self) -> dict[str, bytes]:
+        """What a new recording file carries: every served map, not only the LaCE one (the
+        method may use another: cliff), and the growth pool if it holds any (worker only, or
+        before it starts)."""
+        out = {map_attachment(kind): self._map_file(kind) for kind in self.maps}
+        pool = self._pool_file()
+        if pool is not None:
+            out[POOL_ATTACHMENT] = pool
+        return out
+
+    def _pool_file(self) -> bytes | None:
+        """The growth pool's file bytes as it is now, or None when it holds nothing (worker
+        only, or before it starts); kept until the pool changes, as `_map_file` keeps the map's."""
+        ref = self.pipeline.refiner
+        if ref is None or not ref.pooled:
+            return None
+        if self._pool_bytes is None or self._pool_bytes[0] != ref.pool_changes:
+            self._pool_bytes = (ref.pool_changes, poolfile.to_bytes(ref.pool))
+        return self._pool_bytes[1]
 
     def _write_snapshot(self, data: bytes, pool: bytes | None, state: Path, version: int, pool_changes: int) -> None:
         _name_native_thread("laced-snapshot")

@@ -378,7 +378,25 @@ def test_the_growth_pool_is_snapshot_and_pooled_again_at_the_next_start(tmp_path
         assert again.first_status.observations_pooled == status.observations_pooled
         n = status.observations_pooled
         assert f"restored {n} of the {n} observations pooled for growth in {poolfile.pool_path(snap)}" in again.log_text()
-        drive(again, {"cam": (frames(45, 30), "application/json")})
+        # 9 s: 3 to grow, and the rest to score predictions over the 6 s horizon in the replay
+        got, _, _ = drive(again, {"cam": (frames(45, 90), "application/json")})
         assert wait_until(lambda: again.status().map_clusters == status.map_clusters + 1), again.log_text()
+        assert wait_until(lambda: settled(again, 90, got["cam"]))
+        grown = again.status()
+        assert again.terminate(signal.SIGTERM)[0] == 0
     finally:
         again.close()
+    # The second run's recording carries the pool it began with, so a replay that learns grows
+    # the map as the daemon did and reproduces what it published; without the pool it does not.
+    log_ = ReplayLog.read([again.recordings()[-1]])
+    pool = log_.start_pool()
+    assert len(pool) == n
+    published = [data for _, data in got["cam"]]
+    out = replay(log_, log_.start_maps(), config_for(log_), learn=True, keep_predictions=True, pool=pool)
+    assert out.pool_restored == n and out.map_version_end == grown.map_version
+    assert [p.json for p in out.predictions] == published
+    out = replay(log_, log_.start_maps(), config_for(log_), learn=True, keep_predictions=True)
+    assert out.map_version_end < grown.map_version and [p.json for p in out.predictions] != published
+    r = runner.invoke(app, ["replay", str(again.recordings()[-1]), "--learn"])
+    assert r.exit_code == 0, r.output
+    assert f"-> {grown.map_version} (learning on, {n} observations of its growth pool pooled again)" in r.output

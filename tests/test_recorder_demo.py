@@ -19,7 +19,7 @@ runner = CliRunner()
 
 def record_frames(rec: Recorder, frames, maps=lambda n: {}, every: int = 50) -> list[int]:
     """Put the frames as the daemon's worker does, answering the recorder's file_wanted with
-    maps(n) for its n-th new file; every ``every`` frames, a pause lets it flush. Returns the
+    the attachments maps(n) for its n-th new file; every ``every`` frames, a pause lets it flush. Returns the
     frame number each new file was asked at."""
     asked = []
     for i, f in enumerate(frames):
@@ -34,10 +34,10 @@ def record_frames(rec: Recorder, frames, maps=lambda n: {}, every: int = 50) -> 
 
 def test_recorder_rotates_by_size_and_every_file_reads_back_with_the_maps_given_for_it(tmp_path):
     settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.05)
-    rec = Recorder(settings, "test", {"config": "{}"}, start_maps={"lace": b"map bytes"}).start()
+    rec = Recorder(settings, "test", {"config": "{}"}, start_attachments={"map.lace": b"map bytes"}).start()
     frames = [TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id=str(j), x_m=j * 1.5 + i, y_m=-j * 0.7) for j in range(40)])
               for i in range(400)]
-    asked = record_frames(rec, frames, maps=lambda n: {"lace": f"map {n}".encode()})
+    asked = record_frames(rec, frames, maps=lambda n: {"map.lace": f"map {n}".encode()})
     rec.close(5.0)
     assert rec.dropped == 0 and rec.written == len(frames)
     assert len(rec.files) == len(asked) + 1 >= 2
@@ -53,12 +53,36 @@ def test_recorder_rotates_by_size_and_every_file_reads_back_with_the_maps_given_
     assert got == frames
 
 
+def test_a_replay_takes_the_growth_pool_a_file_began_with_and_warns_of_a_damaged_one(tmp_path, caplog):
+    from laced import poolfile
+    from laced.observations import Observations
+    from laced.replay import ReplayLog
+
+    pool = Observations(t=np.arange(3.0), xy=np.arange(6.0).reshape(3, 2), speed=np.ones(3), direction=np.zeros(3))
+    frames = [TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id="a", x_m=float(i), y_m=0.0)]) for i in range(5)]
+    logs = []
+    for name, attached in (("good", poolfile.to_bytes(pool)), ("damaged", b"not a pool"), ("none", None)):
+        settings = RecordSettings(dir=str(tmp_path / name), chunk_bytes=4096, flush_interval_s=0.05)
+        rec = Recorder(settings, "test", {"config": "{}"}, start_attachments={} if attached is None else {"growth.pool": attached}).start()
+        record_frames(rec, frames)
+        rec.close(5.0)
+        logs.append(ReplayLog.read(rec.files))
+    good, damaged, none = logs
+    got = good.start_pool()
+    assert all(np.array_equal(getattr(got, f), getattr(pool, f)) for f in ("t", "xy", "speed", "direction"))
+    with caplog.at_level(logging.WARNING, logger="laced.replay"):
+        assert damaged.start_pool() is None
+    assert f"{damaged.paths[0]}:growth.pool: not a growth pool laced wrote" in caplog.text
+    assert "replaying without it" in caplog.text
+    assert none.start_pool() is None
+
+
 def test_the_maps_a_file_begins_with_do_not_count_for_rotate_bytes(tmp_path):
     # A map larger than rotate_bytes (7 MB for the bundled one) made every file ask for the
     # next one at its first flush, each carrying the map again.
     settings = RecordSettings(dir=str(tmp_path), rotate_bytes=65_536, chunk_bytes=4096, flush_interval_s=0.02)
     big = np.random.default_rng(0).bytes(300_000)
-    rec = Recorder(settings, "test", {"config": "{}"}, start_maps={"lace": big}).start()
+    rec = Recorder(settings, "test", {"config": "{}"}, start_attachments={"map.lace": big}).start()
     frame = TrackFrame(stamp_s=1e9, persons=[PersonObservation(id="1", x_m=1.0, y_m=2.0)])
     for i in range(20):  # about 2 kB of messages
         rec.put("laced/default/tracks/cam", "laced.TrackFrame", frame, sequence=i)
@@ -100,13 +124,13 @@ def test_a_file_that_holds_no_message_is_not_renewed_by_age(tmp_path):
     # holding nothing but the maps (7 MB for the bundled one): 1 GB a week, and keep_bytes then
     # deleted the real recordings to make room for copies of the map.
     settings = RecordSettings(dir=str(tmp_path), rotate_s=0.1, chunk_bytes=4096, flush_interval_s=0.02)
-    rec = Recorder(settings, "test", {"config": "{}"}, start_maps={"lace": b"map"}).start()
+    rec = Recorder(settings, "test", {"config": "{}"}, start_attachments={"map.lace": b"map"}).start()
 
     def idle(seconds: float) -> None:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             if rec.file_wanted:
-                rec.new_file({"lace": b"map"})
+                rec.new_file({"map.lace": b"map"})
             time.sleep(0.01)
 
     idle(0.6)
@@ -123,12 +147,12 @@ def test_a_new_file_asked_for_as_the_recorder_closes_is_not_begun(tmp_path):
     import threading
 
     settings = RecordSettings(dir=str(tmp_path), chunk_bytes=4096, flush_interval_s=0.05)
-    rec = Recorder(settings, "test", {"config": "{}"}, start_maps={"lace": b"map 0"}).start()
+    rec = Recorder(settings, "test", {"config": "{}"}, start_attachments={"map.lace": b"map 0"}).start()
     gate = threading.Event()
     frame = TrackFrame(stamp_s=1e9, persons=[PersonObservation(id="1", x_m=1.0, y_m=2.0)])
     # holds the recorder's thread in this message until the stop is on its way
     rec.put("laced/default/tracks/cam", "laced.TrackFrame", lambda: gate.wait() and frame)
-    rec.new_file({"lace": b"map 1"})
+    rec.new_file({"map.lace": b"map 1"})
     closing = threading.Thread(target=rec.close, args=(5.0,))
     closing.start()
     while not rec._closing:
@@ -284,7 +308,7 @@ def test_replay_takes_one_run_s_rotated_files_in_order_and_says_when_the_start_m
     runs = []
     for run in ("a", "b"):
         header = {"instance": run, "started_unix_s": "1.5e9", "map_source": f"snapshot of run {run}"}
-        rec = Recorder(settings, run, header, start_maps={"lace": b"map"}).start()
+        rec = Recorder(settings, run, header, start_attachments={"map.lace": b"map"}).start()
         frames = [TrackFrame(stamp_s=1e9 + i, persons=[PersonObservation(id=str(j), x_m=x, y_m=y) for j, (x, y) in enumerate(rng.uniform(-50, 50, (60, 2)).tolist())])
                   for i in range(120)]
         record_frames(rec, frames, every=20)  # later files get no maps, as older laced versions wrote them
@@ -410,14 +434,14 @@ def test_the_recorder_error_is_cleared_once_recording_resumes(tmp_path):
     blocked = tmp_path / "rec"
     blocked.write_text("a file where the folder should be")
     settings = RecordSettings(dir=str(blocked), chunk_bytes=4096, flush_interval_s=0.02, retry_s=0.1)
-    rec = Recorder(settings, "test", {"config": "{}"}, start_maps={"lace": b"map"}).start()
+    rec = Recorder(settings, "test", {"config": "{}"}, start_attachments={"map.lace": b"map"}).start()
     try:
         assert rec.errors == 1 and "rec" in rec.error and not rec.recording
         blocked.unlink()
         deadline = time.monotonic() + 5
         while not rec.recording and time.monotonic() < deadline:
             if rec.file_wanted:
-                rec.new_file({"lace": b"map"})
+                rec.new_file({"map.lace": b"map"})
             rec.put("laced/default/tracks/cam", "laced.TrackFrame", TrackFrame(stamp_s=1e9, persons=[]))
             time.sleep(0.02)
         assert rec.recording and rec.current_file is not None
