@@ -9,6 +9,7 @@ from pathlib import Path
 
 import jsonschema
 import msgspec
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -251,12 +252,12 @@ def test_a_recording_replays_on_its_own_whatever_maps_the_daemon_served(tmp_path
         d.close()
 
 
-def _later_files_fed(tmp_path, *args):
-    """A daemon recording into files of 2 s, fed 30 s of walkers over 6 s; the files and what
-    each one published (its prediction messages as recorded)."""
+def _later_files_fed(tmp_path, *args, centre=(-12.5, 2.5)):
+    """A daemon recording into files of 2 s, fed 30 s of walkers (around ``centre``) over 6 s;
+    the files and what each one published (its prediction messages as recorded)."""
     d = Daemon(tmp_path, *args, *SETTINGS, "--set", "record.rotate_s=2")
     try:
-        frames = walker_frames(seed=5, n_persons=8, duration_s=30)
+        frames = walker_frames(seed=5, n_persons=8, duration_s=30, centre=centre)
         got, sub, _ = drive(d, {"cam": (frames, "application/json")}, pause_s=0.02)
         assert wait_until(lambda: settled(d, len(frames), got["cam"])) and len(got["cam"]) > 100
         sub.undeclare()
@@ -302,6 +303,28 @@ def test_a_learning_daemon_s_files_carry_the_map_as_it_was_when_each_began(tmp_p
             assert msgspec.json.decode(sent[0])["map_version"] == m.version_, f
         versions.append(m.version_)
     assert versions[-1] > versions[0] and versions == sorted(versions)
+
+
+def test_a_learning_daemon_s_files_carry_the_growth_pool_as_it_was_when_each_began(tmp_path):
+    from laced import poolfile
+    from laced.resources import default_map
+
+    b = mapfile.load(default_map()).bounds_
+    # Walkers 40 m east of the map: everything they make is pooled, and nothing grows from it.
+    _later_files_fed(tmp_path, "--learn", "--set", "learn.growth_min_observations=100000",
+                     "--set", "learn.max_pooled=100000", centre=(b.xmax + 40.0, 0.5 * (b.ymin + b.ymax)))
+    files = sorted((tmp_path / "rec").glob("*.mcap"))
+    pools = [ReplayLog.read([f]).start_pool() for f in files]
+    assert pools[0] is None  # nothing was pooled yet when the first file began
+    sizes = [len(p) for p in pools[1:] if p is not None]
+    assert len(sizes) >= 2 and sizes == sorted(set(sizes)), sizes
+    # Nothing grew, so each file's pool goes on from the one before, and the final snapshot's
+    # from the last file's: the pool as it was when each file began.
+    (snap,) = (tmp_path / "state").glob("snapshot-*.lace")
+    chain = [p for p in pools if p is not None] + [poolfile.load(poolfile.pool_path(snap))]
+    for before, after in zip(chain, chain[1:]):
+        assert len(after) > len(before)
+        assert all(np.array_equal(getattr(after, f)[: len(before)], getattr(before, f)) for f in ("t", "xy", "speed", "direction"))
 
 
 def test_a_daemon_gone_quiet_begins_no_file_until_a_frame_comes(tmp_path):
