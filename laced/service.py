@@ -57,7 +57,6 @@ log = logging.getLogger(__name__)
 
 SNAPSHOT_GLOB = "snapshot-*.lace"
 STATE_LOCK = "laced.lock"  # held by the daemon that uses the state folder
-SNAPSHOT_SOURCE = "snapshot "  # how map_source begins when the map came from the state dir
 _SNAPSHOT_STAMP = re.compile(r"^snapshot-(\d{15})-v\d+\.lace$")
 GIL_SWITCH_S = 0.0005
 # The worker runs the cyclic collector itself, between frames (see Service.start).
@@ -91,15 +90,16 @@ class _Query:
 _STOP = object()
 
 
-def load_serving_maps(config: Config) -> tuple[dict[str, Any], str]:
-    """Maps by kind and what the LaCE map came from: the newest valid snapshot in the state dir
-    wins over the configured maps (a corrupt one is skipped with a warning)."""
+def load_serving_maps(config: Config) -> tuple[dict[str, Any], str, Path | None]:
+    """Maps by kind, what the LaCE map came from (said in the log and the status) and the
+    snapshot it was loaded from, if one: the newest valid snapshot in the state dir wins over
+    the configured maps (a corrupt one is skipped with a warning)."""
     from laced.commands import load_maps
     from laced.resources import default_map
 
     maps = load_maps(config.maps or [default_map()])
     source = ", ".join(config.maps) if config.maps else f"bundled default map ({default_map().name})"
-    state = config.snapshot.state_dir
+    state, loaded = config.snapshot.state_dir, None
     if state:
         snapshots, others = _snapshot_names(Path(state))
         for path in others:
@@ -111,9 +111,9 @@ def load_serving_maps(config: Config) -> tuple[dict[str, Any], str]:
                 log.warning("skipping snapshot: %s", exc)
                 continue
             maps[snap.kind] = snap
-            source = f"{SNAPSHOT_SOURCE}{path}"
+            source, loaded = f"snapshot {path}", path
             break
-    return maps, source
+    return maps, source, loaded
 
 
 def snapshot_files(state: Path) -> list[Path]:
@@ -276,12 +276,12 @@ class Service:
             self._state_lock = prepare_state_dir(cfg.snapshot.state_dir)
         self.notifier.extend_timeout(STARTUP_EXTEND_S)
         self.notifier.status("loading the map")
-        self.maps, self.map_source = load_serving_maps(cfg)
+        self.maps, self.map_source, snapshot = load_serving_maps(cfg)
         self.pipeline = Pipeline(self.maps, cfg)
         self.model = self.maps.get("lace") or next(iter(self.maps.values()))
         if "lace" in self.maps:
             self._saved_version = int(self.maps["lace"].version_)
-        self._restore_pool()
+        self._restore_pool(snapshot)
         log.info(
             "loaded %s: %s map v%d, %d clusters", self.map_source, self.model.kind,
             int(getattr(self.model, "version_", 0)), int(getattr(self.model, "n_clusters_", 0)),
@@ -613,12 +613,12 @@ class Service:
         if final:
             self._snapshot_thread.join()
 
-    def _restore_pool(self) -> None:
-        """Pool again what the loaded snapshot's growth pool holds, when it has one."""
+    def _restore_pool(self, snapshot: Path | None) -> None:
+        """Pool again what the growth pool of the loaded ``snapshot`` holds, when it has one."""
         ref = self.pipeline.refiner
-        if ref is None or not self.map_source.startswith(SNAPSHOT_SOURCE):
+        if ref is None or snapshot is None:
             return
-        path = poolfile.pool_path(Path(self.map_source[len(SNAPSHOT_SOURCE) :]))
+        path = poolfile.pool_path(snapshot)
         if not path.exists():
             return
         try:

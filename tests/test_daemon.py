@@ -216,11 +216,12 @@ def test_newest_valid_snapshot_wins_over_the_map_and_corrupt_ones_are_skipped(se
     seed_snapshots(state, ("snapshot-000000000000001-v000000041.lace", 41),
                    {"snapshot-000000000000002-v000000042.lace": b"PK\x03\x04 cut short"})
     cfg = load_config(None, {"maps": [str(served_file)], "snapshot.state_dir": str(state)})
-    maps, source = load_serving_maps(cfg)
-    assert maps["lace"].version_ == 41 and source.endswith("v000000041.lace")
+    maps, source, snapshot = load_serving_maps(cfg)
+    assert maps["lace"].version_ == 41 and snapshot == state / "snapshot-000000000000001-v000000041.lace"
+    assert source == f"snapshot {snapshot}"
     assert "skipping snapshot" in caplog.text and "v000000042" in caplog.text
-    maps, source = load_serving_maps(load_config(None, {"maps": [str(served_file)]}))
-    assert source == str(served_file) and maps["lace"].n_clusters_ == 500
+    maps, source, snapshot = load_serving_maps(load_config(None, {"maps": [str(served_file)]}))
+    assert source == str(served_file) and snapshot is None and maps["lace"].n_clusters_ == 500
 
 
 def test_a_recording_replays_on_its_own_whatever_maps_the_daemon_served(tmp_path):
