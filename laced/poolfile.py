@@ -25,6 +25,11 @@ def pool_path(snapshot: Path) -> Path:
     return snapshot.with_name(snapshot.name + SUFFIX)
 
 
+def snapshot_of(pool: Path) -> Path:
+    """The snapshot whose pool is ``pool`` (a `pool_path`)."""
+    return pool.with_name(pool.name.removesuffix(SUFFIX))
+
+
 def to_bytes(pool: Observations) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, **{name: getattr(pool, name) for name in _FIELDS})

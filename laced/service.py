@@ -164,7 +164,7 @@ def prepare_state_dir(path: str | Path) -> int:
             stale.unlink()
         # The pool of a snapshot whose own write then failed (it goes first).
         for pool in p.glob(f"snapshot-*.lace{poolfile.SUFFIX}"):
-            if not pool.with_name(pool.name[: -len(poolfile.SUFFIX)]).exists():
+            if not poolfile.snapshot_of(pool).exists():
                 pool.unlink()
     except OSError as exc:
         raise LacedError(

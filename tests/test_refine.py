@@ -97,6 +97,7 @@ def test_a_growth_pool_kept_in_a_file_goes_on_growing_after_a_restart(corridor_m
     path = tmp_path / "snapshot-000000000000001-v000000001.lace.pool"
     path.write_bytes(poolfile.to_bytes(before.pool))
     assert poolfile.pool_path(tmp_path / "snapshot-000000000000001-v000000001.lace") == path
+    assert poolfile.snapshot_of(path) == tmp_path / "snapshot-000000000000001-v000000001.lace"
 
     def grows(restored: bool) -> int:
         model = copy.deepcopy(corridor_map)
