@@ -124,6 +124,22 @@ def _refuse_given(ctx: typer.Context, names, why: str) -> None:
         raise LacedError(f"{', '.join(given)}: {why}")
 
 
+def _check_refinable(maps: dict, learning: bool, learn: Optional[bool]) -> None:
+    """Refuse --save-map before the replay when it would refine nothing (the map written
+    would be the one read)."""
+    model = maps.get("lace")
+    if model is None:
+        why = "there is no LaCE map in this replay (only a LaCE map is refined)"
+    elif not model.has_running_sums_:
+        why = "the LaCE map has no running sums (imported), so it cannot be refined"
+    elif not learning:
+        why = "with --no-learn" if learn is False else "the log was recorded with learning off (add --learn)"
+        why += ", the replay refines nothing"
+    else:
+        return
+    raise LacedError(f"--save-map: {why}; there is no refined map to write")
+
+
 def _default_tracks(paths: Optional[list[Path]], split: str) -> list[Path]:
     from laced.resources import sample_tracks
 
@@ -462,6 +478,7 @@ def replay(
     map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log (with the observations it had pooled for growth), else the bundled default map.")] = None,
     learn: Annotated[Optional[bool], typer.Option("--learn/--no-learn", help="Refine the map while replaying (default: as recorded).")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here (the shape of laced eval --json).")] = None,
+    save_map: Annotated[Optional[Path], typer.Option("--save-map", help="With learning on: write the LaCE map as the log refined it here, a map file for laced serve --map (its growth pool is not kept).")] = None,
     seed: Annotated[Optional[int], typer.Option(help="Seed of the sampler (default: as recorded).")] = None,
     method: Annotated[Optional[str], typer.Option(help="Prediction method (default: as recorded).")] = None,
     config_file: ConfigOpt = None,
@@ -472,7 +489,7 @@ def replay(
 ) -> None:
     """Score a recorded log through the daemon's pipeline: ADE/FDE in metres, as laced eval.
 
-    Every prediction is scored against where its person was observed later in the log."""
+    Every prediction is scored against where its person was observed later in the log. With learning on, the observations still queued for a batch at the end of the log are applied then, as the daemon applies them when it stops: the map has then learned from every frame, and the recording of a daemon stopped by SIGTERM ends at the version of its final snapshot."""
     from laced.commands import load_maps
     from laced.config import load_config
     from laced.methods import parse_methods
@@ -482,12 +499,13 @@ def replay(
 
     _setup_logging("warning")
     if publish:
-        _refuse_given(ctx, ("map_files", "learn", "json_out", "seed", "method", "assignments"), "scoring settings; --publish only sends the frames")
+        _refuse_given(ctx, ("map_files", "learn", "json_out", "save_map", "seed", "method", "assignments"),
+                      "scoring settings; --publish only sends the frames")
         if not speed > 0:  # before reading the log and opening a session
             raise LacedError(f"--speed must be a positive pace factor, got {speed:g}")
     else:
         _refuse_given(ctx, ("speed", "connect"), "settings of --publish, which is not given")
-    _can_write(json_out)
+    _can_write(json_out, save_map)
     log_ = ReplayLog.read(logs)
     if publish:
         from laced.keys import Keys
@@ -519,9 +537,12 @@ def replay(
             from laced.resources import default_map
 
             maps = load_maps([default_map()])
+    learning = cfg.learn.enabled if learn is None else learn
+    if save_map is not None:
+        _check_refinable(maps, learning, learn)
     with _progress() as progress:
         task = progress.add_task("replaying", total=len(log_.frames))
-        out = run_replay(log_, maps, cfg, learn=cfg.learn.enabled if learn is None else learn, pool=pool,
+        out = run_replay(log_, maps, cfg, learn=learning, pool=pool,
                          progress=lambda done, total: progress.update(task, completed=done, total=total))
     result = out.to_json()
     console.print(eval_table(result))
@@ -535,6 +556,12 @@ def replay(
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(result, indent=1))
         console.print(f"wrote {json_out}")
+    if save_map is not None:
+        from laced import mapfile
+
+        refined = maps["lace"]
+        mapfile.save(refined, save_map)
+        console.print(f"wrote {save_map}: the refined map, version {int(refined.version_)}, {refined.n_clusters_:,} clusters")
 
 
 @app.command()

@@ -231,6 +231,7 @@ class ReplayResult:
     map_version_start: int = 0
     map_version_end: int = 0
     pool_restored: int = 0  # observations of the log's growth pool pooled before the first frame
+    flushed: int = 0  # observations still queued for a batch at the log's end, applied then
 
     def to_json(self) -> dict[str, Any]:
         return self.result.to_json()
@@ -249,7 +250,10 @@ def replay(
     """Replay ``log_`` through a fresh pipeline over ``maps`` and score every prediction (and,
     with ``baseline``, CVM from the same histories). With learning on, ``pool`` (the log's
     `ReplayLog.start_pool`, when ``maps`` are its own) is pooled for growth first, as the daemon
-    pooled it again from its snapshot."""
+    pooled it again from its snapshot. With learning on, the observations still queued for a
+    batch at the end of the log are applied then, as the daemon applies them when it stops: the
+    refined map (``maps["lace"]``, refined in place) has then learned from every frame, and a
+    gracefully stopped daemon's recording ends at the version of its final snapshot."""
     pipeline = Pipeline(maps, config, learn=learn)
     restored = pipeline.refiner.restore_pool(pool) if pool is not None and pipeline.refiner is not None else 0
     tracks, keys = frames_to_tracks(log_.frames)
@@ -316,6 +320,9 @@ def replay(
         methods.update(evaluate(cvm, windows, cfg).methods)
     methods[pipeline.method] = method_result(parts, stochastic, pipeline.predictor.uses_map)
     result = EvalResult(windows=windows, config=cfg, methods=methods)
+    last = pipeline.flush()
+    out.events += last
+    out.flushed = sum(e.observations for e in last)
     out.map_version_end = pipeline.map_version
     result.extra_config.update(
         replay=[str(p) for p in log_.paths], learn=pipeline.learning, frames=out.frames,

@@ -342,6 +342,25 @@ def test_options_that_would_do_nothing_are_refused(corridor_csvs, corridor_map, 
     one_line_error(r, "--learn, --json: scoring settings; --publish only sends the frames")
 
 
+def test_replay_refuses_to_save_a_map_it_would_not_refine(tmp_path):
+    # The map written would have been the one read, as if it had learned from the log.
+    from laced.resources import default_cliff_map, sample_log
+    from tests.test_import_mat import write_reference
+
+    mat, div, *_ = write_reference(tmp_path)
+    imported = tmp_path / "imported.lace"
+    assert runner.invoke(app, ["import-mat", str(mat), str(div), "-o", str(imported)]).exit_code == 0
+    out = tmp_path / "refined.lace"
+    for args, why in (
+        (["--no-learn"], "with --no-learn, the replay refines nothing"),
+        (["--learn", "--map", str(default_cliff_map()), "--method", "cliff"], "there is no LaCE map in this replay"),
+        (["--learn", "--map", str(imported)], "the LaCE map has no running sums (imported), so it cannot be refined"),
+    ):
+        r = runner.invoke(app, ["replay", str(sample_log()), *args, "--save-map", str(out)])
+        one_line_error(r, f"--save-map: {why}", "there is no refined map to write")
+        assert "predictions scored" not in r.output and not out.exists()
+
+
 def test_bounds_that_miss_every_point_say_where_the_points_are(corridor_csvs, tmp_path):  # noqa: F811
     # They were accepted by the importers, and a map "of" an empty area was written.
     from tests.test_import_mat import write_reference

@@ -19,6 +19,7 @@ from laced.cli import app
 from laced.mcaplog import LogContents, read_log, read_track_frames
 from laced.messages import MapSummary, PredictionFrame
 from laced.replay import ReplayLog, config_for, replay
+from laced.service import snapshot_files
 from tests.daemon_proc import Daemon, drive, seed_snapshots, settled, wait_until
 from tests.walkers import walker_frames
 
@@ -179,6 +180,15 @@ def test_replay_reproduces_the_published_predictions(served):
     result = json.loads((d.tmp / "replay.json").read_text())
     assert set(result) == {"windows", "persons", "horizons_s", "methods", "config"}
     assert result["horizons_s"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0] and result["methods"]["lace"]["ade"][-1] > 0
+    # A recording of a frozen map refines one offline, but only when asked to learn.
+    refined = d.tmp / "refined.lace"
+    r = runner.invoke(app, ["replay", str(rec), "--save-map", str(refined)])
+    assert r.exit_code == 2 and "recorded with learning off (add --learn), the replay refines nothing" in r.output
+    assert not refined.exists()
+    r = runner.invoke(app, ["replay", str(rec), "--learn", "--save-map", str(refined)])
+    assert r.exit_code == 0, r.output
+    served_map = log_.start_maps()["lace"]
+    assert mapfile.load(refined).version_ > served_map.version_ and mapfile.load(refined).n_obs_.sum() > served_map.n_obs_.sum()
 
 
 def test_learning_daemon_killed_hard_loses_at_most_about_a_second(tmp_path):
@@ -197,10 +207,11 @@ def test_learning_daemon_killed_hard_loses_at_most_about_a_second(tmp_path):
         log_ = ReplayLog.read([rec])
         assert log_.contents.truncated and len(log_.frames) == len(frames)
         # online refinement depends on the data only: replaying with learning on gives the same
-        # predictions, map versions included
+        # predictions, map versions included (the killed daemon never applied the observations
+        # it held for its next batch; the replay applies them at the end of the log)
         out = replay(log_, log_.start_maps(), config_for(log_), learn=True, keep_predictions=True)
         assert [data for _, data in got["cam"]] == [p.json for p in out.predictions]
-        assert out.map_version_end == status.map_version
+        assert out.flushed > 0 and out.map_version_end == status.map_version + 1
     finally:
         d.close()
 
@@ -406,10 +417,10 @@ def test_the_growth_pool_is_snapshot_and_pooled_again_at_the_next_start(tmp_path
         got, _, _ = drive(again, {"cam": (frames(45, 90), "application/json")})
         assert wait_until(lambda: again.status().map_clusters == status.map_clusters + 1), again.log_text()
         assert wait_until(lambda: settled(again, 90, got["cam"]))
-        grown = again.status()
         assert again.terminate(signal.SIGTERM)[0] == 0
     finally:
         again.close()
+    final = mapfile.load(snapshot_files(again.state_dir)[0])  # after the batch applied at stop
     # The second run's recording carries the pool it began with, so a replay that learns grows
     # the map as the daemon did and reproduces what it published; without the pool it does not.
     log_ = ReplayLog.read([again.recordings()[-1]])
@@ -417,10 +428,19 @@ def test_the_growth_pool_is_snapshot_and_pooled_again_at_the_next_start(tmp_path
     assert len(pool) == n
     published = [data for _, data in got["cam"]]
     out = replay(log_, log_.start_maps(), config_for(log_), learn=True, keep_predictions=True, pool=pool)
-    assert out.pool_restored == n and out.map_version_end == grown.map_version
+    assert out.pool_restored == n and out.flushed > 0 and out.map_version_end == final.version_
     assert [p.json for p in out.predictions] == published
     out = replay(log_, log_.start_maps(), config_for(log_), learn=True, keep_predictions=True)
-    assert out.map_version_end < grown.map_version and [p.json for p in out.predictions] != published
-    r = runner.invoke(app, ["replay", str(again.recordings()[-1]), "--learn"])
+    assert out.map_version_end < final.version_ and [p.json for p in out.predictions] != published
+    # ... and the map it writes is the daemon's final snapshot (to the rounding of a map file's
+    # sums read back: the recording carries the map as loaded, not the snapshot's own bytes).
+    refined = tmp_path / "refined.lace"
+    r = runner.invoke(app, ["replay", str(again.recordings()[-1]), "--learn", "--save-map", str(refined)])
     assert r.exit_code == 0, r.output
-    assert f"-> {grown.map_version} (learning on, {n} observations of its growth pool pooled again)" in r.output
+    assert f"-> {final.version_} (learning on, {n} observations of its growth pool pooled again)" in r.output
+    assert f"wrote {refined}: the refined map, version {final.version_}" in r.output
+    mine = mapfile.load(refined)
+    assert (mine.version_, mine.n_clusters_) == (final.version_, final.n_clusters_) == (final.version_, status.map_clusters + 1)
+    np.testing.assert_array_equal(mine.cluster_centers_, final.cluster_centers_)
+    np.testing.assert_allclose(mine.laminar_, final.laminar_, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(mine.kl_, final.kl_, rtol=1e-12, atol=1e-15)
