@@ -686,7 +686,7 @@ def watch(
         title = f"laced watch · {client.keys.base} via {', '.join(client.settings.connect or client.settings.listen or ['zenoh config'])}"
         rows = max(5, console.size.height - 8)
         with Live(console=console, refresh_per_second=4, auto_refresh=False) as live:
-            follow(client, state, stop, lambda: live.update(render(state, time.monotonic(), title, rows), refresh=True), count)
+            follow(client, state, stop, lambda: live.update(render(state, time.monotonic(), title, rows, console.size.width), refresh=True), count)
 
 
 # ---- figures: laced plot ... (issue 5)

@@ -176,46 +176,93 @@ def _ms(v: float | None) -> str:
     return f"{v:.1f} ms" if abs(v) < 10_000 else f"{v / 1e3:,.0f} s"
 
 
-def render(state: WatchState, now: float, title: str = "laced watch", max_rows: int = 40) -> Group:
+# Between two columns of the table: a space, the rule, a space.
+COLUMN_GAP = 3
+ID_COLUMNS = 12  # ids are cut to this before a horizon goes
+MIN_ID_COLUMNS = 6
+
+
+def render(state: WatchState, now: float, title: str = "laced watch", max_rows: int = 40,
+           width: int | None = None) -> Group:
     """The view: a headline (frames, rate, latency, daemon) and a table of persons: position
     (x,y m) and speed (m/s) from the tracks, laminar dominance (KL, nats; "off map" beyond the
     map's reach), the probability of the best-ranked sample and where the predicted path is
-    after each horizon."""
+    after each horizon.
+
+    Fitted to ``width`` columns (the terminal's) without cutting a number short: the headline
+    breaks between its phrases, the source column goes when one source is in view (the headline
+    names it), then the horizons before the last, and long ids are cut (with an ellipsis) last."""
     rows = state.rows(now)
     lat = state.latency_ms(now)
-    head = Text(title, style="bold")
-    head.append(
-        f"  ·  {state.frames:,} prediction frames, {state.rate_hz(now):.1f} frames/s, {len(rows)} persons"
-        f"  ·  latency stamp→here p50 {_ms(lat and lat[0])} / p99 {_ms(lat and lat[1])}",
-        style="default",
-    )
+    sources = sorted({r.source for r in rows})
+    one_source = len(sources) == 1 and width is not None
+    seen = (f"{state.frames:,} prediction frames, {state.rate_hz(now):.1f} frames/s, {len(rows)} persons"
+            + (f" of {sources[0]}" if one_source else ""))
+    lines = [_pack([title, seen, f"latency stamp→here p50 {_ms(lat and lat[0])} / p99 {_ms(lat and lat[1])}"], width)]
     s = state.status
     if s is not None:
-        head.append(
-            f"\ndaemon {s.instance}: map v{s.map_version}, {s.map_clusters} clusters, learning "
-            f"{'on' if s.learning else 'off'}, {s.persons_tracked} tracked, processing p50 "
-            f"{_num(s.latency.p50_ms, '.1f')} / p99 {_num(s.latency.p99_ms, '.1f')} ms, "
+        lines.append(_pack([
+            f"daemon {s.instance}: map v{s.map_version}, {s.map_clusters} clusters, learning "
+            f"{'on' if s.learning else 'off'}, {s.persons_tracked} tracked",
+            f"processing p50 {_num(s.latency.p50_ms, '.1f')} / p99 {_num(s.latency.p99_ms, '.1f')} ms, "
             f"{s.frames_dropped} frames dropped, rejected {sum(s.rejected.values())}",
-            style="default",
-        )
-    elif state.status_error:
+        ], width))
+    head = Text(lines[0], style="bold")
+    if s is None and state.status_error:
         head.append(f"\ndaemon status: {state.status_error}", style="yellow")
+    elif s is not None:
+        head.append("\n" + lines[1], style="default")
+    shown = rows[:max_rows]
+    columns = {"source": [r.source for r in shown], "id": [r.id for r in shown],
+               "x,y m": [_xy(r.position) for r in shown], "m/s": [_num(r.speed_m_s, ".2f") for r in shown],
+               "KL": [_num(r.laminar_dominance, ".2f") if r.on_map else "off map" for r in shown],
+               "p best": [f"{r.best_probability:.2f}" for r in shown]}
+    for i, h in enumerate(state.horizons_s):
+        columns[f"@{h:g} s"] = [_xy(r.ends[i]) for r in shown]
+    id_width = _fit(columns, width, one_source) if width is not None else None
     table = Table(show_edge=False, pad_edge=False, header_style="bold")
-    for col, justify in (("source", "left"), ("id", "left"), ("x,y m", "right"), ("m/s", "right"),
-                         ("KL", "right"), ("p best", "right")):
-        table.add_column(col, justify=justify, no_wrap=True)
-    for h in state.horizons_s:
-        table.add_column(f"@{h:g} s", justify="right", no_wrap=True)
-    for r in rows[:max_rows]:
-        table.add_row(
-            r.source, r.id, _xy(r.position), _num(r.speed_m_s, ".2f"),
-            _num(r.laminar_dominance, ".2f") if r.on_map else "off map", f"{r.best_probability:.2f}",
-            *(_xy(e) for e in r.ends),
-        )
+    for name in columns:
+        left = name in ("source", "id")
+        table.add_column(name, justify="left" if left else "right", no_wrap=True,
+                         max_width=id_width if name == "id" else None, overflow="ellipsis")
+    for cells in zip(*columns.values()):
+        table.add_row(*cells)
     parts = [head, table]
     if len(rows) > max_rows:
         parts.append(Text(f"... and {len(rows) - max_rows} more persons"))
     return Group(*parts)
+
+
+def _pack(phrases: list[str], width: int | None, sep: str = "  ·  ") -> str:
+    """The phrases on one line, or broken between them where a line would pass ``width``."""
+    out = phrases[0]
+    line = len(out)
+    for p in phrases[1:]:
+        if width is not None and line + len(sep) + len(p) > width:
+            out += "\n" + p
+            line = len(p)
+        else:
+            out += sep + p
+            line += len(sep) + len(p)
+    return out
+
+
+def _fit(columns: dict[str, list[str]], width: int, drop_source: bool) -> int:
+    """Drop columns from ``columns`` (in place) until the table fits ``width``, and say how
+    wide the ids may be: the source goes (when ``drop_source``), then ids longer than
+    ID_COLUMNS are cut, then the horizons before the last go, then the ids are cut further."""
+    def need(name: str) -> int:
+        return max([len(name), *map(len, columns[name])])
+
+    if drop_source:
+        del columns["source"]
+    horizons = [n for n in columns if n.startswith("@")]
+    ids = need("id")
+    while True:
+        room = width - sum(need(n) for n in columns if n != "id") - COLUMN_GAP * (len(columns) - 1)
+        if room >= min(ids, ID_COLUMNS) or len(horizons) <= 1:
+            return max(MIN_ID_COLUMNS, min(ids, room))
+        del columns[horizons.pop(0)]
 
 
 def follow(client: Client, state: WatchState, stop: threading.Event, on_tick: Callable[[], None],

@@ -187,3 +187,46 @@ def test_the_ends_are_where_the_path_is_at_each_horizon_whatever_the_time_step()
     # a horizon beyond the path, or before its first point, has no end
     assert watch_module.path_at(points, 0.5) is None
     assert watch_module.path_at(points, 51.0) is None and watch_module.path_at(points, 50.5) is None
+
+
+def _state_of(frames_by_source: dict[str, list[str]]) -> tuple[WatchState, float]:
+    """A view fed real messages: per source, persons of these ids at (-21.63, -11.42), walking."""
+    from laced.messages import PersonObservation, PersonPrediction, TrackFrame, Trajectory
+
+    state, now, t = WatchState(), time.monotonic(), time.time()
+    for source, ids in frames_by_source.items():
+        persons = [PersonPrediction(id=i, on_map=k % 2 == 0, laminar_dominance=0.93 if k % 2 == 0 else None, best=0,
+                                    trajectories=[Trajectory(points=[(-10.0 + j, 11.4 - j) for j in range(20)],
+                                                             log_prob=-140.0, probability=0.28)])
+                   for k, i in enumerate(ids)]
+        state.add_prediction(PredictionFrame(stamp_s=t, frame_id="map", map_version=1, dt_s=1.0, horizon_s=20.0,
+                                             persons=persons, source=source), now)
+        state.add_tracks(source, TrackFrame(stamp_s=t, persons=[
+            PersonObservation(id=i, x_m=-21.63, y_m=-11.42, vx_m_s=1.0, vy_m_s=0.5) for i in ids]), now)
+    return state, now
+
+
+@pytest.mark.parametrize("width", [60, 80, 100])
+def test_the_view_fits_the_terminal_without_cutting_a_number(width):
+    # At 80 columns every number was cut to "0.…" and "-21.6,…": the table shrank every column.
+    state, now = _state_of({"tracker": ["10054900", "9", "person-with-a-long-uuid-like-id-1234"]})
+    console = Console(file=io.StringIO(), width=width)
+    console.print(render(state, now, "laced watch · laced/default via tcp/127.0.0.1:7447", 40, width))
+    lines = console.file.getvalue().splitlines()
+    assert max(map(len, lines)) <= width, lines
+    assert "3 persons of tracker" in "\n".join(lines[:3])  # the one source, said in the headline
+    header = next(line for line in lines if "x,y m" in line)
+    assert header.startswith("id ") and "source" not in header
+    rows = [line for line in lines if "-21.6,-11.4" in line]
+    assert len(rows) == 3 and all("1.12" in r and "0.28" in r and "9.0,-7.6" in r for r in rows)  # the 20 s end stays
+    assert sum("0.93" in r for r in rows) == 2 and sum("off map" in r for r in rows) == 1
+    assert any(r.startswith("10054900 ") for r in rows) and any(r.startswith("person-w") and "…" in r for r in rows)
+    assert ("-6.0,7.4" in rows[0]) is (width >= 100)  # the 5 s end goes first when room is short
+
+
+def test_the_view_keeps_the_source_column_for_two_sources():
+    state, now = _state_of({"cam1": ["1", "2"], "cam2": ["1"]})
+    console = Console(file=io.StringIO(), width=100)
+    console.print(render(state, now, "laced watch", 40, 100))
+    text = console.file.getvalue()
+    assert "persons of" not in text and text.count("cam1 ") == 2 and text.count("cam2 ") == 1
