@@ -609,6 +609,13 @@ def demo(
             f"(map version {s.map_version}, {s.map_clusters} clusters), latency in the daemon p50 "
             f"{s.latency.p50_ms} ms"
         )
+        slower = state.speed_kept_up(speed)
+        if slower is not None:
+            err_console.print(
+                f"[yellow]the daemon fell behind: at --speed {speed:g} the log comes at about {state.frames_per_s:,.0f} frames/s, "
+                f"faster than it predicts them, and {s.frames_dropped:,} frames found its inbox full; the live scores and "
+                f"latency above are those of an overloaded daemon. --speed {slower:g} or lower keeps up.[/yellow]"
+            )
     if state.recording:
         console.print(f"recorded {state.recording}\nscore it with: laced replay {state.recording}")
 

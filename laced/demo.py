@@ -11,6 +11,7 @@ snapshots an earlier run left in the state folder are removed first.
 
 from __future__ import annotations
 
+import math
 import os
 import queue
 import signal
@@ -59,6 +60,17 @@ class DemoState:
     status: Status | None = None
     recording: str | None = None
     log_file: str | None = None
+    frames_per_s: float = 0.0  # the pace frames are sent at: the log's, times the speed
+
+    def speed_kept_up(self, speed: float) -> float | None:
+        """When the daemon dropped frames (its inbox full: they came faster than it predicts
+        them), a speed it would keep up with: the share of frames it took, less a fifth, in
+        whole steps. None when it dropped none."""
+        s = self.status
+        if s is None or not s.frames_dropped or not s.frames_in:
+            return None
+        kept = speed * (s.frames_in - s.frames_dropped) / s.frames_in * 0.8
+        return float(math.floor(kept)) if kept >= 1 else round(kept, 2)
 
     def latency_p(self, q: float) -> float | None:
         return float(np.percentile(self.latency_ms, q)) if self.latency_ms else None
@@ -106,8 +118,9 @@ def run_demo(
     # takes them); each prediction's run is that of the frame it answers.
     number = {key: i for i, key in enumerate(keys_of)}
     state = DemoState(frames_total=len(log_.frames), log_file=str(out_dir / "serve.log"))
+    state.frames_per_s = speed * len(log_.frames) / max(1.0, log_.frames[-1].frame.stamp_s - log_.frames[0].frame.stamp_s)
     # The sample comes faster than any tracker would send it: lift the per-source frame limit.
-    rate = max(50.0, 4.0 * speed * len(log_.frames) / max(1.0, log_.frames[-1].frame.stamp_s - log_.frames[0].frame.stamp_s))
+    rate = max(50.0, 4.0 * state.frames_per_s)
     state_dir = out_dir / "state"
     # The daemon loads the newest snapshot of its state folder over any --map: an earlier run's
     # would be served instead (the sample learned again on top of it, or a site's --map ignored).

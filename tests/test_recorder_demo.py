@@ -247,6 +247,7 @@ def test_demo_runs_the_daemon_on_a_log_and_leaves_a_replayable_recording(tmp_pat
     r = runner.invoke(app, ["demo", "--log", str(small), "--speed", "40", "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert "recorded " in r.output and "laced replay" in r.output and "0 dropped" in r.output
+    assert "fell behind" not in r.output
     assert "small.mcap at 40x" in r.output and "sample log" not in r.output  # the log it was given
     (rec,) = sorted((out / "recordings").glob("*.mcap"))
     recorded = [lf.frame for lf in read_track_frames(rec)]
@@ -254,6 +255,24 @@ def test_demo_runs_the_daemon_on_a_log_and_leaves_a_replayable_recording(tmp_pat
     kinds = {m.schema for m in read_log(rec)}
     assert {"laced.TrackFrame", "laced.PredictionFrame", "foxglove.SceneUpdate"} <= kinds
     assert list((out / "state").glob("snapshot-*.lace"))
+
+
+def test_a_demo_faster_than_its_daemon_says_what_speed_keeps_up(tmp_path):
+    # An overloaded demo showed its dropped frames and the latency of a full inbox as if they
+    # were the daemon's figures. An inbox of one frame, at 1,400 frames/s, overflows on any machine.
+    from laced.demo import run_demo
+
+    frames = [lf.frame for lf in read_track_frames(sample_log())][2000:2600]
+    small = tmp_path / "small.mcap"
+    write_track_log(frames, small)
+    state = run_demo(small, tmp_path / "demo", speed=400, extra_args=["--set", "limits.queue_frames=1"])
+    s = state.status
+    assert s.frames_dropped > 0 and s.frames_in == len(frames)
+    assert state.frames_per_s == 400 * len(frames) / (frames[-1].stamp_s - frames[0].stamp_s)  # 173 s of log
+    slower = state.speed_kept_up(400)
+    assert slower == int(400 * (s.frames_in - s.frames_dropped) / s.frames_in * 0.8) and slower < 400
+    state.status = msgspec.structs.replace(s, frames_dropped=0)
+    assert state.speed_kept_up(400) is None
 
 
 def test_demo_serves_the_maps_it_is_given(tmp_path):
