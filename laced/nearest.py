@@ -139,17 +139,20 @@ class NearestCentre:
         # Every point of a cell is within half a diagonal of its centre, so a centre can only
         # be nearest to one of them if it is within d_1 + a diagonal of the cell centre.
         half_diag = cell * np.sqrt(0.5)
-        dist, idx = self._tree.query(grid, k=k, distance_upper_bound=_search_bound(radius_m, cell))
+        # Every core: a grown map's new lookup (a million cells at 3,000 centres) stalls the
+        # worker for its build, once in a while, and this query is half of it.
+        dist, idx = self._tree.query(grid, k=k, distance_upper_bound=_search_bound(radius_m, cell), workers=-1)
         dist, idx = dist.reshape(len(grid), k), idx.reshape(len(grid), k)
         possible = dist <= dist[:, :1] + 2.0 * half_diag
         # Impossible candidates repeat the nearest one, so they never win the argmin.
-        table = np.where(possible[:, :CANDIDATES], idx[:, :CANDIDATES], idx[:, :1]).astype(np.int64, copy=False)
+        table = np.array(idx[:, :CANDIDATES], dtype=np.int64)
+        np.copyto(table, idx[:, :1], where=~possible[:, :CANDIDATES])
         if table.shape[1] < CANDIDATES:
             table = np.pad(table, ((0, 0), (0, CANDIDATES - table.shape[1])), mode="edge")
         # No point of the cell is within reach of any centre: only the sentinel, at infinity.
         off = dist[:, 0] - half_diag > radius_m
         table[off] = len(centres)
-        count = np.where(off, 1, possible[:, :CANDIDATES].sum(axis=1))
+        count = np.where(off, 1, np.count_nonzero(possible[:, :CANDIDATES], axis=1))
         fallback = (possible[:, CANDIDATES] & ~off) if k > CANDIDATES else np.zeros(len(grid), dtype=bool)
         # Cells with one possible centre whose every point is within reach of it (with a margin
         # far above rounding) are decided by the lookup alone: ``first`` holds that centre. It
