@@ -550,7 +550,8 @@ def replay(
         f"{out.frames:,} frames replayed{' (log truncated)' if log_.contents.truncated else ''}, "
         f"{result['windows']:,} predictions scored; map version {out.map_version_start} -> {out.map_version_end} "
         f"(learning {'on' if result['config']['learn'] else 'off'}"
-        f"{f', {out.pool_restored:,} observations of its growth pool pooled again' if out.pool_restored else ''})"
+        f"{f', {out.pool_restored:,} observations of its growth pool pooled again' if out.pool_restored else ''}"
+        f"{f', the {out.flushed:,} observations still queued applied at the end of the log' if out.flushed else ''})"
     )
     if json_out:
         json_out.parent.mkdir(parents=True, exist_ok=True)

@@ -430,6 +430,7 @@ def test_the_growth_pool_is_snapshot_and_pooled_again_at_the_next_start(tmp_path
     out = replay(log_, log_.start_maps(), config_for(log_), learn=True, keep_predictions=True, pool=pool)
     assert out.pool_restored == n and out.flushed > 0 and out.map_version_end == final.version_
     assert [p.json for p in out.predictions] == published
+    flushed = out.flushed
     out = replay(log_, log_.start_maps(), config_for(log_), learn=True, keep_predictions=True)
     assert out.map_version_end < final.version_ and [p.json for p in out.predictions] != published
     # ... and the map it writes is the daemon's final snapshot (to the rounding of a map file's
@@ -437,7 +438,8 @@ def test_the_growth_pool_is_snapshot_and_pooled_again_at_the_next_start(tmp_path
     refined = tmp_path / "refined.lace"
     r = runner.invoke(app, ["replay", str(again.recordings()[-1]), "--learn", "--save-map", str(refined)])
     assert r.exit_code == 0, r.output
-    assert f"-> {final.version_} (learning on, {n} observations of its growth pool pooled again)" in r.output
+    assert (f"-> {final.version_} (learning on, {n} observations of its growth pool pooled again, the {flushed} "
+            f"observations still queued applied at the end of the log)") in r.output
     assert f"wrote {refined}: the refined map, version {final.version_}" in r.output
     mine = mapfile.load(refined)
     assert (mine.version_, mine.n_clusters_) == (final.version_, final.n_clusters_) == (final.version_, status.map_clusters + 1)
