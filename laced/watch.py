@@ -207,11 +207,12 @@ def render(state: WatchState, now: float, title: str = "laced watch", max_rows: 
             f"processing p50 {_num(s.latency.p50_ms, '.1f')} / p99 {_num(s.latency.p99_ms, '.1f')} ms, "
             f"{s.frames_dropped} frames dropped, rejected {sum(s.rejected.values())}",
         ], width))
-    head = Text(lines[0], style="bold")
+    head = Text(lines[0])
+    head.stylize("bold", 0, len(title))
     if s is None and state.status_error:
         head.append(f"\ndaemon status: {state.status_error}", style="yellow")
     elif s is not None:
-        head.append("\n" + lines[1], style="default")
+        head.append("\n" + lines[1])
     shown = rows[:max_rows]
     columns = {"source": [r.source for r in shown], "id": [r.id for r in shown],
                "x,y m": [_xy(r.position) for r in shown], "m/s": [_num(r.speed_m_s, ".2f") for r in shown],
