@@ -98,13 +98,18 @@ def _bounds(text: Optional[str]):
     return None if text is None else Bounds.parse(text)
 
 
-def _can_write(*outputs: Optional[Path]) -> None:
-    """Fail before a long evaluation, not after it, when an output file cannot be written."""
+def _can_write(*outputs: Optional[Path], inputs=()) -> None:
+    """Fail before the work, not after it, when an output file cannot be written, or is one of
+    the command's ``inputs`` (a typo there wrote a map over the tracks or the recording it was
+    made from)."""
     import tempfile
 
+    read = {Path(p).resolve() for p in inputs or ()}
     for path in outputs:
         if path is None:
             continue
+        if path.resolve() in read:
+            raise LacedError(f"{path}: is also an input of this command; give another file name to write")
         if path.is_dir():
             raise LacedError(f"{path}: is a folder; give a file name to write")
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -176,6 +181,7 @@ def build(
     # Each kind reads only its own settings; one of the other kind's, given, was silently ignored.
     others = {"cliff": ("clusters", "seed", "sigma_direction", "sigma_speed", "half_life"), "lace": ("grid", "radius")}
     _refuse_given(ctx, others.get(kind, ()), f"not a setting of a {kind} map (--kind {'lace' if kind == 'cliff' else 'cliff'} has it)")
+    _can_write(output, inputs=tracks)
     if kind == "cliff":
         return _build_cliff(tracks, output, bounds, dt, max_gap, grid, radius, compact)
     if kind != "lace":
@@ -250,6 +256,8 @@ def import_mat(
     """Import the LaCE-LHMP authors' published map (laminar components and KL)."""
     from laced.import_mat import import_lace_mat
 
+    _can_write(output, inputs=(mat, divergences))
+
     model = import_lace_mat(mat, divergences, _bounds(bounds))
     mapfile.save(model, output)
     console.print(f"wrote {output}: {model.n_clusters_} clusters (no running sums: predicts, cannot be refined)")
@@ -265,6 +273,8 @@ def import_cliff(
 ) -> None:
     """Import a CLiFF-map published by the CLiFF-LHMP authors."""
     from laced.import_cliff import import_cliff_csv
+
+    _can_write(output, inputs=(csv,))
 
     model, lifted = import_cliff_csv(csv, dt, _bounds(bounds))
     mapfile.save(model, output)
@@ -314,7 +324,7 @@ def eval_(
     from laced.report import comparison_table, eval_table
     from laced.resources import default_cliff_map, default_map
 
-    _can_write(json_out, plot)
+    _can_write(json_out, plot, inputs=[*(tracks or []), *(map_files or []), *(cliff_maps or [])])
     if per_window and json_out is None:
         raise LacedError("--per-window writes into the --json file: give --json OUT too")
     names = parse_methods(methods)
@@ -505,7 +515,7 @@ def replay(
             raise LacedError(f"--speed must be a positive pace factor, got {speed:g}")
     else:
         _refuse_given(ctx, ("speed", "connect"), "settings of --publish, which is not given")
-    _can_write(json_out, save_map)
+    _can_write(json_out, save_map, inputs=[*logs, *(map_files or [])])
     log_ = ReplayLog.read(logs)
     if publish:
         from laced.keys import Keys

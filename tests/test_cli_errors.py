@@ -47,9 +47,11 @@ def test_outputs_that_cannot_be_written_are_one_line(corridor_csvs, corridor_map
     folder.mkdir()
     a_file = tmp_path / "plain.txt"
     a_file.write_text("x")
-    # a map written onto a folder: the message names the path given, not the temporary file
+    # a map written onto a folder: the message names the path given, not the temporary file,
+    # and comes before the build
     r = runner.invoke(app, ["build", str(train), "-o", str(folder), "--clusters", "10"])
-    one_line_error(r, str(folder), "cannot write the map", "Is a directory")
+    one_line_error(r, str(folder), "is a folder; give a file name to write")
+    assert "clustering" not in r.output
     r = runner.invoke(app, ["eval", str(test), "--map", str(corridor_map), "--seeds", "1", "--json", str(a_file / "r.json")])
     one_line_error(r, str(a_file))
     r = runner.invoke(app, ["plot", "map", str(corridor_map), "-o", str(a_file / "m.png")])
@@ -418,3 +420,23 @@ def test_the_daemon_bench_explains_its_arguments():
     assert r.returncode == 0 and "seconds" in r.stdout and "--no-record" in r.stdout, r.stderr
     r = subprocess.run([sys.executable, str(TOOLS / "daemon_bench.py"), "sixty"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "invalid float value" in r.stderr
+
+
+def test_an_output_that_is_also_an_input_is_refused_before_the_work(corridor_csvs, corridor_map, tmp_path):  # noqa: F811
+    # `laced build day.csv -o day.csv` wrote the map over the tracks it was built from, and
+    # `replay LOG --save-map LOG` (or --json LOG) would have written over the recording.
+    from laced.resources import sample_log
+
+    train, test = corridor_csvs
+    log = tmp_path / "a.mcap"
+    log.write_bytes(sample_log().read_bytes())
+    for args, victim in (
+        (["build", str(train), "-o", str(train)], train),
+        (["eval", str(test), "--map", str(corridor_map), "--json", str(corridor_map)], corridor_map),
+        (["eval", str(test), "--map", str(corridor_map), "--json", str(test)], test),
+        (["replay", str(log), "--learn", "--save-map", str(log)], log),
+        (["replay", str(log), "--json", str(tmp_path / "." / log.name)], log),
+    ):
+        before = victim.read_bytes()
+        one_line_error(runner.invoke(app, args), str(victim.name), "is also an input of this command")
+        assert victim.read_bytes() == before

@@ -170,3 +170,12 @@ def test_a_hand_edited_header_or_array_is_a_clear_error(model, header, arrays, m
     # Each raised AttributeError or IndexError (a traceback), or a misleading "newer" message.
     with pytest.raises(MapFileError, match=message):
         mapfile.from_bytes(_rewritten(mapfile.to_bytes(model), header, arrays))
+
+
+def test_a_map_written_onto_a_folder_names_the_path_given(model, tmp_path):
+    # Not the temporary file the atomic write made beside it.
+    folder = tmp_path / "a folder"
+    folder.mkdir()
+    with pytest.raises(MapFileError, match=r"a folder: cannot write the map \(Is a directory\)") as exc:
+        mapfile.save(model, folder)
+    assert ".a folder." not in str(exc.value) and list(tmp_path.iterdir()) == [folder]
