@@ -488,7 +488,7 @@ def replay(
     map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log (with the observations it had pooled for growth), else the bundled default map.")] = None,
     learn: Annotated[Optional[bool], typer.Option("--learn/--no-learn", help="Refine the map while replaying (default: as recorded).")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here (the shape of laced eval --json).")] = None,
-    save_map: Annotated[Optional[Path], typer.Option("--save-map", help="With learning on: write the LaCE map as the log refined it here, a map file for laced serve --map (its growth pool is not kept).")] = None,
+    save_map: Annotated[Optional[Path], typer.Option("--save-map", help="With learning on: write the LaCE map as the log refined it here, a map file for laced serve --map (its growth pool is not kept); it may be the --map file, refined in place.")] = None,
     seed: Annotated[Optional[int], typer.Option(help="Seed of the sampler (default: as recorded).")] = None,
     method: Annotated[Optional[str], typer.Option(help="Prediction method (default: as recorded).")] = None,
     config_file: ConfigOpt = None,
@@ -515,7 +515,8 @@ def replay(
             raise LacedError(f"--speed must be a positive pace factor, got {speed:g}")
     else:
         _refuse_given(ctx, ("speed", "connect"), "settings of --publish, which is not given")
-    _can_write(json_out, save_map, inputs=[*logs, *(map_files or [])])
+    _can_write(json_out, inputs=[*logs, *(map_files or [])])
+    _can_write(save_map, inputs=logs)  # over its --map: that map refined in place (written whole or not at all)
     log_ = ReplayLog.read(logs)
     if publish:
         from laced.keys import Keys

@@ -440,3 +440,12 @@ def test_an_output_that_is_also_an_input_is_refused_before_the_work(corridor_csv
         before = victim.read_bytes()
         one_line_error(runner.invoke(app, args), str(victim.name), "is also an input of this command")
         assert victim.read_bytes() == before
+    # The one output that may be an input: --save-map over its --map refines that map in place.
+    from laced import mapfile
+    from laced.resources import default_map
+
+    site = tmp_path / "site.lace"
+    site.write_bytes(default_map().read_bytes())
+    r = runner.invoke(app, ["replay", str(log), "--learn", "--map", str(site), "--save-map", str(site)])
+    assert r.exit_code == 0, r.output
+    assert mapfile.load(site).version_ > mapfile.load(default_map()).version_
