@@ -142,6 +142,12 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     return [f"{key}: {_summary_value(key, value)}" for key, value in summary.items()]
 
 
+def _param(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return ",".join(map(_param, value))
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
 def _summary_value(key: str, value: Any) -> str:
     if key == "bounds_m":
         x0, x1, y0, y1 = value
@@ -153,7 +159,10 @@ def _summary_value(key: str, value: Any) -> str:
         start, end = (datetime.fromtimestamp(t, timezone.utc) for t in (t0, t1))
         end_text = end.strftime("%H:%M:%S" if end.date() == start.date() else "%Y-%m-%d %H:%M:%S")
         return f"{start:%Y-%m-%d %H:%M:%S} .. {end_text} UTC ({(t1 - t0) / 3600:.1f} h)"
-    if isinstance(value, dict) and key != "params":
+    if isinstance(value, dict) and key == "params":
+        # As a constructor takes them (LaceMap(n_clusters=500, ...)), not as a Python dict.
+        return ", ".join(f"{k}={'unset' if v is None else _param(v)}" for k, v in value.items())
+    if isinstance(value, dict):
         return ", ".join(f"{k} {_summary_value(k, v)}" for k, v in value.items())
     if isinstance(value, bool):
         return str(value)

@@ -58,6 +58,9 @@ def test_build_info_eval_round_trip(corridor_csvs, tmp_path):
     assert f"time_span_s: {datetime.fromtimestamp(t0, timezone.utc):%Y-%m-%d %H:%M:%S} .. " in r.output
     kl = summary["kl_nats"]
     assert f"kl_nats: min {kl['min']:.4g}, median {kl['median']:.4g}, max {kl['max']:.4g}" in r.output
+    # The parameters as the constructor takes them, bounds as --bounds takes them (not a dict repr).
+    assert "params: n_clusters=60, dt_s=1, bounds=unset, " in r.output and "half_life_s=unset" in r.output
+    assert "{'" not in r.output
     js, png = tmp_path / "r.json", tmp_path / "r.png"
     r = runner.invoke(
         app, ["eval", str(test), "--map", str(out), "--seeds", "2", "--json", str(js), "--plot", str(png)]
