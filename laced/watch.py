@@ -198,21 +198,18 @@ def render(state: WatchState, now: float, title: str = "laced watch", max_rows: 
     one_source = len(sources) == 1 and width is not None
     seen = (f"{state.frames:,} prediction frames, {state.rate_hz(now):.1f} frames/s, {len(rows)} persons"
             + (f" of {sources[0]}" if one_source else ""))
-    lines = [_pack([title, seen, f"latency stamp→here p50 {_ms(lat and lat[0])} / p99 {_ms(lat and lat[1])}"], width)]
+    head = Text(_pack([title, seen, f"latency stamp→here p50 {_ms(lat and lat[0])} / p99 {_ms(lat and lat[1])}"], width))
+    head.stylize("bold", 0, len(title))
     s = state.status
     if s is not None:
-        lines.append(_pack([
+        head.append("\n" + _pack([
             f"daemon {s.instance}: map v{s.map_version}, {s.map_clusters} clusters, learning "
             f"{'on' if s.learning else 'off'}, {s.persons_tracked} tracked",
             f"processing p50 {_num(s.latency.p50_ms, '.1f')} / p99 {_num(s.latency.p99_ms, '.1f')} ms, "
             f"{s.frames_dropped} frames dropped, rejected {sum(s.rejected.values())}",
         ], width))
-    head = Text(lines[0])
-    head.stylize("bold", 0, len(title))
-    if s is None and state.status_error:
+    elif state.status_error:
         head.append(f"\ndaemon status: {state.status_error}", style="yellow")
-    elif s is not None:
-        head.append("\n" + lines[1])
     shown = rows[:max_rows]
     columns = {"source": [r.source for r in shown], "id": [r.id for r in shown],
                "x,y m": [_xy(r.position) for r in shown], "m/s": [_num(r.speed_m_s, ".2f") for r in shown],
