@@ -441,7 +441,7 @@ def config_show(config_file: ConfigOpt = None, assignments: SetOpt = None) -> No
 @user_errors
 def serve(
     config_file: ConfigOpt = None,
-    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s), one per kind; default: the bundled default map.")] = None,
+    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s), one per kind; default: the bundled default map. A LaCE map's growth pool kept beside it (MAP.pool, by laced replay --save-map) is pooled again.")] = None,
     listen: Annotated[Optional[list[str]], typer.Option(help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447), repeatable.")] = None,
     connect: Annotated[Optional[list[str]], typer.Option(help="Zenoh endpoint to connect to, repeatable.")] = None,
     mode: Annotated[Optional[str], typer.Option(help="Zenoh mode: peer, client or router (default peer).")] = None,
@@ -485,10 +485,10 @@ def serve(
 def replay(
     ctx: typer.Context,
     logs: Annotated[list[Path], typer.Argument(help="MCAP log(s) (rotated files of one daemon run, in order).")],
-    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log (with the observations it had pooled for growth), else the bundled default map.")] = None,
+    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log (with the observations it had pooled for growth), else the bundled default map. With learning on, a growth pool that --save-map kept beside a map file (MAP.pool) is pooled again.")] = None,
     learn: Annotated[Optional[bool], typer.Option("--learn/--no-learn", help="Refine the map while replaying (default: as recorded).")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here (the shape of laced eval --json).")] = None,
-    save_map: Annotated[Optional[Path], typer.Option("--save-map", help="With learning on: write the LaCE map as the log refined it here, a map file for laced serve --map (its growth pool is not kept); it may be the --map file, refined in place.")] = None,
+    save_map: Annotated[Optional[Path], typer.Option("--save-map", help="With learning on: write the LaCE map as the log refined it here, a map file for laced serve --map and replay --map, with the observations it pooled for growth beside it (OUT.pool); it may be the --map file, refined in place.")] = None,
     seed: Annotated[Optional[int], typer.Option(help="Seed of the sampler (default: as recorded).")] = None,
     method: Annotated[Optional[str], typer.Option(help="Prediction method (default: as recorded).")] = None,
     config_file: ConfigOpt = None,
@@ -500,10 +500,10 @@ def replay(
     """Score a recorded log through the daemon's pipeline: ADE/FDE in metres, as laced eval.
 
     Every prediction is scored against where its person was observed later in the log. With learning on, the observations still queued for a batch at the end of the log are applied then, as the daemon applies them when it stops: the map has then learned from every frame, and the recording of a daemon stopped by SIGTERM ends at the version of its final snapshot."""
-    from laced.commands import load_maps
+    from laced.commands import load_map_files, load_maps
     from laced.config import load_config
     from laced.methods import parse_methods
-    from laced.replay import ReplayLog, config_for, replay as run_replay
+    from laced.replay import ReplayLog, config_for, pool_beside, replay as run_replay
     from laced.replay import publish as publish_frames
     from laced.report import eval_table
 
@@ -537,9 +537,11 @@ def replay(
     overrides.update({"predict.seed": seed, "predict.method": method})
     cfg = config_for(log_, load_config(config_file) if config_file else None, overrides)
     parse_methods(cfg.predict.method)
-    pool = None  # the log's growth pool goes with its own maps only
+    learning = cfg.learn.enabled if learn is None else learn
+    pool = None  # a growth pool goes with its own map: the log's, or the one beside a --map file
     if map_files:
-        maps = load_maps(map_files)
+        maps, files = load_map_files(map_files)
+        pool = pool_beside(files.get("lace")) if learning else None
     else:
         maps = log_.start_maps()
         if maps:
@@ -548,7 +550,6 @@ def replay(
             from laced.resources import default_map
 
             maps = load_maps([default_map()])
-    learning = cfg.learn.enabled if learn is None else learn
     if save_map is not None:
         _check_refinable(maps, learning, learn)
     with _progress() as progress:
@@ -569,11 +570,12 @@ def replay(
         json_out.write_text(json.dumps(result, indent=1))
         console.print(f"wrote {json_out}")
     if save_map is not None:
-        from laced import mapfile
+        from laced import poolfile
 
         refined = maps["lace"]
-        mapfile.save(refined, save_map)
-        console.print(f"wrote {save_map}: the refined map, version {int(refined.version_)}, {refined.n_clusters_:,} clusters")
+        kept = poolfile.save_with_map(refined, out.pool, save_map)
+        console.print(f"wrote {save_map}: the refined map, version {int(refined.version_)}, {refined.n_clusters_:,} clusters"
+                      + (f", and {kept}: the {len(out.pool):,} observations it pooled for growth" if kept else ""))
 
 
 @app.command()

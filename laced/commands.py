@@ -27,16 +27,25 @@ def load_maps(
 ) -> dict[str, Any]:
     """Load map files and index them by kind; two maps of one kind is an error. ``cliff_paths``
     (the `--cliff-map` spelling) must hold CLiFF maps. One path given alone is one file."""
+    return load_map_files(paths, cliff_paths)[0]
+
+
+def load_map_files(
+    paths: str | Path | Sequence[str | Path], cliff_paths: str | Path | Sequence[str | Path] = ()
+) -> tuple[dict[str, Any], dict[str, Path]]:
+    """`load_maps`, and the file each map came from, by kind (a LaCE map's growth pool is kept
+    beside its file: `laced.poolfile.load_beside`)."""
     paths, cliff_paths = as_paths(paths), as_paths(cliff_paths)
     maps: dict[str, Any] = {}
+    files: dict[str, Path] = {}
     for p in [*paths, *cliff_paths]:
         m = mapfile.load(p)
         if p in cliff_paths and m.kind != "cliff":
             raise LacedError(f"{p}: a {m.kind} map, not a CLiFF map (give it with --map)")
         if m.kind in maps:
             raise LacedError(f"{p}: a second {m.kind} map; give one map per kind")
-        maps[m.kind] = m
-    return maps
+        maps[m.kind], files[m.kind] = m, Path(p)
+    return maps, files
 
 
 def evaluate_tracks(

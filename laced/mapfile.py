@@ -121,7 +121,11 @@ def to_bytes(model: MapKind, compact: bool = False) -> bytes:
 
 def save(model: MapKind, path: str | Path, compact: bool = False) -> Path:
     """Write atomically: a temporary file in the same folder, fsync, rename, fsync the folder."""
-    data = to_bytes(model, compact)
+    return save_bytes(to_bytes(model, compact), path)
+
+
+def save_bytes(data: bytes, path: str | Path) -> Path:
+    """`save` of a map's bytes (`to_bytes`) already made."""
     try:
         return write_atomic(data, path)
     except OSError as exc:

@@ -154,6 +154,19 @@ class ReplayLog:
             return None
 
 
+def pool_beside(map_file: Path | None) -> Observations | None:
+    """The growth pool kept beside a map file given to replay (`laced.poolfile.load_beside`),
+    None when it has none. A damaged one, or one written with another map, is warned about and
+    left out: the replay then grows the map from the log's observations alone."""
+    if map_file is None:
+        return None
+    try:
+        return poolfile.load_beside(map_file)
+    except LacedError as exc:
+        log.warning("%s; replaying without it", exc)
+        return None
+
+
 def _check_follows(before: tuple[str | Path, dict[str, str]], after: tuple[str | Path, dict[str, str]]) -> None:
     """Refuse a recorded file that does not continue the one before: of another daemon run
     (replayed with the first run's settings and map, not its own) or of the same run but not
@@ -232,6 +245,7 @@ class ReplayResult:
     map_version_end: int = 0
     pool_restored: int = 0  # observations of the log's growth pool pooled before the first frame
     flushed: int = 0  # observations still queued for a batch at the log's end, applied then
+    pool: Observations | None = None  # with learning on: the growth pool at the end (laced.poolfile)
 
     def to_json(self) -> dict[str, Any]:
         return self.result.to_json()
@@ -249,11 +263,12 @@ def replay(
 ) -> ReplayResult:
     """Replay ``log_`` through a fresh pipeline over ``maps`` and score every prediction (and,
     with ``baseline``, CVM from the same histories). With learning on, ``pool`` (the log's
-    `ReplayLog.start_pool`, when ``maps`` are its own) is pooled for growth first, as the daemon
-    pooled it again from its snapshot. With learning on, the observations still queued for a
-    batch at the end of the log are applied then, as the daemon applies them when it stops: the
-    refined map (``maps["lace"]``, refined in place) has then learned from every frame, and a
-    gracefully stopped daemon's recording ends at the version of its final snapshot."""
+    `ReplayLog.start_pool` when ``maps`` are its own, or the one beside a map file) is pooled
+    for growth first, as the daemon pooled it again from its snapshot. With learning on, the
+    observations still queued for a batch at the end of the log are applied then, as the
+    daemon applies them when it stops: the refined map (``maps["lace"]``, refined in place) has
+    then learned from every frame, and a gracefully stopped daemon's recording ends at the
+    version of its final snapshot; ``pool`` of the result is what it pooled for growth then."""
     pipeline = Pipeline(maps, config, learn=learn)
     restored = pipeline.refiner.restore_pool(pool) if pool is not None and pipeline.refiner is not None else 0
     tracks, keys = frames_to_tracks(log_.frames)
@@ -323,6 +338,7 @@ def replay(
     last = pipeline.flush()
     out.events += last
     out.flushed = sum(e.observations for e in last)
+    out.pool = pipeline.refiner.pool if pipeline.refiner is not None else None
     out.map_version_end = pipeline.map_version
     result.extra_config.update(
         replay=[str(p) for p in log_.paths], learn=pipeline.learning, frames=out.frames,

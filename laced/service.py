@@ -91,15 +91,16 @@ _STOP = object()
 
 
 def load_serving_maps(config: Config) -> tuple[dict[str, Any], str, Path | None]:
-    """Maps by kind, what the LaCE map came from (said in the log and the status) and the
-    snapshot it was loaded from, if one: the newest valid snapshot in the state dir wins over
-    the configured maps (a corrupt one is skipped with a warning)."""
-    from laced.commands import load_maps
+    """Maps by kind, what the LaCE map came from (said in the log and the status) and the file
+    it was loaded from (None: the bundled map), whose growth pool goes with it: the newest
+    valid snapshot in the state dir wins over the configured maps (a corrupt one is skipped
+    with a warning)."""
+    from laced.commands import load_map_files
     from laced.resources import default_map
 
-    maps = load_maps(config.maps or [default_map()])
+    maps, files = load_map_files(config.maps or [default_map()])
     source = ", ".join(config.maps) if config.maps else f"bundled default map ({default_map().name})"
-    state, loaded = config.snapshot.state_dir, None
+    state, loaded = config.snapshot.state_dir, files.get("lace") if config.maps else None
     if state:
         snapshots, others = _snapshot_names(Path(state))
         for path in others:
@@ -276,12 +277,12 @@ class Service:
             self._state_lock = prepare_state_dir(cfg.snapshot.state_dir)
         self.notifier.extend_timeout(STARTUP_EXTEND_S)
         self.notifier.status("loading the map")
-        self.maps, self.map_source, snapshot = load_serving_maps(cfg)
+        self.maps, self.map_source, map_file = load_serving_maps(cfg)
         self.pipeline = Pipeline(self.maps, cfg)
         self.model = self.maps.get("lace") or next(iter(self.maps.values()))
         if "lace" in self.maps:
             self._saved_version = int(self.maps["lace"].version_)
-        self._restore_pool(snapshot)
+        self._restore_pool(map_file)
         log.info(
             "loaded %s: %s map v%d, %d clusters", self.map_source, self.model.kind,
             int(getattr(self.model, "version_", 0)), int(getattr(self.model, "n_clusters_", 0)),
@@ -613,22 +614,22 @@ class Service:
         if final:
             self._snapshot_thread.join()
 
-    def _restore_pool(self, snapshot: Path | None) -> None:
-        """Pool again what the growth pool of the loaded ``snapshot`` holds, when it has one."""
+    def _restore_pool(self, map_file: Path | None) -> None:
+        """Pool again what the growth pool beside the loaded ``map_file`` (a snapshot, or a map
+        `laced replay --save-map` wrote) holds, when it has one."""
         ref = self.pipeline.refiner
-        if ref is None or snapshot is None:
-            return
-        path = poolfile.pool_path(snapshot)
-        if not path.exists():
+        if ref is None or map_file is None:
             return
         try:
-            pool = poolfile.load(path)
+            pool = poolfile.load_beside(map_file)
         except LacedError as exc:
             log.warning("skipping the growth pool: %s", exc)
             return
+        if pool is None:
+            return
         pooled = ref.restore_pool(pool)  # none with growth off or at learn.max_clusters
         self._saved_pool = ref.pool_changes
-        log.info("restored %d of the %d observations pooled for growth in %s", pooled, len(pool), path)
+        log.info("restored %d of the %d observations pooled for growth in %s", pooled, len(pool), poolfile.pool_path(map_file))
 
     def _map_file(self, kind: str) -> bytes:
         """The file bytes of the served map ``kind`` as it is now (worker only, or before it

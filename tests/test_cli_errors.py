@@ -441,11 +441,37 @@ def test_an_output_that_is_also_an_input_is_refused_before_the_work(corridor_csv
         one_line_error(runner.invoke(app, args), str(victim.name), "is also an input of this command")
         assert victim.read_bytes() == before
     # The one output that may be an input: --save-map over its --map refines that map in place.
+    _refined_in_place(log, tmp_path / "site.lace")
+
+
+def _refined_in_place(log, site):
+    """``site``, a copy of the bundled map, refined in place by a replay of ``log``."""
     from laced import mapfile
     from laced.resources import default_map
 
-    site = tmp_path / "site.lace"
     site.write_bytes(default_map().read_bytes())
     r = runner.invoke(app, ["replay", str(log), "--learn", "--map", str(site), "--save-map", str(site)])
     assert r.exit_code == 0, r.output
     assert mapfile.load(site).version_ > mapfile.load(default_map()).version_
+    return r
+
+
+def test_a_refined_map_keeps_its_growth_pool_for_the_next_replay(tmp_path, caplog):
+    """What the sample log pooled beyond the map is kept beside the map --save-map writes, and
+    pooled again by a replay of that map; not once another map is written over the file."""
+    from laced import poolfile
+    from laced.resources import default_map, sample_log
+
+    log, site = sample_log(), tmp_path / "site.lace"
+    r = _refined_in_place(log, site)
+    pool = poolfile.pool_path(site)
+    kept = len(poolfile.load(pool))
+    assert kept > 0 and f"and {pool}: the {kept:,} observations it pooled for growth" in " ".join(r.output.split())
+    r = runner.invoke(app, ["replay", str(log), "--learn", "--map", str(site)])
+    assert r.exit_code == 0, r.output
+    assert f"{kept:,} observations of its growth pool pooled again" in " ".join(r.output.split())
+    site.write_bytes(default_map().read_bytes())  # another map, written by another tool
+    r = runner.invoke(app, ["replay", str(log), "--learn", "--map", str(site)])
+    assert r.exit_code == 0, r.output
+    assert "growth pool pooled again" not in r.output
+    assert f"{pool}: written with another map than {site}" in caplog.text and "replaying without it" in caplog.text

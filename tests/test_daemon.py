@@ -231,8 +231,10 @@ def test_newest_valid_snapshot_wins_over_the_map_and_corrupt_ones_are_skipped(se
     assert maps["lace"].version_ == 41 and snapshot == state / "snapshot-000000000000001-v000000041.lace"
     assert source == f"snapshot {snapshot}"
     assert "skipping snapshot" in caplog.text and "v000000042" in caplog.text
-    maps, source, snapshot = load_serving_maps(load_config(None, {"maps": [str(served_file)]}))
-    assert source == str(served_file) and snapshot is None and maps["lace"].n_clusters_ == 500
+    # Without a snapshot the map file is what its growth pool would be kept beside.
+    maps, source, loaded = load_serving_maps(load_config(None, {"maps": [str(served_file)]}))
+    assert source == str(served_file) and loaded == served_file and maps["lace"].n_clusters_ == 500
+    assert load_serving_maps(load_config(None, {}))[2] is None  # the bundled map
 
 
 def test_a_recording_replays_on_its_own_whatever_maps_the_daemon_served(tmp_path):
@@ -407,7 +409,26 @@ def test_the_growth_pool_is_snapshot_and_pooled_again_at_the_next_start(tmp_path
     finally:
         d.close()
     (snap,) = d.state_dir.glob("snapshot-*.lace")
-    assert len(poolfile.load(poolfile.pool_path(snap))) == status.observations_pooled
+    kept = poolfile.load(poolfile.pool_path(snap))
+    assert len(kept) == status.observations_pooled
+    # Refined offline, the first run's recording gives a map with the same pool beside it,
+    # which a daemon serving that map (no snapshot of its own) pools again. (A 2-s horizon
+    # leaves the 4.5-s run predictions to score; the horizon changes nothing learned.)
+    offline = tmp_path / "offline.lace"
+    r = runner.invoke(app, ["replay", *map(str, d.recordings()), "--learn", "--save-map", str(offline),
+                            "--set", "predict.horizon_s=2"])
+    assert r.exit_code == 0, r.output
+    assert f"and {poolfile.pool_path(offline)}: the {len(kept)} observations it pooled for growth" in r.output
+    for name in ("t", "xy", "speed", "direction"):
+        np.testing.assert_array_equal(getattr(poolfile.load(poolfile.pool_path(offline)), name), getattr(kept, name))
+    (tmp_path / "offline").mkdir()
+    served = Daemon(tmp_path / "offline", "--learn", *SETTINGS, "--map", str(offline))
+    try:
+        assert served.first_status.observations_pooled == len(kept)
+        assert f"restored {len(kept)} of the {len(kept)} observations pooled for growth in {poolfile.pool_path(offline)}" in served.log_text()
+        assert served.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        served.close()
     again = Daemon(tmp_path, "--learn", *SETTINGS)
     try:
         assert again.first_status.observations_pooled == status.observations_pooled
@@ -446,3 +467,6 @@ def test_the_growth_pool_is_snapshot_and_pooled_again_at_the_next_start(tmp_path
     np.testing.assert_array_equal(mine.cluster_centers_, final.cluster_centers_)
     np.testing.assert_allclose(mine.laminar_, final.laminar_, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(mine.kl_, final.kl_, rtol=1e-12, atol=1e-15)
+    # Its growth pool is the final snapshot's too: here none, all taken by the new cluster.
+    assert not poolfile.pool_path(snapshot_files(again.state_dir)[0]).exists()
+    assert not poolfile.pool_path(refined).exists() and "pooled for growth" not in r.output.split("wrote")[-1]

@@ -115,6 +115,39 @@ def test_a_growth_pool_kept_in_a_file_goes_on_growing_after_a_restart(corridor_m
     assert OnlineRefiner(copy.deepcopy(corridor_map), RefineSettings(growth=False)).restore_pool(poolfile.load(path)) == 0
 
 
+def test_a_map_written_with_its_growth_pool_keeps_it_until_the_map_is_written_over(corridor_map, tmp_path):
+    """`save_with_map` (replay --save-map) writes the pool beside the map, naming that map file:
+    the pool is read back with it, refused once another map is written over the file, and an
+    empty pool removes the one before. A snapshot's pool, which names no map, is read as it is."""
+    import pytest
+
+    from laced import mapfile, poolfile
+    from laced.errors import LacedError
+
+    rng = np.random.default_rng(3)
+    pool = Observations(3e9 + np.arange(20.0), [60.5, -41.5] + rng.uniform(0, 1, (20, 2)), np.full(20, 1.0),
+                        rng.uniform(0, 2 * np.pi, 20))
+    site = tmp_path / "site.lace"
+    assert poolfile.load_beside(site) is None  # no map, no pool: nothing to read
+    assert poolfile.save_with_map(corridor_map, pool, site) == poolfile.pool_path(site) == tmp_path / "site.lace.pool"
+    assert mapfile.load(site).n_clusters_ == corridor_map.n_clusters_
+    back = poolfile.load_beside(site)
+    for name in ("t", "xy", "speed", "direction"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(pool, name))
+    other = copy.deepcopy(corridor_map)
+    OnlineRefiner(other, RefineSettings(batch_observations=1)).add(
+        Observations(np.array([1.0]), corridor_map.cluster_centers_[:1], np.ones(1), np.zeros(1)))
+    mapfile.save(other, site)  # another command writes another map there: the pool is not its
+    with pytest.raises(LacedError, match="site.lace.pool: written with another map than .*site.lace"):
+        poolfile.load_beside(site)
+    assert poolfile.save_with_map(other, Observations.empty(), site) is None
+    assert not poolfile.pool_path(site).exists() and poolfile.load_beside(site) is None
+    snapshot = tmp_path / "snapshot-000000000000001-v000000001.lace"
+    mapfile.save(other, snapshot)
+    poolfile.pool_path(snapshot).write_bytes(poolfile.to_bytes(pool))
+    assert len(poolfile.load_beside(snapshot)) == 20
+
+
 def test_a_damaged_growth_pool_file_is_refused_by_name(tmp_path):
     import pytest
 
