@@ -217,11 +217,18 @@ def info(
     map_file: Annotated[Path, typer.Argument(help="Map file.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Describe a map file: kind, clusters, bounds, provenance, whether it can be refined."""
+    """Describe a map file: kind, clusters, bounds, provenance, whether it can be refined, and the growth pool kept beside it (MAP.pool), if one."""
+    from laced import poolfile
     from laced.report import summary_lines
 
     model = mapfile.load(map_file)
     s = model.summary()
+    try:
+        pool, pool_error = poolfile.load_beside(map_file), None
+    except LacedError as exc:
+        pool, pool_error = None, str(exc)
+    if pool is not None:
+        s["growth_pool"] = {"file": str(poolfile.pool_path(map_file)), "observations": len(pool)}
     if as_json:
         # Imported maps have no time span (NaN): JSON has no NaN, so it is written as null.
         print(json.dumps(_nan_to_null(s), indent=2, allow_nan=False))
@@ -233,6 +240,8 @@ def info(
         console.print(f"  {line}", highlight=False)
     if not s.get("has_running_sums", True):
         console.print("  [yellow]no running sums: this map predicts but cannot be refined (partial_fit)[/]")
+    if pool_error is not None:
+        console.print(f"  [yellow]{escape(pool_error)}: laced serve and replay leave it out[/]", highlight=False)
 
 
 def _nan_to_null(value):

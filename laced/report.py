@@ -159,6 +159,9 @@ def _summary_value(key: str, value: Any) -> str:
         start, end = (datetime.fromtimestamp(t, timezone.utc) for t in (t0, t1))
         end_text = end.strftime("%H:%M:%S" if end.date() == start.date() else "%Y-%m-%d %H:%M:%S")
         return f"{start:%Y-%m-%d %H:%M:%S} .. {end_text} UTC ({(t1 - t0) / 3600:.1f} h)"
+    if key == "growth_pool":
+        return (f"{value['observations']:,} observations pooled beyond the map, in {value['file']} "
+                "(laced serve --map and laced replay --map --learn pool them again)")
     if isinstance(value, dict) and key == "params":
         # As a constructor takes them (LaceMap(n_clusters=500, ...)), not as a Python dict.
         return ", ".join(f"{k}={'unset' if v is None else _param(v)}" for k, v in value.items())

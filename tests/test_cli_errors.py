@@ -467,6 +467,10 @@ def test_a_refined_map_keeps_its_growth_pool_for_the_next_replay(tmp_path, caplo
     pool = poolfile.pool_path(site)
     kept = len(poolfile.load(pool))
     assert kept > 0 and f"and {pool}: the {kept:,} observations it pooled for growth" in " ".join(r.output.split())
+    info = runner.invoke(app, ["info", str(site), "--json"])
+    assert json.loads(info.output)["growth_pool"] == {"file": str(pool), "observations": kept}
+    info = runner.invoke(app, ["info", str(site)])
+    assert f"growth_pool: {kept:,} observations pooled beyond the map, in {pool}" in " ".join(info.output.split())
     r = runner.invoke(app, ["replay", str(log), "--learn", "--map", str(site)])
     assert r.exit_code == 0, r.output
     assert f"{kept:,} observations of its growth pool pooled again" in " ".join(r.output.split())
@@ -475,3 +479,6 @@ def test_a_refined_map_keeps_its_growth_pool_for_the_next_replay(tmp_path, caplo
     assert r.exit_code == 0, r.output
     assert "growth pool pooled again" not in r.output
     assert f"{pool}: written with another map than {site}" in caplog.text and "replaying without it" in caplog.text
+    info = runner.invoke(app, ["info", str(site)])
+    assert info.exit_code == 0 and "growth_pool" not in info.output
+    assert f"{pool}: written with another map than {site}" in " ".join(info.output.split())
