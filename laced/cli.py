@@ -563,18 +563,24 @@ def replay(
         _check_refinable(maps, learning, learn)
     with _progress() as progress:
         task = progress.add_task("replaying", total=len(log_.frames))
-        out = run_replay(log_, maps, cfg, learn=learning, pool=pool,
+        # With --save-map a log whose persons are all tracked for less than the horizon (a
+        # short corridor) still refines the map: it is written, with a warning that nothing was scored.
+        out = run_replay(log_, maps, cfg, learn=learning, pool=pool, require_scores=save_map is None,
                          progress=lambda done, total: progress.update(task, completed=done, total=total))
-    result = out.to_json()
-    console.print(eval_table(result))
+    result = None if out.unscored else out.to_json()
+    if result is not None:
+        console.print(eval_table(result))
+    else:
+        skipped = f"; {json_out} not written" if json_out else ""
+        console.print(f"[yellow]{escape(out.unscored + skipped)}[/]", highlight=False)
     console.print(
         f"{out.frames:,} frames replayed{' (log truncated)' if log_.contents.truncated else ''}, "
-        f"{result['windows']:,} predictions scored; map version {out.map_version_start} -> {out.map_version_end} "
-        f"(learning {'on' if result['config']['learn'] else 'off'}"
+        f"{result['windows'] if result else 0:,} predictions scored; map version {out.map_version_start} -> {out.map_version_end} "
+        f"(learning {'on' if out.learning else 'off'}"
         f"{f', {out.pool_restored:,} observations of its growth pool pooled again' if out.pool_restored else ''}"
         f"{f', the {out.flushed:,} observations still queued applied at the end of the log' if out.flushed else ''})"
     )
-    if json_out:
+    if json_out and result is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(result, indent=1))
         console.print(f"wrote {json_out}")

@@ -246,6 +246,8 @@ class ReplayResult:
     pool_restored: int = 0  # observations of the log's growth pool pooled before the first frame
     flushed: int = 0  # observations still queued for a batch at the log's end, applied then
     pool: Observations | None = None  # with learning on: the growth pool at the end (laced.poolfile)
+    unscored: str | None = None  # why no prediction could be scored (then result is None: require_scores=False)
+    learning: bool = False  # whether the map was refined
 
     def to_json(self) -> dict[str, Any]:
         return self.result.to_json()
@@ -260,6 +262,7 @@ def replay(
     baseline: bool = True,
     progress: Callable[[int, int], None] | None = None,
     pool: Observations | None = None,
+    require_scores: bool = True,
 ) -> ReplayResult:
     """Replay ``log_`` through a fresh pipeline over ``maps`` and score every prediction (and,
     with ``baseline``, CVM from the same histories). With learning on, ``pool`` (the log's
@@ -268,7 +271,10 @@ def replay(
     observations still queued for a batch at the end of the log are applied then, as the
     daemon applies them when it stops: the refined map (``maps["lace"]``, refined in place) has
     then learned from every frame, and a gracefully stopped daemon's recording ends at the
-    version of its final snapshot; ``pool`` of the result is what it pooled for growth then."""
+    version of its final snapshot; ``pool`` of the result is what it pooled for growth then.
+    A log in which no prediction can be scored (every person tracked for less than the horizon)
+    is an error, or, without ``require_scores``, a result without scores that says why
+    (``unscored``): the map was refined all the same."""
     pipeline = Pipeline(maps, config, learn=learn)
     restored = pipeline.refiner.restore_pool(pool) if pool is not None and pipeline.refiner is not None else 0
     tracks, keys = frames_to_tracks(log_.frames)
@@ -285,7 +291,8 @@ def replay(
     stochastic = not pipeline.predictor.deterministic
     parts, hist, fut, person, t_now = [], [], [], [], []
     predicted = 0  # frames that gave a prediction
-    out = ReplayResult(result=None, frames=0, map_version_start=pipeline.map_version, pool_restored=restored)  # type: ignore[arg-type]
+    out = ReplayResult(result=None, frames=0, map_version_start=pipeline.map_version, pool_restored=restored,  # type: ignore[arg-type]
+                       learning=pipeline.learning)
     total = len(log_.frames)
     runs = source_runs(log_.frames)  # the numbering of frames_to_tracks
     for n, o in enumerate(run_pipeline(log_.frames, pipeline, out.events.extend)):
@@ -312,18 +319,25 @@ def replay(
         t_now.append(now[ok])
     if progress is not None:
         progress(total, total)
+    unscored = None
     if not predicted:
         # Said as "no person was observed for the horizon after a prediction", of a log in which
         # no prediction was made at all (a tracker too slow for max_gap_s, frames with no persons).
-        raise DataError(
-            f"no prediction in the log to score: no person in its {out.frames:,} frames was tracked for the map's time "
-            f"step ({dt:g} s) without a gap longer than predict.max_gap_s ({config.predict.max_gap_s:g} s)"
-        )
-    if not parts:
-        raise DataError(
-            f"no prediction in the log could be scored: no person was observed for the {steps * dt:g} s "
-            f"after a prediction (the horizon)"
-        )
+        unscored = (f"no prediction in the log to score: no person in its {out.frames:,} frames was tracked for the map's "
+                    f"time step ({dt:g} s) without a gap longer than predict.max_gap_s ({config.predict.max_gap_s:g} s)")
+    elif not parts:
+        unscored = (f"no prediction in the log could be scored: no person was observed for the {steps * dt:g} s "
+                    f"after a prediction (the horizon)")
+    if unscored is not None and require_scores:
+        raise DataError(unscored)
+    last = pipeline.flush()
+    out.events += last
+    out.flushed = sum(e.observations for e in last)
+    out.pool = pipeline.refiner.pool if pipeline.refiner is not None else None
+    out.map_version_end = pipeline.map_version
+    if unscored is not None:
+        out.unscored = unscored
+        return out
     windows = Windows(
         history=np.concatenate(hist), future=np.concatenate(fut), person=np.concatenate(person),
         t_now=np.concatenate(t_now), segment=np.zeros(sum(len(p) for p in person), dtype=np.int64), dt_s=dt,
@@ -335,11 +349,6 @@ def replay(
         methods.update(evaluate(cvm, windows, cfg).methods)
     methods[pipeline.method] = method_result(parts, stochastic, pipeline.predictor.uses_map)
     result = EvalResult(windows=windows, config=cfg, methods=methods)
-    last = pipeline.flush()
-    out.events += last
-    out.flushed = sum(e.observations for e in last)
-    out.pool = pipeline.refiner.pool if pipeline.refiner is not None else None
-    out.map_version_end = pipeline.map_version
     result.extra_config.update(
         replay=[str(p) for p in log_.paths], learn=pipeline.learning, frames=out.frames,
         truncated=log_.contents.truncated, radius_m=config.predict.radius_m, max_gap_s=config.predict.max_gap_s,

@@ -300,6 +300,27 @@ def test_a_log_that_gave_no_prediction_says_why_not_that_its_predictions_went_un
         assert r.exit_code == 2 and message in " ".join(r.output.split()), (name, r.output)
 
 
+def test_a_log_too_short_to_score_still_refines_the_map_save_map_writes(tmp_path):
+    # A corridor whose persons are all in view for less than the horizon: replay --learn
+    # --save-map failed "no prediction could be scored" and threw the refined map away.
+    from laced import mapfile
+    from laced.messages import PersonObservation, TrackFrame
+    from laced.resources import default_map
+
+    frames = [TrackFrame(stamp_s=1.4e9 + 0.1 * k, persons=[PersonObservation(id=1, x_m=-20 + 0.13 * k, y_m=2.0)])
+              for k in range(100)]
+    write_track_log(frames, tmp_path / "short.mcap")
+    out = tmp_path / "refined.lace"
+    r = runner.invoke(app, ["replay", str(tmp_path / "short.mcap"), "--learn", "--save-map", str(out), "--json", str(tmp_path / "r.json")])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 0, r.output
+    assert f"no prediction in the log could be scored: no person was observed for the 20 s after a prediction (the horizon); {tmp_path / 'r.json'} not written" in text
+    assert "100 frames replayed, 0 predictions scored; map version 1 -> 2 (learning on, the 9 observations still queued" in text
+    assert not (tmp_path / "r.json").exists()
+    refined, served = mapfile.load(out), mapfile.load(default_map())
+    assert refined.version_ == served.version_ + 1 and refined.n_seen_ == served.n_seen_ + 9
+
+
 def test_a_replay_log_given_alone_is_one_file():
     # ReplayLog.read("log.mcap") read one "file" per character of the path.
     log_ = ReplayLog.read(str(sample_log()))
