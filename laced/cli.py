@@ -217,7 +217,7 @@ def info(
     map_file: Annotated[Path, typer.Argument(help="Map file.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Describe a map file: kind, clusters, bounds, provenance, whether it can be refined, and the growth pool kept beside it (MAP.pool), if one."""
+    """Describe a map file: kind, clusters, bounds, provenance, whether it can be refined, and the growth pool kept beside it (its name + .pool), if one."""
     from laced import poolfile
     from laced.report import summary_lines
 
@@ -450,7 +450,7 @@ def config_show(config_file: ConfigOpt = None, assignments: SetOpt = None) -> No
 @user_errors
 def serve(
     config_file: ConfigOpt = None,
-    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s), one per kind; default: the bundled default map. A LaCE map's growth pool kept beside it (MAP.pool, by laced replay --save-map) is pooled again.")] = None,
+    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s), one per kind; default: the bundled default map. A LaCE map's growth pool kept beside it (its name + .pool: site.lace.pool, by laced replay --save-map) is pooled again.")] = None,
     listen: Annotated[Optional[list[str]], typer.Option(help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447), repeatable.")] = None,
     connect: Annotated[Optional[list[str]], typer.Option(help="Zenoh endpoint to connect to, repeatable.")] = None,
     mode: Annotated[Optional[str], typer.Option(help="Zenoh mode: peer, client or router (default peer).")] = None,
@@ -494,10 +494,10 @@ def serve(
 def replay(
     ctx: typer.Context,
     logs: Annotated[list[Path], typer.Argument(help="MCAP log(s) (rotated files of one daemon run, in order).")],
-    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log (with the observations it had pooled for growth), else the bundled default map. With learning on, a growth pool that --save-map kept beside a map file (MAP.pool) is pooled again.")] = None,
+    map_files: Annotated[Optional[list[Path]], typer.Option("--map", help="Map file(s); default: the map recorded in the log (with the observations it had pooled for growth), else the bundled default map. With learning on, a growth pool that --save-map kept beside a map file (its name + .pool: site.lace.pool) is pooled again.")] = None,
     learn: Annotated[Optional[bool], typer.Option("--learn/--no-learn", help="Refine the map while replaying (default: as recorded).")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the results as JSON here (the shape of laced eval --json).")] = None,
-    save_map: Annotated[Optional[Path], typer.Option("--save-map", help="With learning on: write the LaCE map as the log refined it here, a map file for laced serve --map and replay --map, with the observations it pooled for growth beside it (OUT.pool); it may be the --map file, refined in place.")] = None,
+    save_map: Annotated[Optional[Path], typer.Option("--save-map", help="With learning on: write the LaCE map as the log refined it here, a map file for laced serve --map and replay --map, with the observations it pooled for growth beside it (its name + .pool: site.lace.pool); it may be the --map file, refined in place. Written also from a log too short to score (a warning says so).")] = None,
     seed: Annotated[Optional[int], typer.Option(help="Seed of the sampler (default: as recorded).")] = None,
     method: Annotated[Optional[str], typer.Option(help="Prediction method (default: as recorded).")] = None,
     config_file: ConfigOpt = None,
