@@ -8,6 +8,7 @@ import json
 import math
 import os
 import sys
+import typing
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -678,36 +679,58 @@ ModeOpt = Annotated[Optional[str], typer.Option("--mode", help="Zenoh mode: clie
 ZenohConfigOpt = Annotated[Optional[Path], typer.Option("--zenoh-config", help="Zenoh JSON5 config file (the flags above apply on top).")]
 SiteOpt = Annotated[str, typer.Option(help="Site key chunk.")]
 PrefixOpt = Annotated[str, typer.Option(help="Key prefix.")]
+WaitOpt = Annotated[float, typer.Option(help="Keep trying this many seconds to reach the endpoint (client mode needs it up).")]
+# The options of every command that reaches a running daemon: (name, type, default).
+_CLIENT_OPTIONS = (("connect", ConnectOpt, None), ("listen", ListenOpt, None), ("mode", ModeOpt, None),
+                   ("zenoh_config", ZenohConfigOpt, None), ("site", SiteOpt, "default"), ("prefix", PrefixOpt, "laced"),
+                   ("wait", WaitOpt, 0.0))
+
+
+def _client_command(command):
+    """``command`` with the options that reach a daemon (_CLIENT_OPTIONS) added to its own; it
+    takes them as ``open_client``, which opens that `laced.client.Client`."""
+
+    @functools.wraps(command)
+    def run(*args, **kwargs):
+        opts = {name: kwargs.pop(name) for name, _, _ in _CLIENT_OPTIONS}
+        return command(*args, open_client=functools.partial(_open_client, **opts), **kwargs)
+
+    own = inspect.signature(command)
+    hints = typing.get_type_hints(command, include_extras=True)  # the options' Annotated metadata, resolved
+    kept = [p.replace(annotation=hints.get(p.name, p.annotation)) for p in own.parameters.values() if p.name != "open_client"]
+    added = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=kind)
+             for name, kind, default in _CLIENT_OPTIONS]
+    run.__signature__ = own.replace(parameters=kept + added)
+    return run
+
+
+def _open_client(connect, listen, mode, zenoh_config, site, prefix, wait):
+    from laced.client import Client
+
+    return Client(connect, listen=listen, mode=mode, site=site, prefix=prefix, zenoh_config=zenoh_config, open_timeout_s=wait)
 
 
 @app.command()
 @user_errors
+@_client_command
 def watch(
     ctx: typer.Context,
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    mode: ModeOpt = None,
-    zenoh_config: ZenohConfigOpt = None,
-    site: SiteOpt = "default",
-    prefix: PrefixOpt = "laced",
+    open_client,
     json_lines: Annotated[bool, typer.Option("--json", help="Print each prediction frame as one JSON line instead of the live view.")] = False,
     count: Annotated[Optional[int], typer.Option(help="Stop after this many prediction frames.", min=1)] = None,
     timeout: Annotated[Optional[float], typer.Option(help="With --json: give up (exit 2) when no frame arrives for this many seconds.")] = None,
-    wait: Annotated[float, typer.Option(help="Keep trying this many seconds to reach the endpoint (client mode needs it up).")] = 0.0,
 ) -> None:
     """Watch the persons the daemon predicts, live; Ctrl-C stops.
 
     Per person: id, position (m), speed (m/s), laminar dominance (KL, nats) and where the
     predicted path is after 5/10/20 s; the frame rate and latency (ms)."""
-    from laced.client import Client
     from laced.shutdown import stop_on_signals
     from laced.watch import WatchState, echo, follow, render
 
     if not json_lines:
         _refuse_given(ctx, ("timeout",), "only with --json (the live view runs until Ctrl-C or --count)")
     _setup_logging("warning")
-    with Client(connect, listen=listen, mode=mode, site=site, prefix=prefix, zenoh_config=zenoh_config,
-                open_timeout_s=wait) as client, stop_on_signals() as stop:
+    with open_client() as client, stop_on_signals() as stop:
         if json_lines:
             try:
                 echo(client, sys.stdout, count, timeout, stop)
@@ -723,6 +746,25 @@ def watch(
         rows = max(5, console.size.height - 8)
         with Live(console=console, refresh_per_second=4, auto_refresh=False) as live:
             follow(client, state, stop, lambda: live.update(render(state, time.monotonic(), title, rows, console.size.width), refresh=True), count)
+
+
+@app.command("fetch-map")
+@user_errors
+@_client_command
+def fetch_map(
+    open_client,
+    output: Annotated[Path, typer.Option("-o", "--output", help="Map file to write; the growth pool goes beside it (its name + .pool).")],
+    timeout: Annotated[float, typer.Option(help="Give up (exit 2) when no daemon answers within this many seconds.")] = 30.0,
+) -> None:
+    """Save the map a running daemon serves now, refined so far, with the observations it pooled for growth beside it: a map file for laced serve --map (another daemon goes on learning and growing from it), laced replay --map and laced info."""
+    _can_write(output)
+    _setup_logging("warning")
+    with open_client() as client:
+        saved = client.save_map(output, timeout)
+    m = saved.map
+    console.print(f"wrote {output}: the {m.kind} map {client.keys.base} serves, version {int(getattr(m, 'version_', 0))}, "
+                  f"{int(getattr(m, 'n_clusters_', 0)):,} clusters"
+                  + (f", and {saved.pool_path}: the {saved.pooled:,} observations it pooled for growth" if saved.pool_path else ""))
 
 
 # ---- figures: laced plot ... (issue 5)

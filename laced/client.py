@@ -29,13 +29,14 @@ import weakref
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import msgspec
 import numpy as np
 import zenoh
 
-from laced import mapfile, transport
+from laced import mapfile, poolfile, transport
 from laced.checks import is_integer, is_number
 from laced.errors import LacedError
 from laced.keys import DEFAULT_PREFIX, DEFAULT_SITE, Keys, validate_chunk
@@ -46,6 +47,16 @@ log = logging.getLogger(__name__)
 DEFAULT_SOURCE = "client"
 QUERY_TIMEOUT_S = 5.0
 MAP_TIMEOUT_S = 30.0
+
+
+class SavedMap(NamedTuple):
+    """What `Client.save_map` wrote: the map as loaded, its growth pool's file (None: the
+    daemon pooled nothing) and how many observations that holds."""
+
+    map: Any
+    pool_path: Path | None
+    pooled: int
+
 
 _DECODERS: dict[type, tuple[msgspec.json.Decoder, msgspec.msgpack.Decoder]] = {
     t: (msgspec.json.Decoder(t), msgspec.msgpack.Decoder(t)) for t in (TrackFrame, PredictionFrame, Status, MapSummary)
@@ -451,9 +462,25 @@ class Client:
 
     def fetch_map(self, timeout_s: float = MAP_TIMEOUT_S) -> Any:
         """The map the daemon serves now (refined so far), loaded: a LaceMap (or CliffMap)."""
+        return mapfile.from_bytes(self.fetch_map_file(timeout_s)[0], self.keys.map + "?format=lace")
+
+    def fetch_map_file(self, timeout_s: float = MAP_TIMEOUT_S) -> tuple[bytes, bytes | None]:
+        """The file bytes of the map the daemon serves now and of its growth pool (None when
+        it pools nothing), of one instant: the pool comes as the answer's attachment."""
+        sample = self._query(self.keys.map + "?format=lace", timeout_s)
+        attachment = sample.attachment
+        return sample.payload.to_bytes(), None if attachment is None else attachment.to_bytes()
+
+    def save_map(self, path: str | Path, timeout_s: float = MAP_TIMEOUT_S) -> SavedMap:
+        """Write the map the daemon serves now at ``path``, with its growth pool beside it
+        (`laced.poolfile`): a map file for `laced serve --map` and `laced replay --map`, which
+        go on growing from the pool. Both are checked before either is written."""
         selector = self.keys.map + "?format=lace"
-        sample = self._query(selector, timeout_s)
-        return mapfile.from_bytes(sample.payload.to_bytes(), selector)
+        data, pool_bytes = self.fetch_map_file(timeout_s)
+        model = mapfile.from_bytes(data, selector)
+        pool = None if pool_bytes is None else poolfile.check_names(pool_bytes, data, f"{selector}: its attachment")
+        written = poolfile.write_with_map(data, pool_bytes, Path(path))
+        return SavedMap(model, written, 0 if pool is None else len(pool))
 
     # ------------------------------------------------------------------ liveliness
     def daemons(self, timeout_s: float = QUERY_TIMEOUT_S) -> list[str]:

@@ -76,21 +76,36 @@ def load_beside(map_path: Path) -> Observations | None:
 
 
 def save_with_map(model: mapfile.MapKind, pool: Observations | None, map_path: Path) -> Path | None:
-    """Write the map ``model`` at ``map_path`` (as `laced.mapfile.save`) and ``pool`` beside it,
-    the pool first: a map on disk then has its pool, or had none. An empty pool, or None,
-    removes the pool an earlier map there had. Returns the pool's path when one was written."""
+    """Write the map ``model`` at ``map_path`` (as `laced.mapfile.save`) and ``pool`` beside it
+    (`write_with_map`). Returns the pool's path when one was written."""
     data = mapfile.to_bytes(model)
+    return write_with_map(data, to_bytes(pool, data) if pool is not None and len(pool) else None, map_path)
+
+
+def write_with_map(map_bytes: bytes, pool_bytes: bytes | None, map_path: Path) -> Path | None:
+    """Write a map file's bytes at ``map_path`` and its pool file's bytes beside it, the pool
+    first: a map on disk then has its pool, or had none. None removes the pool an earlier map
+    there had. Returns the pool's path when one was written."""
     path = pool_path(Path(map_path))
     try:
-        if pool is None or not len(pool):
+        if pool_bytes is None:
             path.unlink(missing_ok=True)
             path = None
         else:
-            mapfile.write_atomic(to_bytes(pool, data), path)
+            mapfile.write_atomic(pool_bytes, path)
     except OSError as exc:
         raise LacedError(f"{path}: cannot write the growth pool ({exc.strerror or exc})") from None
-    mapfile.save_bytes(data, map_path)
+    mapfile.save_bytes(map_bytes, map_path)
     return path
+
+
+def check_names(pool_bytes: bytes, map_bytes: bytes, name: str) -> Observations:
+    """The pool in ``pool_bytes``, which must name the map file ``map_bytes``; else an error
+    naming ``name``."""
+    pool, digest = _parse(pool_bytes, name)
+    if digest != _digest(map_bytes):
+        raise LacedError(f"{name}: a growth pool written with another map than the one it came with")
+    return pool
 
 
 def _read(path: Path) -> tuple[Observations, str | None]:

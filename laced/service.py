@@ -262,7 +262,7 @@ class Service:
         self._token = None
         self._publishers: dict[str, Any] = {}
         self._map_bytes: dict[str, tuple[int, bytes]] = {}  # kind -> (version, file bytes)
-        self._pool_bytes: tuple[int, bytes] | None = None  # (pool_changes, file bytes)
+        self._pool_bytes: tuple[tuple[int, int], bytes] | None = None  # ((pool_changes, map version), file bytes)
         self._next_scene: dict[str, float] = {}  # data time of the next scene per source
         self._started = time.monotonic()
         self._stopped = False
@@ -653,13 +653,16 @@ class Service:
         return out
 
     def _pool_file(self) -> bytes | None:
-        """The growth pool's file bytes as it is now, or None when it holds nothing (worker
-        only, or before it starts); kept until the pool changes, as `_map_file` keeps the map's."""
+        """The growth pool's file bytes as it is now, naming the LaCE map's file bytes as they
+        are now (`_map_file`: what a snapshot, a new recording file or a map query gets with
+        it), or None when it holds nothing (worker only, or before it starts); kept until the
+        pool or the map changes."""
         ref = self.pipeline.refiner
         if ref is None or not ref.pooled:
             return None
-        if self._pool_bytes is None or self._pool_bytes[0] != ref.pool_changes:
-            self._pool_bytes = (ref.pool_changes, poolfile.to_bytes(ref.pool))
+        key = (ref.pool_changes, int(self.maps["lace"].version_))
+        if self._pool_bytes is None or self._pool_bytes[0] != key:
+            self._pool_bytes = (key, poolfile.to_bytes(ref.pool, self._map_file("lace")))
         return self._pool_bytes[1]
 
     def _write_snapshot(self, data: bytes, pool: bytes | None, state: Path, version: int, pool_changes: int) -> None:
@@ -771,7 +774,10 @@ class Service:
         key = self.keys.status if item.kind == "status" else self.keys.map
         try:
             if item.kind == "map" and params.get("format") == "lace":
-                q.reply(key, self._map_file(self.model.kind), encoding=transport.OCTET)
+                # The growth pool rides along as the attachment, of the same instant: saved
+                # beside the map (`laced fetch-map`), another daemon goes on growing from it.
+                pool = self._pool_file() if self.model.kind == "lace" else None
+                q.reply(key, self._map_file(self.model.kind), encoding=transport.OCTET, attachment=pool)
             else:
                 obj = self.status() if item.kind == "status" else self.map_summary()
                 data, enc = transport.encode(obj, params.get("encoding") == "msgpack" or transport.is_msgpack(q.encoding))

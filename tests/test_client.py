@@ -162,6 +162,19 @@ def test_status_map_summary_and_the_current_map(daemon):
     assert isinstance(model, LaceMap) and model.n_clusters_ == 500 and model.version_ == summary.version == status.map_version
 
 
+def test_save_map_writes_the_served_map_and_no_pool_where_the_daemon_pools_none(daemon, tmp_path):
+    # (The pool of a daemon that pools: test_daemon, the growth pool test.)
+    from laced import mapfile, poolfile
+
+    out = tmp_path / "site.lace"
+    poolfile.pool_path(out).write_bytes(b"an older map's pool")
+    with Client(daemon.endpoint) as c:
+        saved = c.save_map(out)
+        assert c.fetch_map_file()[1] is None  # a daemon that does not learn pools nothing
+    assert saved.pool_path is None and saved.pooled == 0 and not poolfile.pool_path(out).exists()
+    assert mapfile.load(out).n_clusters_ == saved.map.n_clusters_ == 500
+
+
 def test_a_wildcard_query_gets_one_reply_per_queryable_on_its_own_key(daemon):
     # A dashboard asking laced/*/status or laced/default/** (all sites, everything of one site):
     # each queryable answers on its own key, so no reply is consolidated away and each names its source.
@@ -296,15 +309,17 @@ def test_a_process_that_forgets_to_close_still_exits():
             proc.wait()
 
 
-def test_the_readme_example_runs(daemon, capsys):
+def test_the_readme_example_runs(daemon, capsys, tmp_path, monkeypatch):
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     code = re.search(r"```python\n(.*?)```", readme[readme.index("## Clients"):], re.S).group(1)
     code = code.replace('connect="tcp/10.0.0.5:7447", site="hall"', f'connect="{daemon.endpoint}"')
     namespace: dict = {}
+    monkeypatch.chdir(tmp_path)  # it saves the map as site.lace
     exec(compile(code, "README.md", "exec"), namespace)
     printed = capsys.readouterr().out.splitlines()
     assert printed[0].startswith("7 ") and printed[1].startswith("LatencyStats(count=")
     assert isinstance(namespace["lace_map"], LaceMap)
+    assert (tmp_path / "site.lace").stat().st_size > 0
 
 
 def test_wait_for_daemon_sees_one_that_starts_later(tmp_path):

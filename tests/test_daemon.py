@@ -405,6 +405,13 @@ def test_the_growth_pool_is_snapshot_and_pooled_again_at_the_next_start(tmp_path
         assert wait_until(lambda: d.status().frames_accepted == 45)
         status = d.status()
         assert 30 <= status.observations_pooled < 50 and status.map_version == d.first_status.map_version
+        # The map fetched from the running daemon comes with its pool, for another daemon.
+        fetched = tmp_path / "fetched.lace"
+        r = runner.invoke(app, ["fetch-map", "--connect", d.endpoint, "-o", str(fetched)])
+        assert r.exit_code == 0, r.output
+        assert (f"wrote {fetched}: the lace map laced/default serves, version {status.map_version}, {status.map_clusters:,} "
+                f"clusters, and {poolfile.pool_path(fetched)}: the {status.observations_pooled} observations it pooled") in " ".join(r.output.split())
+        assert len(poolfile.load_beside(fetched)) == status.observations_pooled
         assert d.terminate(signal.SIGTERM)[0] == 0
     finally:
         d.close()
@@ -426,6 +433,14 @@ def test_the_growth_pool_is_snapshot_and_pooled_again_at_the_next_start(tmp_path
     try:
         assert served.first_status.observations_pooled == len(kept)
         assert f"restored {len(kept)} of the {len(kept)} observations pooled for growth in {poolfile.pool_path(offline)}" in served.log_text()
+        assert served.terminate(signal.SIGTERM)[0] == 0
+    finally:
+        served.close()
+    # ... as does the one fetched from the running daemon.
+    (tmp_path / "fetched").mkdir()
+    served = Daemon(tmp_path / "fetched", "--learn", *SETTINGS, "--map", str(fetched))
+    try:
+        assert served.first_status.observations_pooled == len(kept)
         assert served.terminate(signal.SIGTERM)[0] == 0
     finally:
         served.close()
