@@ -103,6 +103,8 @@ def check_names(pool_bytes: bytes, map_bytes: bytes, name: str) -> Observations:
     """The pool in ``pool_bytes``, which must name the map file ``map_bytes``; else an error
     naming ``name``."""
     pool, digest = _parse(pool_bytes, name)
+    if digest is None:
+        raise LacedError(f"{name}: a growth pool that names no map")
     if digest != _digest(map_bytes):
         raise LacedError(f"{name}: a growth pool written with another map than the one it came with")
     return pool

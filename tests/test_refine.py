@@ -118,7 +118,8 @@ def test_a_growth_pool_kept_in_a_file_goes_on_growing_after_a_restart(corridor_m
 def test_a_map_written_with_its_growth_pool_keeps_it_until_the_map_is_written_over(corridor_map, tmp_path):
     """`save_with_map` (replay --save-map) writes the pool beside the map, naming that map file:
     the pool is read back with it, refused once another map is written over the file, and an
-    empty pool removes the one before. A snapshot's pool, which names no map, is read as it is."""
+    empty pool removes the one before. A pool that names no map (an older laced's snapshot
+    pool) is read as it is."""
     import pytest
 
     from laced import mapfile, poolfile
@@ -146,6 +147,13 @@ def test_a_map_written_with_its_growth_pool_keeps_it_until_the_map_is_written_ov
     mapfile.save(other, snapshot)
     poolfile.pool_path(snapshot).write_bytes(poolfile.to_bytes(pool))
     assert len(poolfile.load_beside(snapshot)) == 20
+    # What a client fetched (the map and its pool as the answer's attachment) is checked alike.
+    data = mapfile.to_bytes(other)
+    assert len(poolfile.check_names(poolfile.to_bytes(pool, data), data, "answer")) == 20
+    with pytest.raises(LacedError, match="answer: a growth pool written with another map than the one it came with"):
+        poolfile.check_names(poolfile.to_bytes(pool, mapfile.to_bytes(corridor_map)), data, "answer")
+    with pytest.raises(LacedError, match="answer: a growth pool that names no map"):
+        poolfile.check_names(poolfile.to_bytes(pool), data, "answer")
 
 
 def test_a_damaged_growth_pool_file_is_refused_by_name(tmp_path):
