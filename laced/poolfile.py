@@ -5,10 +5,11 @@ restarts) never grew. One file per snapshot, named after it, written before it (
 disk has its pool, or had none). Recordings carry the pool too, as it was when each file began
 (`laced.mcaplog.POOL_ATTACHMENT`), so that a replay which learns grows the map as the daemon did.
 
-A map file that `laced replay --save-map` refined gets its pool beside it in the same way, so
-that `laced serve --map` and `laced replay --map` go on growing from it. Such a pool names the
-map file it was written with (the SHA-256 of its bytes): a map written over later by another
-command does not take on the pool of the one before."""
+A map file that `laced replay --save-map` refined, or that `laced fetch-map` saved, gets its
+pool beside it in the same way, so that `laced serve --map` and `laced replay --map` go on
+growing from it. Every pool laced writes names the map file it goes with (the SHA-256 of its
+bytes): a map written over later by another command does not take on the pool of the one
+before. Pools written by an older laced name none, and are taken as they are."""
 
 from __future__ import annotations
 
@@ -119,8 +120,8 @@ def _read(path: Path) -> tuple[Observations, str | None]:
 
 
 def _parse(data: bytes, name: str) -> tuple[Observations, str | None]:
-    """The pool in ``data`` and the digest of the map file it names (None: a snapshot's pool or
-    a recording's, which name none)."""
+    """The pool in ``data`` and the digest of the map file it names (None: a pool an older
+    laced wrote, which names none)."""
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             arrays = {field: np.asarray(z[field], dtype=float) for field in _FIELDS}

@@ -776,8 +776,8 @@ class Service:
             if item.kind == "map" and params.get("format") == "lace":
                 # The growth pool rides along as the attachment, of the same instant: saved
                 # beside the map (`laced fetch-map`), another daemon goes on growing from it.
-                pool = self._pool_file() if self.model.kind == "lace" else None
-                q.reply(key, self._map_file(self.model.kind), encoding=transport.OCTET, attachment=pool)
+                # (Only a LaCE map pools: with one, it is the served model.)
+                q.reply(key, self._map_file(self.model.kind), encoding=transport.OCTET, attachment=self._pool_file())
             else:
                 obj = self.status() if item.kind == "status" else self.map_summary()
                 data, enc = transport.encode(obj, params.get("encoding") == "msgpack" or transport.is_msgpack(q.encoding))
